@@ -1,0 +1,151 @@
+"""Command-line plumbing: every config field becomes a flag with its help, default and allowed range.
+
+Bad input ends with one line naming the flag and what is allowed, and exit code 2.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from typing import Any
+
+
+class UsageError(ValueError):
+    """A bad command-line value; the message names the flag and what is allowed."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse that reports a bad flag in one line and exits 2."""
+
+    def error(self, message):  # noqa: D401 - argparse hook
+        """Print one line and exit 2."""
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def flag_name(name: str) -> str:
+    """Field name -> --flag-name."""
+    return "--" + name.replace("_", "-")
+
+
+def _is_config(value) -> bool:
+    return dataclasses.is_dataclass(value) and not isinstance(value, type)
+
+
+def config_fields(cfg, prefix=()):
+    """Yield (path, dataclass field, default) for every leaf field of a nested config."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if _is_config(value):
+            yield from config_fields(value, prefix + (f.name,))
+        elif f.metadata.get("flag", True):
+            yield prefix + (f.name,), f, value
+
+
+def _describe_range(meta) -> str:
+    low, high = meta.get("low"), meta.get("high")
+    if low is not None and high is not None:
+        return f"between {low:g} and {high:g}"
+    if low is not None:
+        return f">= {low:g}"
+    if high is not None:
+        return f"<= {high:g}"
+    return "a number"
+
+
+def _number(text: str, kind, meta, name):
+    try:
+        value = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'} "
+                                         f"{_describe_range(meta)}, got {text!r}") from None
+    if isinstance(value, float) and math.isnan(value):
+        raise argparse.ArgumentTypeError(f"expected a number {_describe_range(meta)}, got nan")
+    low, high = meta.get("low"), meta.get("high")
+    if (low is not None and value < low) or (high is not None and value > high):
+        raise argparse.ArgumentTypeError(f"must be {_describe_range(meta)}, got {text}")
+    return value
+
+
+def _parser_for(default, meta, name):
+    if isinstance(default, bool):
+        def parse_bool(text):
+            if text.lower() in ("1", "true", "yes", "on"):
+                return True
+            if text.lower() in ("0", "false", "no", "off"):
+                return False
+            raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+        return parse_bool
+    if isinstance(default, (int, float)):
+        kind = type(default)
+        return lambda text: _number(text, kind, meta, name)
+    if isinstance(default, tuple):
+        n = len(default)
+        kind = int if all(isinstance(v, int) and not isinstance(v, bool) for v in default) else float
+
+        def parse_tuple(text):
+            parts = [p for p in text.split(",") if p.strip()]
+            values = tuple(_number(p.strip(), kind, meta, name) for p in parts)
+            if meta.get("any_length"):
+                return values
+            if len(values) == 1:
+                return values * n
+            if len(values) != n:
+                raise argparse.ArgumentTypeError(f"expected 1 or {n} comma-separated values, got {len(values)}")
+            return values
+        return parse_tuple
+    return str
+
+
+def add_config_flags(parser: argparse.ArgumentParser, cfg, skip=()) -> None:
+    """Add a flag for every leaf field of `cfg` (defaults and help from the config itself)."""
+    for path, f, default in config_fields(cfg):
+        if f.name in skip:
+            continue
+        meta = dict(f.metadata)
+        if isinstance(default, tuple) and f.name.endswith("hidden"):
+            meta["any_length"] = True
+        shown = ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in default) \
+            if isinstance(default, tuple) else default
+        kind = "static" if not meta.get("pytree_node", True) else "traced"
+        parser.add_argument(flag_name(f.name), dest="cfg__" + "__".join(path), default=None,
+                            type=_parser_for(default, meta, f.name), choices=meta.get("choices"),
+                            metavar=None if meta.get("choices") else f.name.upper(),
+                            help=f"{meta.get('help', '')} [{kind}; default: {shown}]")
+
+
+def config_from_args(cfg, args: argparse.Namespace):
+    """Return `cfg` with every flag the user gave applied."""
+    updates: dict[tuple, Any] = {}
+    for key, value in vars(args).items():
+        if key.startswith("cfg__") and value is not None:
+            updates[tuple(key[5:].split("__"))] = value
+    return apply_updates(cfg, updates)
+
+
+def apply_updates(cfg, updates: dict[tuple, Any]):
+    """Set nested fields by path, e.g. {('plant', 'eps_mass'): 0.2}."""
+    direct = {p[0]: v for p, v in updates.items() if len(p) == 1}
+    nested: dict[str, dict] = {}
+    for p, v in updates.items():
+        if len(p) > 1:
+            nested.setdefault(p[0], {})[p[1:]] = v
+    for name, sub in nested.items():
+        direct[name] = apply_updates(getattr(cfg, name), sub)
+    return cfg.replace(**direct) if direct else cfg
+
+
+def field_paths(cfg) -> dict[str, tuple]:
+    """Map each leaf field name to its path inside a nested config (names are unique across a config)."""
+    paths: dict[str, tuple] = {}
+    for path, f, _ in config_fields(cfg):
+        if f.name in paths:
+            raise ValueError(f"config field name {f.name!r} is not unique")
+        paths[f.name] = path
+    return paths
+
+
+def fail(prog: str, message: str) -> None:
+    """Print one usage-error line and exit 2."""
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)

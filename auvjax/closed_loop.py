@@ -1,0 +1,159 @@
+"""One sample of the closed loop, shared by rollouts and the RL environment: measure, control, advance, check.
+
+A `Scenario` is everything drawn once per rollout (true plant, disturbance, start time); a `LoopState`
+is what evolves. Functions here act on one rollout; callers vmap them with the batch on the last axis.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from auvjax import disturbances as dist
+from auvjax.config import field
+from auvjax.controller import ControllerConfig, Tracking, backstepping, virtual_control
+from auvjax.disturbances import DisturbanceConfig, DisturbanceParams, DisturbanceState
+from auvjax.dynamics import AUVParams
+from auvjax.plant import PlantConfig, PlantState, nominal_params, plant_step, saturate, true_params
+from auvjax.references import ReferenceConfig, reference
+
+STARTS = ("origin", "on-reference")
+DTYPES = ("float32", "float64")
+
+
+@struct.dataclass
+class SimConfig:
+    """Everything a closed-loop simulation needs; static fields fix the compiled program's shape."""
+
+    plant: PlantConfig = PlantConfig()
+    disturbance: DisturbanceConfig = DisturbanceConfig()
+    reference: ReferenceConfig = ReferenceConfig()
+    controller: ControllerConfig = ControllerConfig()
+    dt: float = field(0.1, "control sample time T [s]", static=True, low=1e-4, high=10.0)
+    substeps: int = field(1, "RK4 physics substeps per sample time", static=True, low=1, high=1000)
+    horizon: float = field(100.0, "simulated time [s]", static=True, low=1e-3, high=1e6)
+    start: str = field("origin", "initial state: origin (eta = nu = 0, the paper) or on-reference", static=True,
+                       choices=STARTS)
+    steady_t0: float = field(30.0, "start of the steady-state window for mse_steady [s]", low=0.0)
+    nu_max: float = field(20.0, "divergence bound on |u|, |v| [m/s] and |r| [rad/s]", low=0.0)
+    err_max: float = field(500.0, "divergence bound on the position error [m]", low=0.0)
+    dtype: str = field("float32", "floating-point precision (float64 needs JAX_ENABLE_X64=1)", static=True,
+                       choices=DTYPES)
+
+    @property
+    def num_steps(self) -> int:
+        """Samples in the horizon."""
+        return int(round(self.horizon / self.dt))
+
+    @property
+    def jdtype(self):
+        """The JAX dtype; float64 must have been enabled."""
+        if self.dtype == "float64" and not jax.config.jax_enable_x64:
+            raise ValueError("dtype float64 needs JAX_ENABLE_X64=1 (or jax.config.update('jax_enable_x64', True))")
+        return jnp.dtype(self.dtype)
+
+
+@struct.dataclass
+class Scenario:
+    """One rollout's draw: the true plant, its disturbance and the mission time at which it starts."""
+
+    plant: AUVParams
+    disturbance: DisturbanceParams
+    t0: jax.Array
+
+
+@struct.dataclass
+class LoopState:
+    """Plant state, integral of the tracking error z, disturbance state, last compensation and divergence flag."""
+
+    plant: PlantState
+    z: jax.Array
+    dist: DisturbanceState
+    tau_extra: jax.Array
+    diverged: jax.Array
+
+
+@struct.dataclass
+class Measurement:
+    """What the controller sees at one sample: time, pose, velocity, reference, tracking and the nominal tau."""
+
+    t: jax.Array
+    eta: jax.Array
+    nu: jax.Array
+    eta_d: jax.Array
+    trk: Tracking
+    tau_nominal: jax.Array
+    tau_extra_prev: jax.Array
+
+
+def draw_scenario(key, cfg: SimConfig, t0=0.0) -> tuple[Scenario, DisturbanceState]:
+    """Draw the true plant and disturbance of one rollout, and the disturbance's initial state."""
+    k_plant, k_dist = jax.random.split(key)
+    dtype = cfg.jdtype
+    dparams, dstate = dist.sample_disturbance(k_dist, cfg.disturbance, dtype)
+    return Scenario(true_params(k_plant, cfg.plant, dtype), dparams, jnp.asarray(t0, dtype)), dstate
+
+
+def initial_state(cfg: SimConfig, scen: Scenario, dstate: DisturbanceState, offset=None) -> LoopState:
+    """Start at the origin at rest (the paper) or on the reference with its velocity, plus an optional eta offset."""
+    dtype = cfg.jdtype
+    zeros = jnp.zeros(3, dtype)
+    if cfg.start == "origin":
+        eta, nu = zeros, zeros
+    else:
+        eta_d, eta_d_dot, _ = reference(scen.t0, cfg.reference)
+        c, s = jnp.cos(eta_d[2]), jnp.sin(eta_d[2])
+        eta = eta_d
+        nu = jnp.stack([c * eta_d_dot[0] + s * eta_d_dot[1], -s * eta_d_dot[0] + c * eta_d_dot[1], eta_d_dot[2]])
+    if offset is not None:
+        eta = eta + offset
+    return LoopState(PlantState(eta, nu, zeros), zeros, dstate, zeros, jnp.asarray(False))
+
+
+def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
+    """Reference, tracking error, virtual control and the chosen law's tau at time t (mission time t0 + t)."""
+    time = scen.t0 + t
+    eta, nu = state.plant.eta, state.plant.nu
+    ref = reference(time, cfg.reference)
+    trk = virtual_control(eta, nu, state.z, ref, cfg.controller)
+    kind = cfg.controller.controller
+    if kind == "nominal":
+        tau = backstepping(nominal_params(cfg.plant, eta.dtype), nu, trk, cfg.controller)
+    elif kind == "oracle":
+        comps = cfg.disturbance.components
+        c, s = jnp.cos(eta[2]), jnp.sin(eta[2])
+        nu_cur = dist.current_body(c, s, comps, state.dist)
+        nu_r = nu if nu_cur is None else nu - nu_cur
+        d_mid = dist.force(time + 0.5 * cfg.dt, comps, scen.disturbance, state.dist)
+        tau = backstepping(scen.plant, nu, trk, cfg.controller, nu_r=nu_r) - d_mid
+    else:
+        tau = jnp.zeros_like(nu)
+    return Measurement(time, eta, nu, ref[0], trk, tau, state.tau_extra)
+
+
+def is_bad(cfg: SimConfig, plant: PlantState, e) -> jax.Array:
+    """Divergence test: a non-finite state, |nu| beyond nu_max, or a position error beyond err_max."""
+    finite = jnp.all(jnp.isfinite(plant.eta)) & jnp.all(jnp.isfinite(plant.nu))
+    too_fast = jnp.any(jnp.abs(plant.nu) > cfg.nu_max)
+    too_far = jnp.hypot(e[0], e[1]) > cfg.err_max
+    return ~finite | too_fast | too_far
+
+
+def advance(cfg: SimConfig, scen: Scenario, state: LoopState, meas: Measurement, tau_extra, key) -> LoopState:
+    """Apply tau_nominal + tau_extra over one sample; a rollout that goes bad is flagged and frozen from then on."""
+    comps = cfg.disturbance.components
+    tau_cmd = meas.tau_nominal + tau_extra
+    plant = plant_step(cfg.plant, comps, scen.plant, scen.disturbance, state.dist, state.plant, tau_cmd, meas.t,
+                       cfg.dt, cfg.substeps)
+    nxt = LoopState(plant, state.z + cfg.dt * meas.trk.e, dist.advance(key, comps, scen.disturbance, state.dist, cfg.dt),
+                    tau_extra, state.diverged)
+    bad = state.diverged | is_bad(cfg, plant, meas.trk.e)
+    frozen = jax.tree.map(lambda new, old: jnp.where(bad, old, new), nxt, state)
+    return frozen.replace(diverged=bad)
+
+
+def applied_tau(cfg: SimConfig, meas: Measurement, tau_extra):
+    """The thrust command after saturation, and whether each axis saturated."""
+    tau_max = jnp.asarray(cfg.plant.tau_max, meas.nu.dtype)
+    tau = meas.tau_nominal + tau_extra
+    return saturate(tau, tau_max), jnp.abs(tau) > tau_max

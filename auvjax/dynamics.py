@@ -1,0 +1,113 @@
+"""3-DOF horizontal-plane AUV dynamics (paper eqs. 1-3) in elementwise structure-of-arrays form.
+
+Vectors are arrays whose first axis holds the three components (eta = [x, y, psi], nu = [u, v, r],
+tau = [X, Y, N]); any trailing axes are batch axes. No 3x3 matrix is formed on the hot path:
+`J`, `m2c` and `Dmtrx` build the matrices for tests and analysis, `rotate`, `coriolis` and `Dnu`
+compute the same products component by component.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+# Paper, section 4.
+PAPER_MASS = (216.6, 593.2, 28.7)
+PAPER_DAMP_LIN = (26.9, 35.8, 3.5)
+PAPER_DAMP_QUAD = (100.3, 503.8, 76.9)
+
+
+@struct.dataclass
+class AUVParams:
+    """Diagonal inertia M = diag(Mx, My, Mpsi), linear damping (Xu, Yv, Nr), quadratic damping (Du, Dv, Dr)."""
+
+    mass: jax.Array
+    damp_lin: jax.Array
+    damp_quad: jax.Array
+
+
+def make_params(mass=PAPER_MASS, damp_lin=PAPER_DAMP_LIN, damp_quad=PAPER_DAMP_QUAD, dtype=jnp.float32) -> AUVParams:
+    """AUVParams from three coefficient triples (defaults: the paper's nominal model)."""
+    return AUVParams(jnp.asarray(mass, dtype), jnp.asarray(damp_lin, dtype), jnp.asarray(damp_quad, dtype))
+
+
+def ssa(angle):
+    """Smallest signed angle: wrap to [-pi, pi)."""
+    return jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi
+
+
+def J(psi):
+    """Rotation matrix J(psi) from body to earth frame (eq. 2), shape (3, 3, ...)."""
+    c, s = jnp.cos(psi), jnp.sin(psi)
+    o, z = jnp.ones_like(psi), jnp.zeros_like(psi)
+    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+
+
+def rotate(c, s, vec):
+    """J(psi) @ vec, given c = cos(psi) and s = sin(psi)."""
+    return jnp.stack([c * vec[0] - s * vec[1], s * vec[0] + c * vec[1], vec[2]])
+
+
+def rotate_T(c, s, vec):
+    """J(psi)^T @ vec (earth to body), given c = cos(psi) and s = sin(psi)."""
+    return jnp.stack([c * vec[0] + s * vec[1], -s * vec[0] + c * vec[1], vec[2]])
+
+
+def m2c(mass, nu):
+    """Coriolis-centripetal matrix C(nu) of a diagonal M (eq. 3, Fossen's m2c), shape (3, 3, ...)."""
+    u, v = nu[0], nu[1]
+    z = jnp.zeros_like(u)
+    mx, my = mass[0], mass[1]
+    return jnp.stack([jnp.stack([z, z, -my * v]), jnp.stack([z, z, mx * u]), jnp.stack([my * v, -mx * u, z])])
+
+
+def coriolis(mass, nu):
+    """C(nu) nu without forming C: [-My v r, Mx u r, (My - Mx) u v] (the last is the Munk moment)."""
+    u, v, r = nu[0], nu[1], nu[2]
+    return jnp.stack([-mass[1] * v * r, mass[0] * u * r, (mass[1] - mass[0]) * u * v])
+
+
+def Dmtrx(params: AUVParams, nu):
+    """Damping matrix D(nu) = diag(lin) + diag(quad * |nu|), shape (3, 3, ...)."""
+    d = params.damp_lin + params.damp_quad * jnp.abs(nu)
+    z = jnp.zeros_like(d[0])
+    return jnp.stack([jnp.stack([d[0], z, z]), jnp.stack([z, d[1], z]), jnp.stack([z, z, d[2]])])
+
+
+def Dnu(params: AUVParams, nu):
+    """D(nu) nu without forming D."""
+    return (params.damp_lin + params.damp_quad * jnp.abs(nu)) * nu
+
+
+def hydro(params: AUVParams, nu):
+    """C(nu) nu + D(nu) nu: the model's velocity-dependent forces."""
+    return coriolis(params.mass, nu) + Dnu(params, nu)
+
+
+def nu_dot(params: AUVParams, nu, tau, d, nu_current=None):
+    """Body-frame acceleration from M nu_dot + C(nu_r) nu_r + D(nu_r) nu_r = tau + d, with nu_r = nu - nu_current."""
+    nu_r = nu if nu_current is None else nu - nu_current
+    return (tau + d - hydro(params, nu_r)) / params.mass
+
+
+def kinetic_energy(params: AUVParams, nu):
+    """Kinetic energy 1/2 nu' M nu."""
+    return 0.5 * jnp.sum(params.mass * nu * nu, axis=0)
+
+
+def rk4(f, x, t, h):
+    """One classical Runge-Kutta step of x' = f(t, x) over h; x is any pytree."""
+    add = lambda a, b, w: jax.tree.map(lambda p, q: p + w * q, a, b)
+    k1 = f(t, x)
+    k2 = f(t + 0.5 * h, add(x, k1, 0.5 * h))
+    k3 = f(t + 0.5 * h, add(x, k2, 0.5 * h))
+    k4 = f(t + h, add(x, k3, h))
+    return jax.tree.map(lambda x0, a, b, c, d: x0 + (h / 6) * (a + 2 * b + 2 * c + d), x, k1, k2, k3, k4)
+
+
+def integrate(f, x, t, dt, substeps: int):
+    """Advance x' = f(t, x) over dt with `substeps` RK4 steps (substeps is static)."""
+    h = dt / substeps
+    if substeps == 1:
+        return rk4(f, x, t, h)
+    return jax.lax.fori_loop(0, substeps, lambda i, xi: rk4(f, xi, t + i * h, h), x)

@@ -1,0 +1,112 @@
+"""The compensator's environment, gymnax-style and functional: `reset(key, cfg)` and `step(key, state, a, cfg)`.
+
+The action a in [-1, 1]^3 adds `delta_tau = a * action_scale` to the nominal backstepping tau. Episodes are
+time-limited: `step` reports `truncated` at the limit and never auto-resets, so the trainer stores the true
+final observation and bootstraps through it. A rollout that diverges is `terminated` once, with a penalty,
+then stays frozen (its later transitions are invalid) until the next reset.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from auvjax import closed_loop as cl
+from auvjax.config import field
+
+OBSERVATIONS = ("paper", "extended")
+
+
+@struct.dataclass
+class EnvConfig:
+    """The simulation an episode runs, the action scale, the observation and the reward."""
+
+    sim: cl.SimConfig = cl.SimConfig(start="on-reference", horizon=20.0)
+    action_scale: tuple = field((300.0, 800.0, 40.0), "force of a = +-1 per axis [N, N, N m]: sized to the paper's "
+                                "d(t) amplitude (200, 600, 14) plus the model-error forces", low=0.0, high=1e6)
+    observation: str = field("paper", "paper: {x_d, y_d, psi_d, x, y, psi, u, v, r} (angles as sin/cos); extended: "
+                             "adds wrapped errors, nu - nu_c, the nominal tau and the previous action",
+                             static=True, choices=OBSERVATIONS)
+    q_weight: tuple = field((1.0, 1.0, 1.0), "Q: reward weight on the squared errors (x, y, psi)", low=0.0)
+    r_weight: tuple = field((0.01, 0.01, 0.01), "R: reward weight on the squared normalised action", low=0.0)
+    random_phase: bool = field(True, "start each episode at a random point of the reference (mission time "
+                               "t0 ~ U(0, 2 pi / omega))", static=True)
+    offset_std: tuple = field((0.5, 0.5, 0.1), "std of the random start offset of eta [m, m, rad]", low=0.0)
+    diverge_penalty: float = field(100.0, "extra cost of the step on which a rollout diverges", low=0.0)
+    pos_scale: float = field(20.0, "observation scale of positions [m]", low=1e-6)
+    vel_scale: float = field(2.0, "observation scale of velocities [m/s, m/s, rad/s x 10]", low=1e-6)
+    err_scale: float = field(1.0, "observation scale of position errors [m] (psi: err_scale / 5 rad)", low=1e-6)
+
+    @property
+    def episode_steps(self) -> int:
+        """Steps in one episode."""
+        return self.sim.num_steps
+
+
+@struct.dataclass
+class EnvState:
+    """One environment: its scenario, loop state, current measurement and step counter."""
+
+    scen: cl.Scenario
+    loop: cl.LoopState
+    meas: cl.Measurement
+    k: jax.Array
+
+
+def obs_dim(cfg: EnvConfig) -> int:
+    """Length of the observation vector."""
+    return 11 if cfg.observation == "paper" else 23
+
+
+def observe(cfg: EnvConfig, meas: cl.Measurement) -> jax.Array:
+    """Normalised observation; angles enter as sin/cos, never as the raw growing psi_d."""
+    vel = jnp.asarray([cfg.vel_scale, cfg.vel_scale, cfg.vel_scale / 10], meas.nu.dtype)
+    angle = lambda a: jnp.stack([jnp.sin(a), jnp.cos(a)])
+    parts = [meas.eta_d[:2] / cfg.pos_scale, angle(meas.eta_d[2]), meas.eta[:2] / cfg.pos_scale, angle(meas.eta[2]),
+             meas.nu / vel]
+    if cfg.observation == "extended":
+        err = jnp.asarray([cfg.err_scale, cfg.err_scale, cfg.err_scale / 5], meas.nu.dtype)
+        scale = jnp.asarray(cfg.action_scale, meas.nu.dtype)
+        parts += [meas.trk.e / err, (meas.nu - meas.trk.nu_c) / vel, meas.tau_nominal / scale,
+                  meas.tau_extra_prev / scale]
+    return jnp.concatenate(parts)
+
+
+def reset(key, cfg: EnvConfig):
+    """Draw a scenario (true plant, disturbance, start phase and offset) and return (obs, state)."""
+    sim = cfg.sim
+    k_scen, k_phase, k_off = jax.random.split(key, 3)
+    dtype = sim.jdtype
+    t0 = jnp.zeros((), dtype)
+    if cfg.random_phase:
+        t0 = jax.random.uniform(k_phase, (), dtype) * 2 * jnp.pi / sim.reference.omega
+    scen, dstate = cl.draw_scenario(k_scen, sim, t0)
+    offset = jnp.asarray(cfg.offset_std, dtype) * jax.random.normal(k_off, (3,), dtype)
+    loop = cl.initial_state(sim, scen, dstate, offset)
+    meas = cl.measure(sim, scen, loop, jnp.zeros((), dtype))
+    return observe(cfg, meas), EnvState(scen, loop, meas, jnp.zeros((), jnp.int32))
+
+
+def step(key, state: EnvState, action, cfg: EnvConfig):
+    """Apply tau_nominal + a * scale for one sample; returns (obs, state, reward, terminated, truncated, info).
+
+    `info["valid"]` is False for transitions of a rollout that had already diverged (never store those);
+    `info["sq_err"]` is the squared tracking error after the step, per axis; the per-step cost is capped at
+    `diverge_penalty` so one wild transition cannot dominate the critic's targets.
+    """
+    sim = cfg.sim
+    dtype = action.dtype
+    tau_extra = action * jnp.asarray(cfg.action_scale, dtype)
+    was_diverged = state.loop.diverged
+    loop = cl.advance(sim, state.scen, state.loop, state.meas, tau_extra, key)
+    k = state.k + 1
+    meas = cl.measure(sim, state.scen, loop, k.astype(dtype) * sim.dt)
+    e = meas.trk.e
+    terminated = loop.diverged & ~was_diverged
+    cost = jnp.sum(jnp.asarray(cfg.q_weight, dtype) * e * e) + jnp.sum(jnp.asarray(cfg.r_weight, dtype) * action**2)
+    cost = jnp.minimum(cost, cfg.diverge_penalty) + jnp.where(terminated, cfg.diverge_penalty, 0.0)
+    truncated = k >= cfg.episode_steps
+    obs = observe(cfg, meas)
+    info = {"valid": ~was_diverged, "sq_err": e * e, "diverged": terminated}
+    return obs, EnvState(state.scen, loop, meas, k), -cost, terminated, truncated, info
+

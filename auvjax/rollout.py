@@ -1,0 +1,179 @@
+"""Vectorised closed-loop rollouts: `lax.scan` over time, `vmap` over N randomised rollouts (batch last).
+
+`python -m auvjax.rollout` simulates a controller on randomised rollouts, prints a per-axis table and writes
+`metrics.json` and `trajectory.png`.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from auvjax import closed_loop as cl
+from auvjax.metrics import Accum, accum_init, accumulate, finalize, summarize
+
+Compensator = Callable[[cl.Measurement], jax.Array]
+
+
+@struct.dataclass
+class Trace:
+    """A recorded trajectory, shape (steps, 3, N) per vector field, (steps, N) for flags."""
+
+    t: jax.Array
+    eta: jax.Array
+    nu: jax.Array
+    eta_d: jax.Array
+    e: jax.Array
+    tau_nominal: jax.Array
+    tau_extra: jax.Array
+    tau: jax.Array
+    diverged: jax.Array
+
+
+def batched(fn, in_axes):
+    """vmap over rollouts with the batch on the last axis of inputs and outputs (structure of arrays)."""
+    return jax.vmap(fn, in_axes=in_axes, out_axes=-1)
+
+
+def is_stochastic(cfg: cl.SimConfig) -> bool:
+    """Whether the disturbance draws fresh random numbers every step."""
+    return any(c in cfg.disturbance.components for c in ("noise", "current"))
+
+
+def draw_batch(key, cfg: cl.SimConfig, num_rollouts: int, t0=0.0):
+    """Per-rollout scenarios, initial loop states and step keys for N rollouts."""
+    keys = jax.random.split(key, (num_rollouts, 2))
+    scen, dstate = jax.vmap(lambda k: cl.draw_scenario(k, cfg, t0), out_axes=-1)(keys[:, 0])
+    state = batched(lambda s, d: cl.initial_state(cfg, s, d), (-1, -1))(scen, dstate)
+    return scen, state, keys[:, 1]
+
+
+def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
+                 compensator: Compensator | None = None):
+    """A jitted `run(key) -> (per_rollout_metrics, diverged, trace or None)` for N randomised rollouts.
+
+    `compensator(measurement) -> tau_extra` adds a learned (or any) correction to the law's tau.
+    """
+    steps, dt = cfg.num_steps, cfg.dt
+    stochastic = is_stochastic(cfg)
+
+    def one(scen, state: cl.LoopState, acc: Accum, key, t, in_steady):
+        meas = cl.measure(cfg, scen, state, t)
+        tau_extra = compensator(meas) if compensator is not None else jnp.zeros_like(meas.nu)
+        nxt = cl.advance(cfg, scen, state, meas, tau_extra, key)
+        tau, sat = cl.applied_tau(cfg, meas, tau_extra)
+        acc = accumulate(acc, meas.trk.e, tau, sat, in_steady, dt)
+        rec = Trace(meas.t, meas.eta, meas.nu, meas.eta_d, meas.trk.e, meas.tau_nominal, tau_extra, tau,
+                    nxt.diverged) if trajectory else None
+        return nxt, acc, rec
+
+    step_all = batched(one, (-1, -1, -1, 0, None, None))
+
+    def run(key):
+        scen, state, step_keys = draw_batch(key, cfg, num_rollouts)
+        acc = batched(lambda _: accum_init(cfg.jdtype), -1)(jnp.zeros(num_rollouts))
+
+        def body(carry, k):
+            state, acc = carry
+            t = k.astype(cfg.jdtype) * dt
+            keys = jax.vmap(jax.random.fold_in, (0, None))(step_keys, k) if stochastic else step_keys
+            state, acc, rec = step_all(scen, state, acc, keys, t, t >= cfg.steady_t0)
+            return (state, acc), rec
+
+        (state, acc), trace = jax.lax.scan(body, (state, acc), jnp.arange(steps))
+        return finalize(acc), state.diverged, trace
+
+    return jax.jit(run)
+
+
+def evaluate(cfg: cl.SimConfig, key, num_rollouts: int, compensator: Compensator | None = None) -> dict:
+    """Run N rollouts and return the aggregated metrics (mean, 95% CI, diverged count) as plain Python."""
+    per, diverged, _ = make_rollout(cfg, num_rollouts, compensator=compensator)(key)
+    return summarize(jax.device_get(per), jax.device_get(diverged))
+
+
+def main(argv=None) -> int:
+    """CLI entry point."""
+    from auvjax import cli
+    from auvjax.checkpoint import config_to_dict
+    from auvjax.plots import plot_trajectory
+
+    parser = cli.ArgumentParser(prog="python -m auvjax.rollout", description=__doc__.splitlines()[0])
+    base = cl.SimConfig()
+    cli.add_config_flags(parser, base)
+    parser.add_argument("--model-error", type=lambda s: cli._number(s, float, {"low": 0.0, "high": 0.9}, "eps"),
+                        default=None, metavar="EPS", help="set both --eps-mass and --eps-damp to EPS (0 <= EPS <= 0.9)")
+    parser.add_argument("--num-rollouts", type=lambda s: cli._number(s, int, {"low": 1, "high": 1 << 22}, "n"),
+                        default=256, metavar="N", help="randomised rollouts (1 to 4194304) [default: 256]")
+    parser.add_argument("--seed", type=lambda s: cli._number(s, int, {"low": 0, "high": 2**31 - 1}, "seed"),
+                        default=0, help="PRNG seed [default: 0]")
+    parser.add_argument("--out", default="runs/rollout", help="output folder [default: runs/rollout]")
+    args = parser.parse_args(argv)
+    try:
+        cfg = cli.config_from_args(base, args)
+        if args.model_error is not None:
+            cfg = cfg.replace(plant=cfg.plant.replace(eps_mass=args.model_error, eps_damp=args.model_error))
+        validate(cfg)
+    except cli.UsageError as err:
+        cli.fail(parser.prog, str(err))
+
+    start = time.perf_counter()
+    key = jax.random.key(args.seed)
+    per, diverged, _ = make_rollout(cfg, args.num_rollouts)(key)
+    summary = summarize(jax.device_get(per), jax.device_get(diverged))
+    elapsed = time.perf_counter() - start
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary["config"] = config_to_dict(cfg)
+    summary["num_rollouts"] = args.num_rollouts
+    summary["seed"] = args.seed
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2))
+    print(format_table({cfg.controller.controller: summary}))
+    print(f"diverged: {summary['diverged']} of {args.num_rollouts}   ({elapsed:.1f} s, compile included)")
+    _, _, trace = make_rollout(cfg, 1, trajectory=True)(key)
+    plot_trajectory(jax.device_get(trace), out / "trajectory.png", title=f"{cfg.controller.controller} controller")
+    print(f"wrote {out / 'metrics.json'} and {out / 'trajectory.png'}")
+    return 0
+
+
+def validate(cfg: cl.SimConfig) -> None:
+    """Cross-field checks the per-flag bounds cannot express; raises UsageError naming the flag."""
+    from auvjax.cli import UsageError
+    from auvjax.disturbances import parse_components
+
+    try:
+        parse_components(cfg.disturbance.disturbance)
+    except ValueError as err:
+        raise UsageError(f"argument --disturbance: expected {err}, got {cfg.disturbance.disturbance!r}") from None
+    if cfg.disturbance.sin_freq_low > cfg.disturbance.sin_freq_high:
+        raise UsageError("argument --sin-freq-low: must be <= --sin-freq-high")
+    if cfg.num_steps < 1:
+        raise UsageError("argument --horizon: must cover at least one sample time --dt")
+    if cfg.dtype == "float64" and not jax.config.jax_enable_x64:
+        raise UsageError("argument --dtype: float64 needs the environment variable JAX_ENABLE_X64=1")
+
+
+def format_table(rows: dict[str, dict]) -> str:
+    """A per-axis text table of MSE (whole horizon and steady state) with 95% CIs, one row per controller."""
+    def cell(s, name, a):
+        m, c = s[name][a], s[name + "_ci95"][a]
+        if m is None:
+            return "n/a".rjust(22)
+        return (f"{m:.3e}" + (f" ± {c:.1e}" if c is not None else "")).rjust(22)
+
+    head = f"{'controller':<12}" + "".join(f"{'mse ' + a:>22}" for a in ("x", "y", "psi")) \
+        + "".join(f"{'steady ' + a:>22}" for a in ("x", "y", "psi"))
+    lines = [head]
+    for label, s in rows.items():
+        lines.append(f"{label:<12}" + "".join(cell(s, "mse", a) for a in ("x", "y", "psi"))
+                     + "".join(cell(s, "mse_steady", a) for a in ("x", "y", "psi")))
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,196 @@
+"""The scanned TD3 trainer: `make_trainer(cfg)` gives pure `init`, `chunk` and `train` functions.
+
+All of training is `jax.lax.scan`: a chunk is one jitted scan over many vector steps (reset at episode
+boundaries, act, step N vmapped environments, add to the replay buffer, `updates_per_step` TD3 updates);
+`train(key, cfg)` scans over the chunks. The CLI instead drives the chunks from a short Python loop for
+progress, logging and checkpoints; both give the same numbers. Every function takes the config as an
+argument, so its traced fields may be vmapped (sweeps) while its static fields fix the program.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from auvjax import env as envlib
+from auvjax.buffer import ReplayBuffer, buffer_add, buffer_init, buffer_sample
+from auvjax.config import field
+from auvjax.td3 import TD3Config, TD3State, explore, td3_init, td3_update
+
+ACT_DIM = 3
+
+
+@struct.dataclass
+class TrainConfig:
+    """Environment, agent and loop sizes; loop lengths are static, learning values traced."""
+
+    env: envlib.EnvConfig = envlib.EnvConfig()
+    td3: TD3Config = TD3Config()
+    num_envs: int = field(64, "environments stepped in parallel (vmapped)", static=True, low=1, high=1 << 20)
+    episodes: int = field(20, "training episodes (all environments reset together)", static=True, low=1, high=10**7)
+    warmup_steps: int = field(200, "vector steps with the nominal law plus exploration noise only, before updates",
+                              static=True, low=0, high=10**8)
+    updates_per_step: int = field(1, "TD3 updates per vector step", static=True, low=1, high=1000)
+    buffer_size: int = field(200_000, "replay buffer capacity (transitions)", static=True, low=1, high=10**9)
+    num_chunks: int = field(10, "chunks (one jitted scan each) between progress reports and checkpoints; "
+                            "must divide the total vector steps", static=True, low=1, high=10**6)
+    eval_rollouts: int = field(256, "held-out randomised rollouts for the final evaluation", static=True,
+                               low=1, high=1 << 22)
+    eval_horizon: float = field(100.0, "length of each evaluation rollout [s]", static=True, low=1e-3, high=1e6)
+
+    @property
+    def total_steps(self) -> int:
+        """Vector steps in the whole run."""
+        return self.episodes * self.env.episode_steps
+
+    @property
+    def chunk_steps(self) -> int:
+        """Vector steps per chunk."""
+        return self.total_steps // self.num_chunks
+
+
+@struct.dataclass
+class Stats:
+    """Per-chunk sums reduced inside the scan (turned into means by `chunk_metrics`)."""
+
+    reward: jax.Array
+    sq_err: jax.Array
+    transitions: jax.Array
+    diverged: jax.Array
+    ep_return: jax.Array
+    episodes: jax.Array
+    critic_loss: jax.Array
+    actor_loss: jax.Array
+    q_mean: jax.Array
+    updates: jax.Array
+    actor_updates: jax.Array
+
+
+@struct.dataclass
+class TrainState:
+    """Everything that evolves: agent, buffer, environments, running returns, RNG key and vector-step count."""
+
+    agent: TD3State
+    buffer: ReplayBuffer
+    env: envlib.EnvState
+    obs: jax.Array
+    ep_return: jax.Array
+    key: jax.Array
+    step: jax.Array
+
+
+class Trainer(NamedTuple):
+    """Pure functions of one static configuration."""
+
+    init: callable
+    chunk: callable
+    train: callable
+
+
+def _zero_stats() -> Stats:
+    z = jnp.zeros((), jnp.float32)
+    return Stats(z, jnp.zeros(3, jnp.float32), z, z, z, z, z, z, z, z, z)
+
+
+def chunk_metrics(stats: Stats) -> dict:
+    """Per-chunk means: reward per step, tracking MSE per axis, return, losses, Q, diverged count."""
+    n = jnp.maximum(stats.transitions, 1.0)
+    nu = jnp.maximum(stats.updates, 1.0)
+    return {"reward": stats.reward / n, "mse_x": stats.sq_err[0] / n, "mse_y": stats.sq_err[1] / n,
+            "mse_psi": stats.sq_err[2] / n, "return": stats.ep_return / jnp.maximum(stats.episodes, 1.0),
+            "critic_loss": stats.critic_loss / nu, "q_mean": stats.q_mean / nu,
+            "actor_loss": stats.actor_loss / jnp.maximum(stats.actor_updates, 1.0), "diverged": stats.diverged,
+            "updates": stats.updates}
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Raise ValueError naming the flag when loop sizes do not fit together."""
+    if cfg.total_steps % cfg.num_chunks:
+        raise ValueError(f"argument --num-chunks: must divide the {cfg.total_steps} vector steps "
+                         f"(--episodes x episode steps)")
+    if cfg.num_envs > cfg.buffer_size:
+        raise ValueError("argument --buffer-size: must be at least --num-envs")
+
+
+def make_trainer(cfg: TrainConfig) -> Trainer:
+    """Build `init(key, cfg)`, `chunk(state, cfg) -> (state, metrics)` and `train(key, cfg) -> (state, metrics)`.
+
+    Only the static fields of the `cfg` given here are used to shape the program; the traced values come from
+    the `cfg` argument of each call.
+    """
+    validate(cfg)
+    n_envs, n_steps = cfg.num_envs, cfg.chunk_steps
+    ep_steps, warmup, n_upd = cfg.env.episode_steps, cfg.warmup_steps, cfg.updates_per_step
+    obs_dim = envlib.obs_dim(cfg.env)
+    v_reset = jax.vmap(envlib.reset, in_axes=(0, None))
+    v_step = jax.vmap(envlib.step, in_axes=(0, 0, 0, None))
+
+    def init(key, c: TrainConfig) -> TrainState:
+        k_agent, k_env, k_run = jax.random.split(key, 3)
+        obs, env_state = v_reset(jax.random.split(k_env, n_envs), c.env)
+        buf = buffer_init(cfg.buffer_size, obs_dim, ACT_DIM, obs.dtype)
+        return TrainState(td3_init(k_agent, c.td3, obs_dim, ACT_DIM), buf, env_state, obs,
+                          jnp.zeros(n_envs, obs.dtype), k_run, jnp.zeros((), jnp.int32))
+
+    def updates(agent: TD3State, buf: ReplayBuffer, key, c: TD3Config):
+        def one(carry, k):
+            agent = carry
+            k_sample, k_update = jax.random.split(k)
+            agent, m = td3_update(agent, buffer_sample(buf, k_sample, c.batch_size), k_update, c)
+            return agent, m
+
+        agent, m = jax.lax.scan(one, agent, jax.random.split(key, n_upd))
+        actor_steps = jnp.sum((agent.step - jnp.arange(n_upd)) % c.policy_delay == 0).astype(jnp.float32)
+        return agent, (jnp.sum(m["critic_loss"]), jnp.sum(m["actor_loss"]), jnp.sum(m["q_mean"]), actor_steps)
+
+    def no_updates(agent, buf, key, c):
+        z = jnp.zeros((), jnp.float32)
+        return agent, (z, z, z, z)
+
+    def vector_step(carry, _, c: TrainConfig):
+        ts, stats = carry
+        key, k_reset, k_act, k_warm, k_env, k_upd = jax.random.split(ts.key, 6)
+        new_episode = ts.step % ep_steps == 0
+        obs, env_state = jax.lax.cond(new_episode, lambda: v_reset(jax.random.split(k_reset, n_envs), c.env),
+                                      lambda: (ts.obs, ts.env))
+        ep_return = jnp.where(new_episode, 0.0, ts.ep_return)
+        policy_action = explore(k_act, c.td3, ts.agent.actor_params, obs)
+        warm_action = jnp.clip(c.td3.expl_noise * jax.random.normal(k_warm, policy_action.shape), -1.0, 1.0)
+        action = jnp.where(ts.step < warmup, warm_action, policy_action)
+        next_obs, env_state, reward, terminated, truncated, info = v_step(jax.random.split(k_env, n_envs), env_state,
+                                                                          action, c.env)
+        valid = info["valid"] & jnp.all(jnp.isfinite(next_obs), axis=-1) & jnp.isfinite(reward)
+        buf = buffer_add(ts.buffer, obs, action, reward, next_obs, terminated.astype(obs.dtype), valid)
+        agent, (c_loss, a_loss, q, a_steps) = jax.lax.cond(ts.step >= warmup, updates, no_updates, ts.agent, buf,
+                                                           k_upd, c.td3)
+        vf = valid.astype(jnp.float32)
+        ep_return = ep_return + jnp.where(valid, reward, 0.0)
+        done = truncated[0]
+        stats = Stats(
+            reward=stats.reward + jnp.sum(jnp.where(valid, reward, 0.0)),
+            sq_err=stats.sq_err + jnp.sum(jnp.where(valid[:, None], info["sq_err"], 0.0), axis=0),
+            transitions=stats.transitions + jnp.sum(vf),
+            diverged=stats.diverged + jnp.sum(info["diverged"].astype(jnp.float32)),
+            ep_return=stats.ep_return + jnp.where(done, jnp.sum(ep_return), 0.0),
+            episodes=stats.episodes + jnp.where(done, float(n_envs), 0.0),
+            critic_loss=stats.critic_loss + c_loss,
+            actor_loss=stats.actor_loss + a_loss,
+            q_mean=stats.q_mean + q,
+            updates=stats.updates + jnp.where(ts.step >= warmup, float(n_upd), 0.0),
+            actor_updates=stats.actor_updates + a_steps,
+        )
+        ts = TrainState(agent, buf, env_state, next_obs, ep_return, key, ts.step + 1)
+        return (ts, stats), None
+
+    def chunk(ts: TrainState, c: TrainConfig):
+        (ts, stats), _ = jax.lax.scan(lambda carry, x: vector_step(carry, x, c), (ts, _zero_stats()), None,
+                                      length=n_steps)
+        return ts, chunk_metrics(stats)
+
+    def train(key, c: TrainConfig):
+        ts = init(key, c)
+        return jax.lax.scan(lambda s, _: chunk(s, c), ts, None, length=cfg.num_chunks)
+
+    return Trainer(init, chunk, train)
