@@ -1,0 +1,194 @@
+"""Hand-written TD3 (Fujimoto et al. 2018): twin critics, target policy smoothing, delayed actor/target updates.
+
+Actions are in normalised units: the actor outputs a in [-1, 1]^act_dim (half-range 1) and the environment
+scales a to force/torque. `policy_noise`, `noise_clip` and `expl_noise` are therefore fractions of the action
+half-range. Everything is functional and jit/vmap-able; the config's traced fields may be vmapped in a sweep.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from auvjax.buffer import Transition
+from auvjax.config import field
+from auvjax.networks import Actor, DoubleCritic
+
+
+@struct.dataclass
+class TD3Config:
+    """TD3 hyperparameters: network sizes, batch size and policy delay are static; the rest are traced."""
+
+    actor_hidden: tuple = field((256, 256), "actor MLP hidden layer widths", static=True, low=1, high=4096)
+    critic_hidden: tuple = field((256, 256), "critic MLP hidden layer widths (each of the two Qs)", static=True,
+                                low=1, high=4096)
+    batch_size: int = field(256, "minibatch size per update", static=True, low=1, high=1 << 20)
+    policy_delay: int = field(2, "critic updates per actor/target update", static=True, low=1, high=1000)
+    actor_lr: float = field(5e-3, "actor Adam learning rate", low=0.0, high=1.0)
+    critic_lr: float = field(1e-3, "critic Adam learning rate", low=0.0, high=1.0)
+    gamma: float = field(0.99, "discount factor", low=0.0, high=1.0)
+    xi: float = field(0.005, "soft target update rate: target <- xi*online + (1-xi)*target", low=0.0, high=1.0)
+    policy_noise: float = field(0.2, "target smoothing noise std (fraction of action half-range)", low=0.0, high=10.0)
+    noise_clip: float = field(0.5, "target smoothing noise clip (fraction of action half-range)", low=0.0, high=10.0)
+    expl_noise: float = field(0.1, "exploration noise std (fraction of action half-range)", low=0.0, high=10.0)
+    max_grad_norm: float = field(0.0, "global-norm gradient clip for both nets; 0 disables", low=0.0, high=1e6)
+
+
+@struct.dataclass
+class TD3State:
+    """Online/target parameters, optimiser states and the number of critic updates done so far."""
+
+    actor_params: dict
+    critic_params: dict
+    target_actor_params: dict
+    target_critic_params: dict
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    step: jax.Array  # int32 scalar: critic updates so far
+
+
+def _adam(learning_rate) -> optax.GradientTransformation:
+    """Adam whose (traceable) learning rate lives in the optimiser state."""
+    return optax.inject_hyperparams(optax.adam)(learning_rate=learning_rate)
+
+
+def _actor(config: TD3Config, actor_params) -> Actor:
+    """The actor module matching `actor_params` (action_dim read off the output bias)."""
+    return Actor(config.actor_hidden, actor_params["params"]["out"]["bias"].shape[-1])
+
+
+def _critic(config: TD3Config) -> DoubleCritic:
+    """The twin critic module for `config`."""
+    return DoubleCritic(config.critic_hidden)
+
+
+def td3_init(key: jax.Array, config: TD3Config, obs_dim: int, act_dim: int) -> TD3State:
+    """Fresh online networks, targets equal to them, Adam states with the config's learning rates, step 0.
+
+    The learning rates are stored in the optimiser states here (`optax.inject_hyperparams`), so they may be traced
+    or vmapped; `td3_update` reads them from the state, not from its config.
+    """
+    k_actor, k_critic = jax.random.split(key)
+    obs = jnp.zeros((1, obs_dim))
+    act = jnp.zeros((1, act_dim))
+    actor_params = Actor(config.actor_hidden, act_dim).init(k_actor, obs)
+    critic_params = _critic(config).init(k_critic, obs, act)
+    return TD3State(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=actor_params,
+        target_critic_params=critic_params,
+        actor_opt_state=_adam(config.actor_lr).init(actor_params),
+        critic_opt_state=_adam(config.critic_lr).init(critic_params),
+        step=jnp.zeros((), jnp.int32),
+    )
+
+
+def policy_apply(config: TD3Config, actor_params, obs: jax.Array) -> jax.Array:
+    """Deterministic action in [-1, 1]^act_dim for obs (..., obs_dim)."""
+    return _actor(config, actor_params).apply(actor_params, obs)
+
+
+def explore(key: jax.Array, config: TD3Config, actor_params, obs: jax.Array) -> jax.Array:
+    """Policy action plus N(0, expl_noise^2) per dimension, clipped to [-1, 1]."""
+    a = policy_apply(config, actor_params, obs)
+    return jnp.clip(a + config.expl_noise * jax.random.normal(key, a.shape, a.dtype), -1.0, 1.0)
+
+
+def target_policy_noise(key: jax.Array, config: TD3Config, shape) -> jax.Array:
+    """Target smoothing noise clip(policy_noise * N(0, 1), -noise_clip, noise_clip), per sample and dimension."""
+    eps = config.policy_noise * jax.random.normal(key, shape)
+    return jnp.clip(eps, -config.noise_clip, config.noise_clip)
+
+
+def smoothed_target_action(key: jax.Array, config: TD3Config, target_actor_params, next_obs: jax.Array) -> jax.Array:
+    """Target actor's action at next_obs plus `target_policy_noise`, clipped to the action bounds [-1, 1]."""
+    a = policy_apply(config, target_actor_params, next_obs)
+    return jnp.clip(a + target_policy_noise(key, config, a.shape).astype(a.dtype), -1.0, 1.0)
+
+
+def soft_update(target, online, xi):
+    """Polyak averaging leaf by leaf: xi * online + (1 - xi) * target."""
+    return jax.tree.map(lambda t, o: xi * o + (1.0 - xi) * t, target, online)
+
+
+def clip_grads(grads, max_norm):
+    """Scale grads by min(1, max_norm / global_norm); max_norm <= 0 leaves them untouched (traceable)."""
+    norm = optax.tree.norm(grads)
+    scale = jnp.where((max_norm > 0) & (norm > max_norm), max_norm / jnp.maximum(norm, 1e-30), 1.0)
+    return jax.tree.map(lambda g: (g * scale).astype(g.dtype), grads)
+
+
+def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Config) -> tuple[TD3State, dict]:
+    """One TD3 step: a twin-critic update, then every `policy_delay`-th step the actor and all target updates.
+
+    Critic target y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', smoothed a'); loss = MSE(Q1, y) + MSE(Q2, y).
+    When (step + 1) % policy_delay == 0 (a `lax.cond`), the actor takes a step on -mean Q1(s, pi(s)) using the
+    just-updated critic, and the target actor and target twin critic are soft-updated; otherwise actor params,
+    actor optimiser state and targets are returned unchanged bit for bit.
+
+    Metrics (scalars): critic_loss, actor_loss (0.0 on steps without an actor update), q_mean (mean of Q1 and Q2
+    on the batch, before the update), target_mean (mean y).
+
+    For a population vmapped with a shared step, pass `step` unbatched (in_axes/out_axes None on that field) so
+    the predicate stays unbatched and `lax.cond` remains a real branch; a batched step still gives the same
+    results, but vmap then turns the cond into a select that runs both branches.
+    """
+    critic = _critic(config)
+    next_action = smoothed_target_action(key, config, state.target_actor_params, batch.next_obs)
+    tq1, tq2 = critic.apply(state.target_critic_params, batch.next_obs, next_action)
+    y = jax.lax.stop_gradient(batch.reward + config.gamma * (1.0 - batch.terminal) * jnp.minimum(tq1, tq2))
+
+    def critic_loss_fn(params):
+        q1, q2 = critic.apply(params, batch.obs, batch.action)
+        return jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2), 0.5 * (jnp.mean(q1) + jnp.mean(q2))
+
+    (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
+    grads = clip_grads(grads, config.max_grad_norm)
+    updates, critic_opt_state = _adam(config.critic_lr).update(grads, state.critic_opt_state, state.critic_params)
+    critic_params = optax.apply_updates(state.critic_params, updates)
+    step = state.step + 1
+
+    def actor_and_targets(_):
+        actor = _actor(config, state.actor_params)
+
+        def actor_loss_fn(params):
+            q1, _ = critic.apply(critic_params, batch.obs, actor.apply(params, batch.obs))
+            return -jnp.mean(q1)
+
+        actor_loss, a_grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
+        a_grads = clip_grads(a_grads, config.max_grad_norm)
+        a_updates, actor_opt_state = _adam(config.actor_lr).update(a_grads, state.actor_opt_state, state.actor_params)
+        actor_params = optax.apply_updates(state.actor_params, a_updates)
+        return (
+            actor_params,
+            actor_opt_state,
+            soft_update(state.target_actor_params, actor_params, config.xi),
+            soft_update(state.target_critic_params, critic_params, config.xi),
+            actor_loss.astype(critic_loss.dtype),
+        )
+
+    def keep(_):
+        return (
+            state.actor_params,
+            state.actor_opt_state,
+            state.target_actor_params,
+            state.target_critic_params,
+            jnp.zeros((), critic_loss.dtype),
+        )
+
+    actor_params, actor_opt_state, target_actor, target_critic, actor_loss = jax.lax.cond(
+        step % config.policy_delay == 0, actor_and_targets, keep, None
+    )
+    new_state = TD3State(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=target_actor,
+        target_critic_params=target_critic,
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
+        step=step,
+    )
+    metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "q_mean": q_mean, "target_mean": jnp.mean(y)}
+    return new_state, metrics

@@ -1,0 +1,23 @@
+"""Shared fixtures: a tiny training configuration that compiles and runs in seconds."""
+import pytest
+
+from auvjax.train import preset_config
+
+
+@pytest.fixture(scope="session")
+def tiny_cfg():
+    """The `tiny` preset."""
+    return preset_config("tiny")
+
+
+def pytest_configure(config):
+    """Share one persistent XLA compilation cache between the test process and the CLIs it starts."""
+    import os
+    import tempfile
+
+    import jax
+
+    cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "auvjax-xla-cache"))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

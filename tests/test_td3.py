@@ -1,0 +1,281 @@
+"""TD3: soft updates, delayed actor/target steps, target smoothing, gradient clipping, determinism, learning.
+
+Device work is jitted and assertions use numpy: on CPU every eager jnp op would cost a separate compile.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from auvjax.buffer import Transition, buffer_add, buffer_init, buffer_sample
+from auvjax.networks import DoubleCritic
+from auvjax.td3 import (
+    TD3Config,
+    TD3State,
+    clip_grads,
+    explore,
+    policy_apply,
+    smoothed_target_action,
+    soft_update,
+    target_policy_noise,
+    td3_init,
+    td3_update,
+)
+
+OBS, ACT, N = 4, 2, 32
+SMALL = TD3Config(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=N)
+
+update = jax.jit(td3_update)
+init = jax.jit(td3_init, static_argnums=(2, 3))
+apply = jax.jit(policy_apply)
+critic_apply = jax.jit(lambda cfg, p, o, a: DoubleCritic(cfg.critic_hidden).apply(p, o, a))
+
+
+def _batch(seed, terminal=None):
+    """A random transition batch of size N (numpy, so building it compiles nothing)."""
+    rng = np.random.default_rng(seed)
+    f = lambda *s: rng.standard_normal(s).astype(np.float32)
+    return Transition(
+        obs=f(N, OBS),
+        action=rng.uniform(-1, 1, (N, ACT)).astype(np.float32),
+        reward=f(N),
+        next_obs=f(N, OBS),
+        terminal=np.zeros(N, np.float32) if terminal is None else terminal,
+    )
+
+
+def _np(tree):
+    """Leaves of a pytree as numpy arrays."""
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def _same(a, b):
+    """True when two pytrees are bit-identical leaf by leaf."""
+    return all(np.array_equal(x, y) for x, y in zip(_np(a), _np(b)))
+
+
+def _differs_everywhere(a, b):
+    """True when every leaf of two pytrees differs somewhere."""
+    return all(not np.array_equal(x, y) for x, y in zip(_np(a), _np(b)))
+
+
+def test_soft_update_formula():
+    """soft_update is xi * online + (1 - xi) * target leaf by leaf; xi=0 and xi=1 are exact."""
+    rng = np.random.default_rng(0)
+    target = {"a": rng.standard_normal((3, 4)).astype(np.float32), "b": {"c": np.arange(5.0, dtype=np.float32)}}
+    online = {"a": rng.standard_normal((3, 4)).astype(np.float32), "b": {"c": -2 * np.arange(5.0, dtype=np.float32)}}
+    xi = np.float32(0.1)
+    out = jax.jit(soft_update)(target, online, xi)
+    for t, o, r in zip(_np(target), _np(online), _np(out)):
+        np.testing.assert_allclose(r, xi * o + (1 - xi) * t, rtol=1e-6, atol=1e-7)
+    assert _same(soft_update(target, online, 0.0), target)
+    assert _same(soft_update(target, online, 1.0), online)
+
+
+def test_init_targets_equal_online_and_actor_near_zero():
+    """Targets start as copies, the untrained actor outputs ~0 and the two critics differ."""
+    st = init(jax.random.key(0), SMALL, OBS, ACT)
+    assert _same(st.target_actor_params, st.actor_params)
+    assert _same(st.target_critic_params, st.critic_params)
+    assert int(st.step) == 0 and st.step.dtype == jnp.int32
+    a = np.asarray(apply(SMALL, st.actor_params, 3 * np.random.default_rng(1).standard_normal((256, OBS))))
+    assert a.shape == (256, ACT)
+    assert np.abs(a).max() < 0.01  # a compensator starts out as a no-op
+    q1, q2 = map(np.asarray, critic_apply(SMALL, st.critic_params, np.ones((N, OBS)), np.ones((N, ACT))))
+    assert q1.shape == q2.shape == (N,) and not np.allclose(q1, q2)  # two independent critics
+
+
+@pytest.mark.parametrize("delay", [2, 3])
+def test_delayed_actor_and_target_updates(delay):
+    """Critic moves every step; actor, its optimiser and targets only every policy_delay-th."""
+    cfg = SMALL.replace(policy_delay=delay)
+    st = init(jax.random.key(0), SMALL, OBS, ACT)  # init does not depend on the delay: reuse its compile
+    for i in range(2 * delay):
+        new, m = update(st, _batch(i), jax.random.key(100 + i), cfg)
+        assert int(new.step) == i + 1
+        assert _differs_everywhere(new.critic_params, st.critic_params)
+        assert not _same(new.critic_opt_state, st.critic_opt_state)
+        after = (new.actor_params, new.actor_opt_state, new.target_actor_params, new.target_critic_params)
+        before = (st.actor_params, st.actor_opt_state, st.target_actor_params, st.target_critic_params)
+        if (i + 1) % delay == 0:
+            assert _differs_everywhere(new.actor_params, st.actor_params)
+            assert _differs_everywhere(new.target_actor_params, st.target_actor_params)
+            assert _differs_everywhere(new.target_critic_params, st.target_critic_params)
+            assert not _same(new.actor_opt_state, st.actor_opt_state)
+            # both targets moved by the soft-update rule towards the freshly updated online nets
+            for tgt, old, online in [(new.target_critic_params, st.target_critic_params, new.critic_params),
+                                     (new.target_actor_params, st.target_actor_params, new.actor_params)]:
+                for x, t, o in zip(_np(tgt), _np(old), _np(online)):
+                    np.testing.assert_allclose(x, cfg.xi * o + (1 - cfg.xi) * t, rtol=1e-6, atol=1e-8)
+            assert float(m["actor_loss"]) != 0.0
+        else:
+            assert _same(after, before)
+            assert float(m["actor_loss"]) == 0.0
+        for v in m.values():
+            assert v.shape == () and np.isfinite(float(v))
+        st = new
+
+
+def test_critic_target_and_loss():
+    """target_mean, critic_loss and q_mean match a by-hand twin-critic computation with terminals."""
+    cfg = SMALL.replace(gamma=0.9)
+    st = init(jax.random.key(3), SMALL, OBS, ACT)
+    # move the online nets and half-way the targets, so that a mix-up between them would show
+    for i in range(2):
+        st, _ = update(st, _batch(4 + i), jax.random.key(5 + i), cfg.replace(xi=0.5))
+    assert _differs_everywhere(st.target_critic_params, st.critic_params)
+    batch = _batch(6, terminal=(np.arange(N) % 2).astype(np.float32))
+    key = jax.random.key(7)
+    _, m = update(st, batch, key, cfg)
+    a2 = jax.jit(smoothed_target_action)(key, cfg, st.target_actor_params, batch.next_obs)
+    t1, t2 = map(np.asarray, critic_apply(cfg, st.target_critic_params, batch.next_obs, a2))
+    y = batch.reward + 0.9 * (1 - batch.terminal) * np.minimum(t1, t2)
+    q1, q2 = map(np.asarray, critic_apply(cfg, st.critic_params, batch.obs, batch.action))
+    np.testing.assert_allclose(float(m["target_mean"]), y.mean(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(m["critic_loss"]), ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean(), rtol=1e-5)
+    np.testing.assert_allclose(float(m["q_mean"]), 0.5 * (q1.mean() + q2.mean()), rtol=1e-5, atol=1e-6)
+
+
+def test_target_smoothing_noise():
+    """Smoothing noise is clipped to noise_clip, the action to [-1, 1], and its std is policy_noise."""
+    st = init(jax.random.key(0), SMALL, OBS, ACT)
+    params = jax.tree.map(lambda p: 30.0 * p, st.actor_params)  # a target actor that saturates near +-1
+    next_obs = np.random.default_rng(1).standard_normal((4096, OBS)).astype(np.float32)
+    base = np.asarray(apply(SMALL, params, next_obs))
+    assert np.abs(base).max() > 0.9  # so the bound clip is exercised
+    noise_fn = jax.jit(target_policy_noise, static_argnums=2)
+    smooth_fn = jax.jit(smoothed_target_action)
+    for noise, clip in [(0.2, 0.5), (0.5, 0.1)]:
+        cfg = SMALL.replace(policy_noise=noise, noise_clip=clip)
+        eps = np.asarray(noise_fn(jax.random.key(2), cfg, base.shape))
+        assert np.abs(eps).max() <= clip + 1e-7
+        assert np.mean(np.abs(eps) >= clip - 1e-6) > 0.01  # the clip is active, not vacuous
+        a = np.asarray(smooth_fn(jax.random.key(2), cfg, params, next_obs))
+        assert a.min() >= -1.0 and a.max() <= 1.0
+        assert np.abs(a - base).max() <= clip + 1e-6
+        np.testing.assert_allclose(a, np.clip(base + eps, -1, 1), atol=1e-6)
+    # with a wide clip the noise is plain Gaussian: its std follows policy_noise, independent per sample and dim
+    for noise in (0.05, 0.3):
+        eps = np.asarray(noise_fn(jax.random.key(3), SMALL.replace(policy_noise=noise, noise_clip=100.0), (20000, ACT)))
+        np.testing.assert_allclose(eps.std(), noise, rtol=0.03)
+        assert abs(np.corrcoef(eps[:, 0], eps[:, 1])[0, 1]) < 0.05
+
+
+def test_explore_noise_and_bounds():
+    """Exploration noise has std expl_noise and actions stay within [-1, 1]."""
+    st = init(jax.random.key(0), SMALL, OBS, ACT)
+    obs = np.random.default_rng(1).standard_normal((20000, OBS)).astype(np.float32)
+    explore_fn = jax.jit(explore)
+    base = np.asarray(apply(SMALL, st.actor_params, obs))
+    a = np.asarray(explore_fn(jax.random.key(2), SMALL.replace(expl_noise=0.1), st.actor_params, obs))
+    np.testing.assert_allclose((a - base).std(), 0.1, rtol=0.03)
+    wide = np.asarray(explore_fn(jax.random.key(2), SMALL.replace(expl_noise=3.0), st.actor_params, obs))
+    assert wide.min() == -1.0 and wide.max() == 1.0
+
+
+def test_clip_grads_bounds_norm_and_is_traceable():
+    """clip_grads caps the global norm, keeps the direction, is a no-op at 0 and vmaps over the bound."""
+    g = {"w": np.full((3, 4), 2.0, np.float32), "b": np.array([-1.0, 5.0], np.float32)}
+    norm = np.sqrt(12 * 4.0 + 26.0)
+    clip = jax.jit(clip_grads)
+    assert _same(clip(g, 0.0), g)  # 0 disables
+    assert _same(clip(g, 2 * norm), g)  # below the bound: untouched
+    out = clip(g, 1.5)
+    np.testing.assert_allclose(np.sqrt(sum((x**2).sum() for x in _np(out))), 1.5, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(out["w"]), g["w"] * 1.5 / norm, rtol=1e-5)  # direction kept
+    norms = jax.jit(jax.vmap(lambda m: jnp.sqrt(sum(jnp.sum(x**2) for x in jax.tree.leaves(clip_grads(g, m))))))(
+        np.array([0.0, 0.5, 3.0, 100.0], np.float32))
+    np.testing.assert_allclose(np.asarray(norms), [norm, 0.5, 3.0, norm], rtol=1e-5)
+
+
+def test_grad_clipping_reaches_both_updates():
+    """max_grad_norm is wired into both the critic and the actor update."""
+    # Adam's per-step scale invariance hides a constant clip factor, but the factor varies between steps, so a
+    # tiny bound must change the trajectory of both nets, while a huge bound must leave it bit-identical.
+    st0 = init(jax.random.key(0), SMALL, OBS, ACT)
+
+    def run(max_norm):
+        st = st0
+        for i in range(4):
+            st, _ = update(st, _batch(10 + i), jax.random.key(20 + i), SMALL.replace(max_grad_norm=max_norm))
+        return st
+
+    free, huge, tiny = run(0.0), run(1e6), run(1e-4)
+    assert _same(free.critic_params, huge.critic_params) and _same(free.actor_params, huge.actor_params)
+    assert _differs_everywhere(free.critic_params, tiny.critic_params)
+    assert _differs_everywhere(free.actor_params, tiny.actor_params)
+
+
+def _short_run(seed):
+    """Init from `seed` and take three updates with seed-derived noise."""
+    k_init, k_run = jax.random.split(jax.random.key(seed))
+    st = init(k_init, SMALL, OBS, ACT)
+    for i, k in enumerate(jax.random.split(k_run, 3)):
+        st, _ = update(st, _batch(i), k, SMALL)
+    return st
+
+
+def test_seed_determinism():
+    """Same seed gives bit-identical state; a different seed gives different params."""
+    a, b, c = _short_run(0), _short_run(0), _short_run(1)
+    assert _same(a, b)
+    assert _differs_everywhere(a.actor_params, c.actor_params)
+    assert _differs_everywhere(a.critic_params, c.critic_params)
+
+
+def test_vmapped_population_shares_step_and_traces_lr():
+    """A vmapped population with a shared step keeps a real cond and per-member learning rates."""
+    lrs = [1e-4, 3e-3]
+    keys = jax.random.split(jax.random.key(0), 4)
+    members = [init(keys[i], SMALL.replace(critic_lr=lrs[i], actor_lr=lrs[i]), OBS, ACT) for i in range(2)]
+    pop = jax.tree.map(lambda *x: np.stack(x), *members)  # the learning rates now live, batched, in the opt states
+    pop = pop.replace(step=members[0].step)  # one shared, unbatched step counter
+    cfgs = jax.tree.map(lambda x: np.full(2, x, np.float32), SMALL)  # a (trivially) vmapped config
+    axes = TD3State(0, 0, 0, 0, 0, 0, None)
+    step_fn = jax.vmap(td3_update, in_axes=(axes, None, 0, 0), out_axes=(axes, 0))
+    batch = _batch(1)
+    assert "cond" in str(jax.make_jaxpr(step_fn)(pop, batch, keys[2:], cfgs))  # the predicate stayed unbatched
+    new, m = jax.jit(step_fn)(pop, batch, keys[2:], cfgs)
+    assert new.step.shape == () and int(new.step) == 1 and m["critic_loss"].shape == (2,)
+    for i in range(2):  # each member matches its own un-vmapped run with its own learning rate
+        ref, _ = update(members[i], batch, keys[2 + i], SMALL.replace(critic_lr=lrs[i], actor_lr=lrs[i]))
+        for x, y in zip(_np(ref.critic_params), _np(new.critic_params)):
+            np.testing.assert_allclose(x, y[i], rtol=1e-5, atol=1e-6)
+        assert _same(ref.actor_params, jax.tree.map(lambda x: x[i], new.actor_params))
+    # the traced learning rates took effect: the larger one moved the params ~30x as far
+    bias = lambda s, i: np.asarray(s.critic_params["params"]["ensemble"]["out"]["bias"][i])
+    d = [np.abs(bias(new, i) - bias(pop, i)).max() for i in range(2)]
+    assert d[1] > 10 * d[0]
+
+
+def test_learns_contextual_bandit_optimum():
+    """obs x ~ U(-1, 1), reward -(x + 2a + c)^2, terminal: the optimal policy is a*(x) = -(x + c) / 2."""
+    c, n, n_updates = 0.3, 4096, 2000
+    cfg = TD3Config(actor_hidden=(64, 64), critic_hidden=(64, 64), batch_size=128, actor_lr=5e-3, critic_lr=5e-3)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+    a = rng.uniform(-1, 1, (n, 1)).astype(np.float32)  # off-policy data from a uniform behaviour policy
+    r = -((x[:, 0] + 2 * a[:, 0] + c) ** 2)
+    grid = np.linspace(-0.9, 0.9, 19, dtype=np.float32)[:, None]
+
+    @jax.jit
+    def train(key):
+        k_init, k_run = jax.random.split(key)
+        buf = buffer_add(buffer_init(n, 1, 1), x, a, r, x, jnp.ones(n))
+        st = td3_init(k_init, cfg, 1, 1)
+        untrained = policy_apply(cfg, st.actor_params, grid)[:, 0]
+
+        def body(st, k):
+            k1, k2 = jax.random.split(k)
+            return td3_update(st, buffer_sample(buf, k1, cfg.batch_size), k2, cfg)
+
+        st, metrics = jax.lax.scan(body, st, jax.random.split(k_run, n_updates))
+        return untrained, policy_apply(cfg, st.actor_params, grid)[:, 0], metrics["critic_loss"]
+
+    untrained, learned, loss = map(np.asarray, train(jax.random.key(0)))
+    optimum = -(grid[:, 0] + c) / 2
+    err = np.abs(learned - optimum)
+    assert np.abs(untrained - optimum).max() > 0.5
+    assert err.max() < 0.1, err
+    assert err.mean() < 0.05, err
+    assert loss[-200:].mean() < 0.01

@@ -1,0 +1,131 @@
+"""The scanned trainer: determinism, bit-exact resume, the CLI end to end, checkpoints and load_policy."""
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from auvjax import checkpoint
+from auvjax.checkpoint import load_policy
+from auvjax.env import observe
+from auvjax.trainer import make_trainer
+from auvjax.train import run
+
+
+@pytest.fixture(scope="module")
+def jitted(tiny_cfg):
+    """init, chunk and train of the tiny config, compiled once for the module."""
+    tr = make_trainer(tiny_cfg)
+    return jax.jit(tr.init), jax.jit(tr.chunk), jax.jit(tr.train)
+
+
+def _leaves(tree):
+    return [np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+            for x in jax.tree.leaves(tree)]
+
+
+def test_same_seed_same_params_different_seed_different(tiny_cfg, jitted):
+    train = jitted[2]
+    a, ma = train(jax.random.key(0), tiny_cfg)
+    b, mb = train(jax.random.key(0), tiny_cfg)
+    c, _ = train(jax.random.key(1), tiny_cfg)
+    for x, y in zip(_leaves(a.agent), _leaves(b.agent)):
+        np.testing.assert_array_equal(x, y)
+    diffs = [not np.array_equal(x, y) for x, y in zip(_leaves(a.agent.actor_params), _leaves(c.agent.actor_params))]
+    assert all(diffs)
+    assert np.all(np.isfinite(ma["critic_loss"]))
+
+
+def test_scanned_train_equals_chunk_loop(tiny_cfg, jitted):
+    init, chunk, train = jitted
+    full, metrics = train(jax.random.key(3), tiny_cfg)
+    state = init(jax.random.key(3), tiny_cfg)
+    for i in range(tiny_cfg.num_chunks):
+        state, m = chunk(state, tiny_cfg)
+        np.testing.assert_array_equal(np.asarray(m["reward"]), np.asarray(metrics["reward"][i]))
+    for x, y in zip(_leaves(full), _leaves(state)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_updates_start_after_warmup_and_buffer_fills(tiny_cfg, jitted):
+    state, metrics = jitted[2](jax.random.key(0), tiny_cfg)
+    total = tiny_cfg.total_steps
+    assert int(state.agent.step) == (total - tiny_cfg.warmup_steps) * tiny_cfg.updates_per_step
+    assert int(state.buffer.size) == total * tiny_cfg.num_envs  # nothing diverged in the tiny case
+    assert float(jnp.sum(metrics["updates"])) == int(state.agent.step)
+
+
+def test_save_load_continue_is_bit_exact(tiny_cfg, jitted, tmp_path):
+    init, chunk, _ = jitted
+    state = init(jax.random.key(5), tiny_cfg)
+    state, _ = chunk(state, tiny_cfg)
+    checkpoint.save(tmp_path, state, tiny_cfg, include_buffer=True)
+    uninterrupted, _ = chunk(state, tiny_cfg)
+    template = init(jax.random.key(99), tiny_cfg)
+    restored = checkpoint.restore(tmp_path, template)
+    assert checkpoint.load_config(tmp_path, type(tiny_cfg)()) == tiny_cfg
+    resumed, _ = chunk(restored, tiny_cfg)
+    for x, y in zip(_leaves(uninterrupted), _leaves(resumed)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_run_writes_outputs_and_load_policy_matches(tiny_cfg, tmp_path):
+    result = run(tiny_cfg, tmp_path, seed=0, progress=False)
+    for name in ("config.json", "metrics.jsonl", "checkpoint.msgpack", "eval.json", "components.png", "errors.png",
+                 "forces.png"):
+        assert (tmp_path / name).exists(), name
+    saved = json.loads((tmp_path / "eval.json").read_text())
+    assert set(saved["L"]["mse"]) == {"x", "y", "psi"} and "mse_steady" in saved["LRL"]
+    assert saved["reduction"]["mse"]["x"] == pytest.approx(1 - saved["LRL"]["mse"]["x"] / saved["L"]["mse"]["x"])
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == tiny_cfg.num_chunks
+    policy = load_policy(tmp_path)
+    assert policy.config == tiny_cfg
+    obs = jnp.linspace(-1, 1, 11)[None, :].repeat(2, 0)
+    a = jax.jit(policy.act)(obs)
+    assert a.shape == (2, 3) and bool(jnp.all(jnp.abs(a) <= 1))
+    assert result["L"]["num_rollouts"] == tiny_cfg.eval_rollouts
+    assert observe(tiny_cfg.env, _measurement()).shape == (11,)
+
+
+def _measurement():
+    from auvjax import closed_loop as cl
+
+    cfg = cl.SimConfig(start="on-reference")
+    scen, dstate = cl.draw_scenario(jax.random.key(0), cfg)
+    return cl.measure(cfg, scen, cl.initial_state(cfg, scen, dstate), 0.0)
+
+
+def _cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "auvjax.train", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_cli_end_to_end_and_resume(tmp_path):
+    out = tmp_path / "run"
+    done = _cli("--preset", "tiny", "--out", str(out), "--no-progress", "--save-buffer", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "reduction L -> LRL" in done.stdout
+    first = (out / "eval.json").read_text()
+    again = _cli("--resume", str(out), "--no-progress", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert json.loads((out / "eval.json").read_text())["LRL"] == json.loads(first)["LRL"]
+
+
+@pytest.mark.parametrize("args, flag", [
+    (["--num-envs", "0"], "--num-envs"),
+    (["--episodes", "1.5"], "--episodes"),
+    (["--actor-lr", "-1"], "--actor-lr"),
+    (["--observation", "raw"], "--observation"),
+    (["--preset", "nope"], "--preset"),
+    (["--num-chunks", "7"], "--num-chunks"),
+    (["--resume", "/nonexistent"], "--resume"),
+])
+def test_cli_bad_flags_exit_2_with_one_line(args, flag, tmp_path):
+    done = _cli(*args, cwd=tmp_path)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and flag in lines[0], done.stderr
