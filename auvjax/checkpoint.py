@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -16,12 +17,25 @@ CHECKPOINT = "checkpoint.msgpack"
 CONFIG = "config.json"
 
 
+def _json_value(v):
+    """Strict-JSON form of a config value: tuples as lists, non-finite floats as the strings 'inf', '-inf', 'nan'."""
+    if isinstance(v, tuple):
+        return [_json_value(x) for x in v]
+    return str(v) if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def _from_json_value(v):
+    if isinstance(v, list):
+        return tuple(_from_json_value(x) for x in v)
+    return float(v) if v in ("inf", "-inf", "nan") else v
+
+
 def config_to_dict(cfg) -> dict:
-    """A nested config as a JSON-able dict."""
+    """A nested config as a strict-JSON-able dict (`config_from_dict` inverts it)."""
     out = {}
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
-        out[f.name] = config_to_dict(v) if dataclasses.is_dataclass(v) else (list(v) if isinstance(v, tuple) else v)
+        out[f.name] = config_to_dict(v) if dataclasses.is_dataclass(v) else _json_value(v)
     return out
 
 
@@ -38,7 +52,7 @@ def config_from_dict(template, data: dict):
             if dataclasses.is_dataclass(sub):
                 walk(sub, v, prefix + (k,))
             else:
-                updates[prefix + (k,)] = tuple(v) if isinstance(v, list) else v
+                updates[prefix + (k,)] = _from_json_value(v)
 
     walk(template, data, ())
     return apply_updates(template, updates)
@@ -56,7 +70,7 @@ def save(directory: Path, state, cfg, include_buffer: bool = True) -> Path:
     """Write `config.json` and the train state (buffer contents optional) to `directory`."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    (directory / CONFIG).write_text(json.dumps(config_to_dict(cfg), indent=2))
+    (directory / CONFIG).write_text(json.dumps(config_to_dict(cfg), indent=2, allow_nan=False))
     state = jax.device_get(_unkey(state))
     if not include_buffer:
         state = state.replace(buffer=None)

@@ -1,7 +1,7 @@
 """One sample of the closed loop, shared by rollouts and the RL environment: measure, control, advance, check.
 
 A `Scenario` is everything drawn once per rollout (true plant, disturbance, start time); a `LoopState`
-is what evolves. Functions here act on one rollout; callers vmap them with the batch on the last axis.
+is what evolves. Functions here act on one rollout (3,) or natively on a batch (3, N) with the batch on the last axis.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from auvjax import disturbances as dist
 from auvjax.config import field
 from auvjax.controller import ControllerConfig, Tracking, backstepping, virtual_control
 from auvjax.disturbances import DisturbanceConfig, DisturbanceParams, DisturbanceState
-from auvjax.dynamics import AUVParams
+from auvjax.dynamics import AUVParams, column, columns
 from auvjax.plant import PlantConfig, PlantState, nominal_params, plant_step, saturate, true_params
 from auvjax.references import ReferenceConfig, reference
 
@@ -114,11 +114,11 @@ def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
     """Reference, tracking error, virtual control and the chosen law's tau at time t (mission time t0 + t)."""
     time = scen.t0 + t
     eta, nu = state.plant.eta, state.plant.nu
-    ref = reference(time, cfg.reference)
+    ref = tuple(column(r, eta) for r in reference(time, cfg.reference))
     trk = virtual_control(eta, nu, state.z, ref, cfg.controller)
     kind = cfg.controller.controller
     if kind == "nominal":
-        tau = backstepping(nominal_params(cfg.plant, eta.dtype), nu, trk, cfg.controller)
+        tau = backstepping(columns(nominal_params(cfg.plant, eta.dtype), nu), nu, trk, cfg.controller)
     elif kind == "oracle":
         comps = cfg.disturbance.components
         c, s = jnp.cos(eta[2]), jnp.sin(eta[2])
@@ -128,13 +128,13 @@ def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
         tau = backstepping(scen.plant, nu, trk, cfg.controller, nu_r=nu_r) - d_mid
     else:
         tau = jnp.zeros_like(nu)
-    return Measurement(time, eta, nu, ref[0], trk, tau, state.tau_extra)
+    return Measurement(time, eta, nu, jnp.broadcast_to(ref[0], eta.shape), trk, tau, state.tau_extra)
 
 
 def is_bad(cfg: SimConfig, plant: PlantState, e) -> jax.Array:
     """Divergence test: a non-finite state, |nu| beyond nu_max, or a position error beyond err_max."""
-    finite = jnp.all(jnp.isfinite(plant.eta)) & jnp.all(jnp.isfinite(plant.nu))
-    too_fast = jnp.any(jnp.abs(plant.nu) > cfg.nu_max)
+    finite = jnp.all(jnp.isfinite(plant.eta), axis=0) & jnp.all(jnp.isfinite(plant.nu), axis=0)
+    too_fast = jnp.any(jnp.abs(plant.nu) > cfg.nu_max, axis=0)
     too_far = jnp.hypot(e[0], e[1]) > cfg.err_max
     return ~finite | too_fast | too_far
 
@@ -154,6 +154,6 @@ def advance(cfg: SimConfig, scen: Scenario, state: LoopState, meas: Measurement,
 
 def applied_tau(cfg: SimConfig, meas: Measurement, tau_extra):
     """The thrust command after saturation, and whether each axis saturated."""
-    tau_max = jnp.asarray(cfg.plant.tau_max, meas.nu.dtype)
+    tau_max = column(cfg.plant.tau_max, meas.nu)
     tau = meas.tau_nominal + tau_extra
     return saturate(tau, tau_max), jnp.abs(tau) > tau_max

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from auvjax.config import field
-from auvjax.dynamics import AUVParams, hydro, rotate, rotate_T, ssa
+from auvjax.dynamics import AUVParams, column, hydro, rotate, rotate_T, ssa
 
 CONTROLLERS = ("nominal", "oracle", "none")
 
@@ -40,7 +40,7 @@ def tracking_error(eta, eta_d):
 def virtual_control(eta, nu, z, ref, cfg: ControllerConfig) -> Tracking:
     """nu_c = J^T (eta_d_dot - k1 e - k2 z) and its exact time derivative along the motion (closed form)."""
     eta_d, eta_d_dot, eta_d_ddot = ref
-    k1, k2 = jnp.asarray(cfg.k1, eta.dtype), jnp.asarray(cfg.k2, eta.dtype)
+    k1, k2 = column(cfg.k1, eta), column(cfg.k2, eta)
     c, s = jnp.cos(eta[2]), jnp.sin(eta[2])
     e = tracking_error(eta, eta_d)
     w = eta_d_dot - k1 * e - k2 * z
@@ -53,5 +53,5 @@ def virtual_control(eta, nu, z, ref, cfg: ControllerConfig) -> Tracking:
 
 def backstepping(model: AUVParams, nu, trk: Tracking, cfg: ControllerConfig, nu_r=None):
     """tau = M (nu_c_dot - kv (nu - nu_c)) + C(nu_r) nu_r + D(nu_r) nu_r (eq. 10; nu_r = nu without a known current)."""
-    kv = jnp.asarray(cfg.kv, nu.dtype)
+    kv = column(cfg.kv, nu)
     return model.mass * (trk.nu_c_dot - kv * (nu - trk.nu_c)) + hydro(model, nu if nu_r is None else nu_r)

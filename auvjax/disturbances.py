@@ -11,6 +11,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from auvjax.config import field
+from auvjax.dynamics import column
 
 COMPONENTS = ("paper", "sinusoid", "noise", "current")
 
@@ -106,7 +107,7 @@ def force(t, components, params: DisturbanceParams, state: DisturbanceState):
     """Disturbance force d(t) in the body frame (sum of the active force components)."""
     d = jnp.zeros_like(params.sin_amp)
     if "paper" in components:
-        d = d + params.paper_gain * paper_force(t)
+        d = d + params.paper_gain * column(paper_force(t), d)
     if "sinusoid" in components:
         d = d + params.sin_amp * jnp.sin(params.sin_freq * t + params.sin_phase)
     if "noise" in components:
@@ -123,7 +124,13 @@ def current_body(c, s, components, state: DisturbanceState):
 
 
 def advance(key, components, params: DisturbanceParams, state: DisturbanceState, dt) -> DisturbanceState:
-    """Step the disturbance state over dt: fresh held noise, exact Gauss-Markov (Ornstein-Uhlenbeck) current update."""
+    """Step the disturbance state over dt: fresh held noise, exact Gauss-Markov (Ornstein-Uhlenbeck) current update.
+
+    `key` is one key for one rollout, or a batch of N keys for N rollouts stored batch-last.
+    """
+    if key.ndim:
+        one = lambda k, p, s: advance(k, components, p, s, dt)
+        return jax.vmap(one, in_axes=(0, -1, -1), out_axes=-1)(key, params, state)
     k_noise, k_cur = jax.random.split(key)
     noise, current = state.noise, state.current
     if "noise" in components:

@@ -1,7 +1,8 @@
 """3-DOF horizontal-plane AUV dynamics (paper eqs. 1-3) in elementwise structure-of-arrays form.
 
 Vectors are arrays whose first axis holds the three components (eta = [x, y, psi], nu = [u, v, r],
-tau = [X, Y, N]); any trailing axes are batch axes. No 3x3 matrix is formed on the hot path:
+tau = [X, Y, N]); any trailing axes are batch axes, so one rollout (3,) and a batch (3, N) run the same code,
+and a batched step is a handful of fused elementwise loops over N. No 3x3 matrix is formed on the hot path:
 `J`, `m2c` and `Dmtrx` build the matrices for tests and analysis, `rotate`, `coriolis` and `Dnu`
 compute the same products component by component.
 """
@@ -31,9 +32,21 @@ def make_params(mass=PAPER_MASS, damp_lin=PAPER_DAMP_LIN, damp_quad=PAPER_DAMP_Q
     return AUVParams(jnp.asarray(mass, dtype), jnp.asarray(damp_lin, dtype), jnp.asarray(damp_quad, dtype))
 
 
+def column(vec, like):
+    """Reshape a per-axis constant (3,) to broadcast against `like` of shape (3, *batch)."""
+    vec = jnp.asarray(vec, like.dtype)
+    return vec.reshape(vec.shape + (1,) * (like.ndim - vec.ndim))
+
+
+def columns(params: AUVParams, like) -> AUVParams:
+    """AUVParams whose (3,) coefficients broadcast against `like` of shape (3, *batch)."""
+    return jax.tree.map(lambda p: column(p, like), params)
+
+
 def ssa(angle):
-    """Smallest signed angle: wrap to [-pi, pi)."""
-    return jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi
+    """Smallest signed angle: wrap to [-pi, pi) (floor-based: cheaper than a float modulo)."""
+    two_pi = 2 * jnp.pi
+    return angle - two_pi * jnp.floor((angle + jnp.pi) / two_pi)
 
 
 def J(psi):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 from auvjax import closed_loop as cl
 from auvjax.env import EnvConfig, observe
@@ -12,16 +13,15 @@ from auvjax.td3 import TD3Config, policy_apply
 EVAL_STREAM = 0x5EED_E7A1  # folded into the seed: evaluation draws never coincide with training draws
 
 
-def compensator(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params):
-    """measurement -> tau_extra = scale * actor(observe(measurement))."""
-    import jax.numpy as jnp
-
+def compensator(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params=None):
+    """measurement -> tau_extra = scale * actor(observe(measurement)); without `actor_params` the returned function
+    takes them as a second argument, `(measurement, actor_params)`, so one compiled rollout serves any parameters."""
     scale = jnp.asarray(env_cfg.action_scale)
 
-    def apply(meas: cl.Measurement):
-        return scale.astype(meas.nu.dtype) * policy_apply(td3_cfg, actor_params, observe(env_cfg, meas))
+    def apply(meas: cl.Measurement, params):
+        return scale.astype(meas.nu.dtype) * policy_apply(td3_cfg, params, observe(env_cfg, meas))
 
-    return apply
+    return apply if actor_params is None else (lambda meas: apply(meas, actor_params))
 
 
 def eval_sim(env_cfg: EnvConfig, horizon: float) -> cl.SimConfig:
@@ -47,7 +47,7 @@ def compare(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params, key, num_rollo
     """{"L": metrics, "LRL": metrics, "reduction": {...}} on the same held-out scenarios for both."""
     sim = eval_sim(env_cfg, horizon)
     base = evaluate(sim, key, num_rollouts)
-    learned = evaluate(sim, key, num_rollouts, compensator(env_cfg, td3_cfg, actor_params))
+    learned = evaluate(sim, key, num_rollouts, compensator(env_cfg, td3_cfg), actor_params)
     return {"L": base, "LRL": learned, "reduction": reduction(base, learned)}
 
 
@@ -55,7 +55,7 @@ def traces(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params, key, horizon: f
     """Trajectories of one held-out rollout under L and LRL (for figures)."""
     sim = eval_sim(env_cfg, horizon)
     out = {}
-    for label, comp in (("L", None), ("LRL", compensator(env_cfg, td3_cfg, actor_params))):
-        _, _, tr = make_rollout(sim, 1, trajectory=True, compensator=comp)(key)
+    for label, comp, args in (("L", None, ()), ("LRL", compensator(env_cfg, td3_cfg), (actor_params,))):
+        _, _, tr = make_rollout(sim, 1, trajectory=True, compensator=comp)(key, *args)
         out[label] = jax.device_get(tr)
     return out

@@ -34,12 +34,12 @@ def accum_init(dtype) -> Accum:
 
 
 def accumulate(acc: Accum, e, tau, saturated, in_steady, dt) -> Accum:
-    """Add one sample's tracking error e, applied tau and saturation flags."""
+    """Add one sample's tracking error e, applied tau and saturation flags (components first, batch last)."""
     sq = e * e
     w = jnp.asarray(in_steady, e.dtype)
     return Accum(acc.sq + sq, acc.sq_steady + w * sq, acc.abs_err + jnp.abs(e) * dt,
-                 jnp.maximum(acc.max_err, jnp.abs(e)), acc.energy + jnp.sum(tau * tau) * dt,
-                 acc.sat + jnp.sum(saturated.astype(e.dtype)), acc.n + 1, acc.n_steady + w)
+                 jnp.maximum(acc.max_err, jnp.abs(e)), acc.energy + jnp.sum(tau * tau, axis=0) * dt,
+                 acc.sat + jnp.sum(saturated.astype(e.dtype), axis=0), acc.n + 1, acc.n_steady + w)
 
 
 def finalize(acc: Accum) -> dict:

@@ -7,7 +7,8 @@ from flax import struct
 
 from auvjax import disturbances as dist
 from auvjax.config import field
-from auvjax.dynamics import PAPER_DAMP_LIN, PAPER_DAMP_QUAD, PAPER_MASS, AUVParams, integrate, make_params, nu_dot, rotate
+from auvjax.dynamics import (PAPER_DAMP_LIN, PAPER_DAMP_QUAD, PAPER_MASS, AUVParams, column, integrate, make_params,
+                             nu_dot, rotate)
 
 ERROR_MODES = ("uniform", "plus", "minus")
 
@@ -65,7 +66,7 @@ def saturate(tau, tau_max):
 def plant_step(cfg: PlantConfig, components, params: AUVParams, dparams, dstate, state: PlantState, tau_cmd, t, dt,
                substeps: int) -> PlantState:
     """Advance the true plant over one sample time with the command held (zero-order hold)."""
-    tau_cmd = saturate(tau_cmd, jnp.asarray(cfg.tau_max, tau_cmd.dtype))
+    tau_cmd = saturate(tau_cmd, column(cfg.tau_max, tau_cmd))
     lag = cfg.thrust_lag
 
     def f(time, x):

@@ -51,22 +51,13 @@ def plot_errors(traces: dict, path: Path, title: str = "") -> None:
         t, e = _first(tr, "t"), _first(tr, "e")
         for i, ax in enumerate(axes):
             ax.plot(t, e[:, i], label=label)
-    for i, ax in enumerate(axes):
-        ax.set_ylabel("e_" + LABELS[i])
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="best")
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish_stack(fig, axes, ["e_" + label for label in LABELS], path, title)
 
 
 def plot_forces(trace, path: Path, tau_max=None, title: str = "") -> None:
     """Nominal, compensating and total (applied) forces against time for rollout 0, with limits if finite."""
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     t = _first(trace, "t")
-    names = ("X [N]", "Y [N]", "N [N m]")
     for i, ax in enumerate(axes):
         ax.plot(t, _first(trace, "tau_nominal")[:, i], label="nominal")
         ax.plot(t, _first(trace, "tau_extra")[:, i], label="compensating")
@@ -74,7 +65,12 @@ def plot_forces(trace, path: Path, tau_max=None, title: str = "") -> None:
         if tau_max is not None and np.isfinite(tau_max[i]):
             for sgn in (-1, 1):
                 ax.axhline(sgn * tau_max[i], color="r", ls=":", lw=1)
-        ax.set_ylabel(names[i])
+    _finish_stack(fig, axes, ("X [N]", "Y [N]", "N [N m]"), path, title)
+
+
+def _finish_stack(fig, axes, ylabels, path: Path, title: str) -> None:
+    for ax, label in zip(axes, ylabels):
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="best")
     axes[-1].set_xlabel("t [s]")

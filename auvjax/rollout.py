@@ -50,31 +50,39 @@ def draw_batch(key, cfg: cl.SimConfig, num_rollouts: int, t0=0.0):
     keys = jax.random.split(key, (num_rollouts, 2))
     scen, dstate = jax.vmap(lambda k: cl.draw_scenario(k, cfg, t0), out_axes=-1)(keys[:, 0])
     state = batched(lambda s, d: cl.initial_state(cfg, s, d), (-1, -1))(scen, dstate)
-    return scen, state, keys[:, 1]
+    # Every rollout starts at the same mission time: keep it unbatched, so the reference and the time-dependent
+    # disturbance are evaluated once per sample for the whole batch.
+    return scen.replace(t0=jnp.asarray(t0, cfg.jdtype)), state, keys[:, 1]
 
 
 def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
                  compensator: Compensator | None = None):
-    """A jitted `run(key) -> (per_rollout_metrics, diverged, trace or None)` for N randomised rollouts.
+    """A jitted `run(key, *comp_args) -> (per_rollout_metrics, diverged, trace or None)` for N randomised rollouts.
 
-    `compensator(measurement) -> tau_extra` adds a learned (or any) correction to the law's tau.
+    Draws are vmapped per rollout; the closed-loop step then runs natively on the batch-last arrays (3, N), so
+    each sample is a few fused elementwise loops. `compensator(measurement) -> tau_extra` (one rollout's
+    measurement in, its correction out) adds a learned or any other correction to the law's tau; it is vmapped.
+    Extra arguments of `run` are passed on as `compensator(measurement, *comp_args)`: pass the policy parameters
+    that way to compile once and evaluate many parameter sets.
     """
     steps, dt = cfg.num_steps, cfg.dt
     stochastic = is_stochastic(cfg)
 
-    def one(scen, state: cl.LoopState, acc: Accum, key, t, in_steady):
+    def step_all(scen, state: cl.LoopState, acc: Accum, key, t, in_steady, comp_args):
         meas = cl.measure(cfg, scen, state, t)
-        tau_extra = compensator(meas) if compensator is not None else jnp.zeros_like(meas.nu)
+        if compensator is None:
+            tau_extra = jnp.zeros_like(meas.nu)
+        else:
+            axes = jax.tree.map(lambda x: -1 if x.ndim else None, meas)  # the shared time stays unbatched
+            tau_extra = batched(lambda m: compensator(m, *comp_args), (axes,))(meas)
         nxt = cl.advance(cfg, scen, state, meas, tau_extra, key)
         tau, sat = cl.applied_tau(cfg, meas, tau_extra)
         acc = accumulate(acc, meas.trk.e, tau, sat, in_steady, dt)
-        rec = Trace(meas.t, meas.eta, meas.nu, meas.eta_d, meas.trk.e, meas.tau_nominal, tau_extra, tau,
-                    nxt.diverged) if trajectory else None
+        rec = Trace(jnp.broadcast_to(meas.t, nxt.diverged.shape), meas.eta, meas.nu, meas.eta_d, meas.trk.e,
+                    meas.tau_nominal, tau_extra, tau, nxt.diverged) if trajectory else None
         return nxt, acc, rec
 
-    step_all = batched(one, (-1, -1, -1, 0, None, None))
-
-    def run(key):
+    def run(key, *comp_args):
         scen, state, step_keys = draw_batch(key, cfg, num_rollouts)
         acc = batched(lambda _: accum_init(cfg.jdtype), -1)(jnp.zeros(num_rollouts))
 
@@ -82,7 +90,7 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
             state, acc = carry
             t = k.astype(cfg.jdtype) * dt
             keys = jax.vmap(jax.random.fold_in, (0, None))(step_keys, k) if stochastic else step_keys
-            state, acc, rec = step_all(scen, state, acc, keys, t, t >= cfg.steady_t0)
+            state, acc, rec = step_all(scen, state, acc, keys, t, t >= cfg.steady_t0, comp_args)
             return (state, acc), rec
 
         (state, acc), trace = jax.lax.scan(body, (state, acc), jnp.arange(steps))
@@ -91,9 +99,9 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
     return jax.jit(run)
 
 
-def evaluate(cfg: cl.SimConfig, key, num_rollouts: int, compensator: Compensator | None = None) -> dict:
+def evaluate(cfg: cl.SimConfig, key, num_rollouts: int, compensator: Compensator | None = None, *comp_args) -> dict:
     """Run N rollouts and return the aggregated metrics (mean, 95% CI, diverged count) as plain Python."""
-    per, diverged, _ = make_rollout(cfg, num_rollouts, compensator=compensator)(key)
+    per, diverged, _ = make_rollout(cfg, num_rollouts, compensator=compensator)(key, *comp_args)
     return summarize(jax.device_get(per), jax.device_get(diverged))
 
 
@@ -132,7 +140,7 @@ def main(argv=None) -> int:
     summary["config"] = config_to_dict(cfg)
     summary["num_rollouts"] = args.num_rollouts
     summary["seed"] = args.seed
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2))
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
     print(format_table({cfg.controller.controller: summary}))
     print(f"diverged: {summary['diverged']} of {args.num_rollouts}   ({elapsed:.1f} s, compile included)")
     _, _, trace = make_rollout(cfg, 1, trajectory=True)(key)

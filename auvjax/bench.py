@@ -1,0 +1,430 @@
+"""Benchmarks: `python -m auvjax.bench {sim,train} [--quick] [--out FILE]`.
+
+`sim` measures closed-loop env-steps/s (rollouts x steps / wall seconds, best of several runs after a warm-up
+compile) of `rollout.make_rollout` on the paper case (paper disturbance, start on the reference, dt 0.1, float32,
+reduced metrics) at several batch sizes N, and of the plain NumPy loop in `experiments/numpy_reference.py` on the
+same closed loop; it checks that one NumPy and one JAX trajectory agree and writes a JSON report.
+
+`train` measures the default trainer (compile time, env-steps/s, updates/s), TD3 updates/s and achieved GFLOP/s
+at 256x256 networks and batch 256 against a plain matmul chain of the critic's shapes, and the time to quality:
+training wall seconds (compile included) until the held-out steady-state MSE beats the paper's reductions.
+
+Subcommands are registered in `COMMANDS` (name -> Command(help, add_arguments, run)); add one there.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from auvjax import cli
+from auvjax import closed_loop as cl
+from auvjax import rollout
+from auvjax.checkpoint import config_to_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Command:
+    """One subcommand: its help line, a function adding its flags to a subparser, and `run(args) -> exit code`."""
+
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+# --- helpers shared by subcommands ------------------------------------------------------------------------------
+
+def _positive_int(name):
+    return lambda s: cli._number(s, int, {"low": 1}, name)
+
+
+def _int_list(name):
+    def parse(text):
+        try:
+            values = [int(p) for p in text.split(",") if p.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text!r}") from None
+        if not values or min(values) < 1:
+            raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text!r}")
+        return values
+    return parse
+
+
+def load_average() -> float | None:
+    """The 1-minute load average (other work on the machine skews every timing)."""
+    return os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+
+
+def environment(load_at_start: float | None = None) -> dict:
+    """What the numbers were measured on."""
+    dev = jax.devices()[0]
+    return {"backend": jax.default_backend(), "device": str(getattr(dev, "device_kind", dev)),
+            "cpu_count": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),
+            "jax": jax.__version__, "numpy": np.__version__,
+            "load_avg_1min_start": load_at_start, "load_avg_1min_end": load_average()}
+
+
+def json_safe(obj):
+    """Replace non-finite floats (e.g. an infinite thrust limit) by strings so the report is strict JSON."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    return obj
+
+
+def best_of(fn, repeats: int) -> tuple[float, list[float]]:
+    """Best and all wall times of `repeats` calls of fn()."""
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times), times
+
+
+def load_numpy_reference():
+    """experiments/numpy_reference.py as a module (experiments/ is not a package)."""
+    path = ROOT / "experiments" / "numpy_reference.py"
+    spec = importlib.util.spec_from_file_location("numpy_reference", path)
+    if spec is None or not path.exists():
+        raise FileNotFoundError(f"{path} not found")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("numpy_reference", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+# --- sim --------------------------------------------------------------------------------------------------------
+
+SIM_FULL = dict(jax_n=[1, 256, 4096, 16384], jax_steps=1000, numpy_n=[1, 256, 4096], numpy_steps=200,
+                check_steps=300, repeats=3)
+SIM_QUICK = dict(jax_n=[1, 16], jax_steps=20, numpy_n=[1, 16], numpy_steps=10, check_steps=20, repeats=3)
+
+
+def sim_config(steps: int) -> cl.SimConfig:
+    """The benchmark's closed loop: paper disturbance and model error, on-reference start, dt 0.1, float32."""
+    base = cl.SimConfig(start="on-reference", dt=0.1, dtype="float32")
+    return base.replace(horizon=steps * base.dt, disturbance=base.disturbance.replace(disturbance="paper"))
+
+
+def _numpy_settings(npr, cfg: cl.SimConfig):
+    ref, ctl = cfg.reference, cfg.controller
+    if ref.reference not in ("circle", "tangent-circle"):
+        raise ValueError("the NumPy reference implements the circle references only")
+    return npr.Settings(dt=cfg.dt, radius=ref.radius, omega=ref.omega,
+                        heading_offset=0.0 if ref.reference == "circle" else math.pi / 2,
+                        k1=ctl.k1, k2=ctl.k2, kv=ctl.kv, paper_gain=cfg.disturbance.paper_gain,
+                        nu_max=cfg.nu_max, err_max=cfg.err_max)
+
+
+def _numpy_plant(npr, scen_plant):
+    return npr.Model(*(np.asarray(getattr(scen_plant, f)) for f in ("mass", "damp_lin", "damp_quad")))
+
+
+def bench_jax(n: int, steps: int, repeats: int, key) -> dict:
+    """env-steps/s of the jitted, vmapped rollout with reduced (per-rollout) metrics."""
+    run = rollout.make_rollout(sim_config(steps), n)
+    t = time.perf_counter()
+    jax.block_until_ready(run(key))  # warm-up: compile (or load from a persistent cache) plus one run
+    first_call_s = time.perf_counter() - t
+    best, times = best_of(lambda: jax.block_until_ready(run(key)), repeats)
+    return {"num_rollouts": n, "steps": steps, "env_steps": n * steps, "first_call_s": first_call_s, "best_s": best,
+            "times_s": times, "env_steps_per_s": n * steps / best}
+
+
+def bench_numpy(npr, n: int, steps: int, repeats: int, seed: int) -> dict:
+    """env-steps/s of the NumPy per-step loop on N randomised plants (the same model-error law as JAX's)."""
+    cfg = sim_config(steps)
+    plant = npr.random_plants(np.random.default_rng(seed), n, cfg.plant.eps_mass, cfg.plant.eps_damp)
+    settings = _numpy_settings(npr, cfg)
+    best, times = best_of(lambda: npr.simulate(plant, steps, settings), repeats)
+    return {"num_rollouts": n, "steps": steps, "env_steps": n * steps, "best_s": best, "times_s": times,
+            "env_steps_per_s": n * steps / best}
+
+
+def check_agreement(npr, steps: int, key) -> dict:
+    """Max |NumPy - JAX| over one rollout's eta and nu trajectory (same plant draw, same start, float32 both)."""
+    cfg = sim_config(steps)
+    run = rollout.make_rollout(cfg, 1, trajectory=True)
+    # one compiled program returns the rollout and the very plant it drew
+    per, diverged, trace, plant = jax.device_get(
+        jax.jit(lambda k: (*run(k), rollout.draw_batch(k, cfg, 1)[0].plant))(key))
+    ref = npr.simulate(_numpy_plant(npr, plant), steps, _numpy_settings(npr, cfg), record=True)
+    d_eta = np.abs(ref["eta"] - np.asarray(trace.eta))
+    return {"steps": steps, "max_abs_diff_eta": float(d_eta.max()),
+            "max_abs_diff_eta_per_axis": [float(v) for v in d_eta.max(axis=(0, 2))],
+            "max_abs_diff_nu": float(np.abs(ref["nu"] - np.asarray(trace.nu)).max()),
+            "max_rel_diff_mse": float(np.max(np.abs(ref["mse"] - per["mse"]) / np.abs(per["mse"]))),
+            "diverged_jax": bool(diverged[0]), "diverged_numpy": bool(ref["diverged"][0])}
+
+
+def format_sim_table(report: dict) -> str:
+    """N | JAX env-steps/s | NumPy env-steps/s | JAX/NumPy."""
+    jx = {r["num_rollouts"]: r for r in report["jax"]}
+    nps = {r["num_rollouts"]: r for r in report["numpy"]}
+    fmt = lambda r: f"{r['env_steps_per_s']:>16.4g}" if r else f"{'-':>16}"
+    head = f"{'N':>7} | {'JAX env-steps/s':>16} | {'NumPy env-steps/s':>17} | {'JAX/NumPy':>9} | {'JAX 1st call s':>14}"
+    lines = [head, "-" * len(head)]
+    for n in sorted(set(jx) | set(nps)):
+        j, p = jx.get(n), nps.get(n)
+        ratio = f"{report['ratio'][str(n)]:>9.1f}" if str(n) in report["ratio"] else f"{'-':>9}"
+        comp = f"{j['first_call_s']:>14.2f}" if j else f"{'-':>14}"
+        lines.append(f"{n:>7} | {fmt(j)} | {fmt(p):>17} | {ratio} | {comp}")
+    return "\n".join(lines)
+
+
+def add_sim_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test, not a measurement")
+    p.add_argument("--out", default="runs/bench/sim.json", help="JSON report [default: runs/bench/sim.json]")
+    p.add_argument("--jax-n", type=_int_list("jax-n"), default=None, metavar="N,N,...",
+                   help=f"JAX batch sizes [default: {','.join(map(str, SIM_FULL['jax_n']))}]")
+    p.add_argument("--numpy-n", type=_int_list("numpy-n"), default=None, metavar="N,N,...",
+                   help=f"NumPy batch sizes [default: {','.join(map(str, SIM_FULL['numpy_n']))}]")
+    p.add_argument("--steps", type=_positive_int("steps"), default=None,
+                   help=f"JAX steps per rollout [default: {SIM_FULL['jax_steps']}]")
+    p.add_argument("--numpy-steps", type=_positive_int("numpy-steps"), default=None,
+                   help=f"NumPy steps per rollout [default: {SIM_FULL['numpy_steps']}]")
+    p.add_argument("--repeats", type=_positive_int("repeats"), default=None, help="timed runs, best kept [default: 3]")
+    p.add_argument("--seed", type=lambda s: cli._number(s, int, {"low": 0, "high": 2**31 - 1}, "seed"), default=0)
+
+
+def run_sim(args: argparse.Namespace) -> int:
+    plan = dict(SIM_QUICK if args.quick else SIM_FULL)
+    for name, value in (("jax_n", args.jax_n), ("numpy_n", args.numpy_n), ("jax_steps", args.steps),
+                        ("numpy_steps", args.numpy_steps), ("repeats", args.repeats)):
+        if value is not None:
+            plan[name] = value
+    load_at_start = load_average()
+    npr = load_numpy_reference()
+    key = jax.random.key(args.seed)
+    cfg = sim_config(plan["jax_steps"])
+    print(f"sim benchmark on {jax.default_backend()} ({jax.devices()[0]}); paper case: disturbance "
+          f"{cfg.disturbance.disturbance}, start {cfg.start}, dt {cfg.dt}, {cfg.dtype}, eps_mass "
+          f"{cfg.plant.eps_mass}, eps_damp {cfg.plant.eps_damp}; best of {plan['repeats']}; "
+          f"{os.cpu_count()} CPUs, load average {load_at_start}", flush=True)
+
+    agreement = check_agreement(npr, plan["check_steps"], key)
+    print(f"NumPy vs JAX, one rollout over {agreement['steps']} steps: max |d eta| = "
+          f"{agreement['max_abs_diff_eta']:.3g}, max |d nu| = {agreement['max_abs_diff_nu']:.3g}, "
+          f"max rel d mse = {agreement['max_rel_diff_mse']:.3g}", flush=True)
+
+    jax_rows, numpy_rows = [], []
+    for n in plan["jax_n"]:
+        jax_rows.append(bench_jax(n, plan["jax_steps"], plan["repeats"], key))
+        print(f"  jax   N={n:>6}: {jax_rows[-1]['env_steps_per_s']:.4g} env-steps/s", flush=True)
+    for n in plan["numpy_n"]:
+        numpy_rows.append(bench_numpy(npr, n, plan["numpy_steps"], plan["repeats"], args.seed))
+        print(f"  numpy N={n:>6}: {numpy_rows[-1]['env_steps_per_s']:.4g} env-steps/s", flush=True)
+    np_rate = {r["num_rollouts"]: r["env_steps_per_s"] for r in numpy_rows}
+    ratio = {str(r["num_rollouts"]): r["env_steps_per_s"] / np_rate[r["num_rollouts"]]
+             for r in jax_rows if r["num_rollouts"] in np_rate}
+
+    report = {"benchmark": "sim", "quick": bool(args.quick), "seed": args.seed, "plan": plan,
+              "environment": environment(load_at_start), "config": config_to_dict(cfg),
+              "metric": "env-steps/s = rollouts x steps / best wall seconds (after a warm-up compile)",
+              "jax": jax_rows, "numpy": numpy_rows, "ratio": ratio, "agreement": agreement}
+    report["config"]["horizon"] = "steps x dt (per row)"
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(json_safe(report), indent=2, allow_nan=False))
+    print(format_sim_table(report))
+    print(f"wrote {out}")
+    return 0
+
+
+# --- train --------------------------------------------------------------------------------------------------------
+
+PAPER_REDUCTION = {"x": 0.55, "y": 0.71, "psi": 0.67}
+
+
+def _timed(fn, *args):
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - start
+
+
+def _update_program(td3_cfg, obs_dim: int, num_updates: int):
+    """A jitted scan of `num_updates` TD3 updates on a filled random buffer, and one update alone (for FLOPs)."""
+    from auvjax.buffer import buffer_add, buffer_init, buffer_sample
+    from auvjax.td3 import td3_init, td3_update
+
+    def fill(key):
+        n = 4096
+        k1, k2, k3 = jax.random.split(key, 3)
+        buf = buffer_init(n, obs_dim, 3)
+        obs = jax.random.normal(k1, (n, obs_dim))
+        act = jax.random.uniform(k2, (n, 3), minval=-1, maxval=1)
+        return buffer_add(buf, obs, act, -jnp.sum(obs**2, -1), jnp.roll(obs, 1, 0), jnp.zeros(n),
+                          None), td3_init(k3, td3_cfg, obs_dim, 3)
+
+    def many(agent, buf, key):
+        def one(agent, k):
+            ks, ku = jax.random.split(k)
+            agent, m = td3_update(agent, buffer_sample(buf, ks, td3_cfg.batch_size), ku, td3_cfg)
+            return agent, m["critic_loss"]
+        return jax.lax.scan(one, agent, jax.random.split(key, num_updates))
+
+    def single(agent, buf, key):
+        return td3_update(agent, buffer_sample(buf, key, td3_cfg.batch_size), key, td3_cfg)
+
+    return jax.jit(fill), jax.jit(many), jax.jit(single)
+
+
+def _matmul_chain(batch: int, widths: list[int], repeats: int):
+    """A jitted scan of plain matmul chains batch x w0 -> w1 -> ...; returns (fn, flops per call)."""
+    def chain(x, ws):
+        def body(x, _):
+            h = x
+            for w in ws:
+                h = jnp.maximum(h @ w, 0.0)
+            return x + 1e-3 * h.sum(), None
+        return jax.lax.scan(body, x, None, length=repeats)[0]
+
+    flops = 2 * batch * sum(a * b for a, b in zip(widths[:-1], widths[1:])) * repeats
+    return jax.jit(chain), flops
+
+
+def bench_train(args) -> int:
+    """Trainer throughput, update speed at 256x256/batch 256, achieved GFLOP/s, and time to the paper's quality."""
+    from auvjax.env import obs_dim as env_obs_dim
+    from auvjax.td3 import TD3Config
+    from auvjax.train import preset_config
+    from auvjax.trainer import make_trainer
+
+    report: dict = {"environment": environment()}
+    cfg = preset_config("tiny" if args.quick else "paper")
+    if args.quick:
+        cfg = cfg.replace(episodes=4, num_chunks=4)
+    # 1. the default trainer: compile time, env-steps/s and updates/s of a chunk past the warm-up
+    trainer = make_trainer(cfg)
+    state = jax.jit(trainer.init)(jax.random.key(0), cfg)
+    start = time.perf_counter()
+    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state, cfg).compile()
+    compile_s = time.perf_counter() - start
+    (state, _), first_s = _timed(chunk, state, cfg)
+    (state, _), chunk_s = _timed(chunk, state, cfg)
+    steps = cfg.chunk_steps
+    report["default"] = {"preset": "tiny" if args.quick else "paper", "compile_s": compile_s,
+                         "first_chunk_s": first_s, "chunk_s": chunk_s, "num_envs": cfg.num_envs,
+                         "env_steps_per_s": steps * cfg.num_envs / chunk_s,
+                         "updates_per_s": steps * cfg.updates_per_step / chunk_s,
+                         "actor_hidden": list(cfg.td3.actor_hidden), "batch_size": cfg.td3.batch_size}
+    # 2. updates alone at 256x256, batch 256, one agent; FLOPs from XLA's cost analysis of one update
+    big = TD3Config(actor_hidden=(256, 256), critic_hidden=(256, 256), batch_size=256)
+    obs_dim = env_obs_dim(cfg.env)
+    n_upd = 20 if args.quick else 200
+    fill, many, single = _update_program(big, obs_dim, n_upd)
+    buf, agent = fill(jax.random.key(1))
+    flops = single.lower(agent, buf, jax.random.key(2)).compile().cost_analysis()["flops"]
+    many_c = many.lower(agent, buf, jax.random.key(2)).compile()
+    jax.block_until_ready(many_c(agent, buf, jax.random.key(3)))
+    upd_s = min(_timed(many_c, agent, buf, jax.random.key(4 + i))[1] for i in range(3))
+    widths = [obs_dim + 3, 256, 256, 1]
+    reps = 20 if args.quick else 200
+    mm, mm_flops_per_call = _matmul_chain(256, widths, reps)
+    x = jnp.ones((256, widths[0]))
+    ws = [jax.random.normal(jax.random.key(i), (a, b)) / math.sqrt(a) for i, (a, b) in
+          enumerate(zip(widths[:-1], widths[1:]))]
+    jax.block_until_ready(mm(x, ws))
+    mm_s = min(_timed(mm, x, ws)[1] for _ in range(3))
+    report["td3_256x256_batch256"] = {
+        "updates_per_s": n_upd / upd_s, "flops_per_update": flops, "update_gflops": flops * n_upd / upd_s / 1e9,
+        "matmul_chain_gflops": mm_flops_per_call / mm_s / 1e9,
+        "note": "FLOPs of one update from XLA cost analysis; the matmul chain has the critic's layer shapes"}
+    # 3. time to quality: wall seconds (compile included) until held-out steady MSE beats the paper's reductions
+    report["time_to_quality"] = time_to_quality(cfg, n_eval=16 if args.quick else 64)
+    out = Path(args.out or "runs/bench/train.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(json_safe(report), indent=2))
+    d, u, q = report["default"], report["td3_256x256_batch256"], report["time_to_quality"]
+    print(f"default ({d['preset']}): compile {d['compile_s']:.1f} s, {d['env_steps_per_s']:.0f} env-steps/s, "
+          f"{d['updates_per_s']:.0f} updates/s ({d['num_envs']} envs, {d['actor_hidden']} nets, batch "
+          f"{d['batch_size']})")
+    print(f"256x256 batch 256: {u['updates_per_s']:.0f} updates/s, {u['update_gflops']:.1f} GFLOP/s in the update vs "
+          f"{u['matmul_chain_gflops']:.1f} GFLOP/s in a plain matmul chain "
+          f"({u['update_gflops'] / u['matmul_chain_gflops']:.0%})")
+    reached = q["reached_s"]
+    print(f"time to the paper's reductions (train wall incl. compile, eval excluded): "
+          f"{'not reached' if reached is None else f'{reached:.1f} s'}; final reductions {q['final_reduction']}")
+    print(f"wrote {out}")
+    return 0
+
+
+def time_to_quality(cfg, n_eval: int) -> dict:
+    """Train chunk by chunk; after each, evaluate on held-out rollouts; record when every steady-state reduction
+    beats the paper's (55% x, 71% y, 67% psi). Evaluation time is measured and excluded from the training clock."""
+    from auvjax.evaluation import compensator, eval_key, eval_sim, reduction
+    from auvjax.rollout import make_rollout
+    from auvjax.metrics import summarize
+    from auvjax.trainer import make_trainer
+
+    trainer = make_trainer(cfg)
+    sim = eval_sim(cfg.env, cfg.eval_horizon)
+    base_run = make_rollout(sim, n_eval)
+    learned_run = jax.jit(make_rollout(sim, n_eval, compensator=compensator(cfg.env, cfg.td3)))
+    key = eval_key(0)
+    base = summarize(*jax.device_get(base_run(key)[:2]))
+    eval_clock, history, reached, red = 0.0, [], None, {}
+    start = time.perf_counter()
+    state = jax.jit(trainer.init)(jax.random.key(0), cfg)
+    chunk = jax.jit(trainer.chunk, donate_argnums=0)
+    for i in range(cfg.num_chunks):
+        state, _ = chunk(state, cfg)
+        jax.block_until_ready(state)
+        train_clock = time.perf_counter() - start - eval_clock
+        t_eval = time.perf_counter()
+        learned = summarize(*jax.device_get(learned_run(key, state.agent.actor_params)[:2]))
+        red = reduction(base, learned)["mse_steady"]
+        eval_clock += time.perf_counter() - t_eval
+        history.append({"chunk": i, "train_s": train_clock, "reduction_steady": red,
+                        "diverged": learned["diverged"]})
+        if all(red[a] is not None and red[a] > PAPER_REDUCTION[a] for a in PAPER_REDUCTION):
+            reached = train_clock
+            break
+    return {"reached_s": reached, "paper_reduction": PAPER_REDUCTION, "eval_rollouts": n_eval,
+            "final_reduction": {a: round(v, 3) if v is not None else None for a, v in red.items()},
+            "history": history}
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of `bench train`."""
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, for a smoke test")
+    parser.add_argument("--out", default=None, help="JSON report [default: runs/bench/train.json]")
+
+
+COMMANDS: dict[str, Command] = {
+    "sim": Command("closed-loop env-steps/s: JAX make_rollout vs a NumPy per-step loop", add_sim_arguments, run_sim),
+    "train": Command("trainer env-steps/s and updates/s, TD3 256x256 updates/s and GFLOP/s, time to the paper's "
+                     "quality", add_train_arguments, bench_train),
+}
+
+
+def main(argv=None) -> int:
+    """CLI entry point: dispatch to the named subcommand."""
+    parser = cli.ArgumentParser(prog="python -m auvjax.bench", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, command in COMMANDS.items():
+        command.add_arguments(sub.add_parser(name, help=command.help, description=command.help))
+    args = parser.parse_args(argv)
+    return COMMANDS[args.command].run(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
