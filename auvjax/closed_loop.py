@@ -32,8 +32,9 @@ class SimConfig:
     dt: float = field(0.1, "control sample time T [s]", static=True, low=1e-4, high=10.0)
     substeps: int = field(1, "RK4 physics substeps per sample time", static=True, low=1, high=1000)
     horizon: float = field(100.0, "simulated time [s]", static=True, low=1e-3, high=1e6)
-    start: str = field("origin", "initial state: origin (eta = nu = 0, the paper) or on-reference", static=True,
-                       choices=STARTS)
+    start: str = field("on-reference", "initial state: on-reference (on the path with its velocity) or origin "
+                       "(eta = nu = 0, the paper: asks ~20 m/s surge for the 20 m initial error and diverges under "
+                       "model error; README)", static=True, choices=STARTS)
     steady_t0: float = field(30.0, "start of the steady-state window for mse_steady [s]", low=0.0)
     nu_max: float = field(20.0, "divergence bound on |u|, |v| [m/s] and |r| [rad/s]", low=0.0)
     err_max: float = field(500.0, "divergence bound on the position error [m]", low=0.0)

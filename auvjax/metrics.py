@@ -45,7 +45,7 @@ def accumulate(acc: Accum, e, tau, saturated, in_steady, dt) -> Accum:
 def finalize(acc: Accum) -> dict:
     """Per-rollout metrics from the sums (works on batched accumulators, batch on the last axis)."""
     mse = acc.sq / acc.n
-    mse_steady = acc.sq_steady / jnp.maximum(acc.n_steady, 1)
+    mse_steady = jnp.where(acc.n_steady > 0, acc.sq_steady / jnp.maximum(acc.n_steady, 1), jnp.nan)  # nan: no window
     return {"mse": mse, "mse_steady": mse_steady, "rmse": jnp.sqrt(mse), "rmse_steady": jnp.sqrt(mse_steady),
             "iae": acc.abs_err, "max_err": acc.max_err, "energy": acc.energy, "sat_frac": acc.sat / (3 * acc.n)}
 
@@ -59,8 +59,10 @@ def t_quantile_975(dof: int) -> float:
 
 
 def mean_ci(values: np.ndarray) -> tuple[float | None, float | None]:
-    """Mean and 95% CI half-width of a 1-D sample (None where undefined)."""
+    """Mean and 95% CI half-width of a 1-D sample (None where undefined; NaN entries, e.g. an empty steady window,
+    are dropped)."""
     values = np.asarray(values, np.float64)
+    values = values[np.isfinite(values)]
     n = values.size
     if n == 0:
         return None, None

@@ -1,13 +1,14 @@
-"""Figures: XY track and components against the reference, tracking errors, forces."""
+"""Figures: XY track and components against the reference, tracking errors, forces.
+
+Each function builds a `matplotlib.figure.Figure` without pyplot (so it neither changes the backend nor
+interferes with inline notebook figures), saves it when given a path, and returns it.
+"""
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 LABELS = ("x [m]", "y [m]", "psi [rad]")
 
@@ -16,10 +17,10 @@ def _first(trace, name, i=0):
     return np.asarray(getattr(trace, name))[..., i]
 
 
-def plot_trajectory(trace, path: Path, title: str = "", others: dict | None = None) -> None:
+def plot_trajectory(trace, path: Path | None = None, title: str = "", others: dict | None = None) -> Figure:
     """XY track against the reference and x, y, psi against time, for rollout 0 of one or more traces."""
     traces = {"": trace} if others is None else others
-    fig = plt.figure(figsize=(12, 6))
+    fig = Figure(figsize=(12, 6))
     ax_xy = fig.add_subplot(1, 2, 1)
     axes = [fig.add_subplot(3, 2, 2 * i + 2) for i in range(3)]
     first = next(iter(traces.values()))
@@ -38,25 +39,24 @@ def plot_trajectory(trace, path: Path, title: str = "", others: dict | None = No
     ax_xy.set_ylabel("y [m]")
     ax_xy.set_aspect("equal", "datalim")
     ax_xy.legend(loc="best")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _save(fig, path, title)
 
 
-def plot_errors(traces: dict, path: Path, title: str = "") -> None:
+def plot_errors(traces: dict, path: Path | None = None, title: str = "") -> Figure:
     """Tracking errors e_x, e_y, e_psi against time for rollout 0 of each trace."""
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    fig = Figure(figsize=(9, 7))
+    axes = fig.subplots(3, 1, sharex=True)
     for label, tr in traces.items():
         t, e = _first(tr, "t"), _first(tr, "e")
         for i, ax in enumerate(axes):
             ax.plot(t, e[:, i], label=label)
-    _finish_stack(fig, axes, ["e_" + label for label in LABELS], path, title)
+    return _finish_stack(fig, axes, ["e_" + label for label in LABELS], path, title)
 
 
-def plot_forces(trace, path: Path, tau_max=None, title: str = "") -> None:
+def plot_forces(trace, path: Path | None = None, tau_max=None, title: str = "") -> Figure:
     """Nominal, compensating and total (applied) forces against time for rollout 0, with limits if finite."""
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    fig = Figure(figsize=(9, 7))
+    axes = fig.subplots(3, 1, sharex=True)
     t = _first(trace, "t")
     for i, ax in enumerate(axes):
         ax.plot(t, _first(trace, "tau_nominal")[:, i], label="nominal")
@@ -65,16 +65,21 @@ def plot_forces(trace, path: Path, tau_max=None, title: str = "") -> None:
         if tau_max is not None and np.isfinite(tau_max[i]):
             for sgn in (-1, 1):
                 ax.axhline(sgn * tau_max[i], color="r", ls=":", lw=1)
-    _finish_stack(fig, axes, ("X [N]", "Y [N]", "N [N m]"), path, title)
+    return _finish_stack(fig, axes, ("X [N]", "Y [N]", "N [N m]"), path, title)
 
 
-def _finish_stack(fig, axes, ylabels, path: Path, title: str) -> None:
+def _finish_stack(fig, axes, ylabels, path, title: str) -> Figure:
     for ax, label in zip(axes, ylabels):
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="best")
     axes[-1].set_xlabel("t [s]")
+    return _save(fig, path, title)
+
+
+def _save(fig: Figure, path, title: str) -> Figure:
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    if path is not None:
+        fig.savefig(path, dpi=110)
+    return fig

@@ -42,12 +42,15 @@ SLURM / Open MPI / TPU pods, e.g.
     python -m auvjax.sweep --distributed --coordinator-address host0:1234 --num-processes N --process-id i ...
 
 Every host builds the same member list; process 0 writes the outputs. A one-member sweep is not split over the
-environment batch (it runs one padded copy per device).
+environment batch (it runs one padded copy per device). Sharded and unsharded runs agree to ~1e-7 (relative),
+not bit for bit: XLA compiles the per-device block of members with different fusion and vectorisation than the
+whole batch, and the same holds for a vmapped member against that member trained alone.
 
 Memory. Before allocating, the population's replay buffers (buffer_size * (2 obs_dim + act_dim + 2) * 4 bytes per
 member) and the rest of its train state (from `jax.eval_shape` of init) are compared with the memory available
-(host memory on CPU, `memory_stats()['bytes_limit']` per accelerator; `--max-memory-gb` overrides it); a population
-that does not fit is refused with exit 2 and a suggestion.
+(host memory on CPU, `memory_stats()['bytes_limit']` less bytes in use per accelerator; `--max-memory-gb`
+overrides it); a population that does not fit is refused with exit 2 and a suggestion. The estimate is the state
+kept between chunks (each chunk donates its input state); XLA's temporaries within a chunk come on top.
 
 Outputs (`--out DIR`): members.csv and members.json (one row per member: swept values, seed, held-out per-axis MSE
 and steady MSE of L and LRL, reduction, diverged counts, training summary), curves.jsonl (per chunk, per member),
@@ -862,7 +865,7 @@ def build_parser(base: TrainConfig) -> cli.ArgumentParser:
 
 def parse(argv) -> tuple[SweepSpec, list[Member], TrainConfig, argparse.Namespace]:
     """Flags (and --spec) -> (spec, members, base config, args); bad input exits 2 with one line."""
-    pre = cli.ArgumentParser(add_help=False)
+    pre = cli.ArgumentParser(prog=PROG, add_help=False)
     pre.add_argument("--preset", default=None, choices=sorted(PRESETS))
     pre.add_argument("--spec", default=None)
     known, _ = pre.parse_known_args(argv)
@@ -981,7 +984,7 @@ def _get(cfg, fields: Fields, name: str):
 
 
 def _distributed_init(argv) -> None:
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = cli.ArgumentParser(prog=PROG, add_help=False)
     pre.add_argument("--distributed", action="store_true")
     pre.add_argument("--coordinator-address", default=None)
     pre.add_argument("--num-processes", type=int, default=None)

@@ -106,9 +106,10 @@ def parse(argv):
     return cfg, args
 
 
-def run(cfg: TrainConfig, out: Path, seed: int, resume: bool = False, save_buffer: bool = False,
+def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save_buffer: bool = False,
         progress: bool = True) -> dict:
     """Train (or continue) in `out`, evaluate L against LRL, write all outputs; returns the evaluation."""
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     trainer = make_trainer(cfg)
     t_start = time.perf_counter()

@@ -116,7 +116,7 @@ def _no_nan(obj):
 def _unstable_runs():
     """Two unstable cases in one compiled program: +-90 % mass error (a mix), and the origin start at dt = 0.1."""
     mixed = ON_REF.replace(horizon=20.0, steady_t0=10.0, plant=ON_REF.plant.replace(eps_mass=0.9))
-    origin = cl.SimConfig(horizon=8.0, steady_t0=4.0)
+    origin = cl.SimConfig(start="origin", horizon=8.0, steady_t0=4.0)
     runs = rollout.make_rollout(mixed, 16, trajectory=True), rollout.make_rollout(origin, 4)
     return jax.device_get(jax.jit(lambda k: [r(k) for r in runs])(jax.random.key(1)))
 
