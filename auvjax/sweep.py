@@ -42,7 +42,7 @@ SLURM / Open MPI / TPU pods, e.g.
     python -m auvjax.sweep --distributed --coordinator-address host0:1234 --num-processes N --process-id i ...
 
 Every host builds the same member list; process 0 writes the outputs. A one-member sweep is not split over the
-environment batch (it runs one padded copy per device). Sharded and unsharded runs agree to ~1e-7 (relative),
+environment batch (it runs one padded copy per device). Sharded and unsharded runs agree to ~1e-6 (relative),
 not bit for bit: XLA compiles the per-device block of members with different fusion and vectorisation than the
 whole batch, and the same holds for a vmapped member against that member trained alone.
 

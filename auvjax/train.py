@@ -25,11 +25,12 @@ PRESETS: dict[str, dict] = {
     # The paper's model, disturbance, gains, learning rates and reward; what it leaves open is chosen here and
     # documented in the README. The observation adds the tracking errors to the paper's state: with the paper's
     # literal state (preset paper-state) the compensator does not beat the nominal law within this budget.
+    # Global-norm gradient clipping at 1 keeps the paper's high actor learning rate from wrecking some seeds.
     "paper": {"observation": "extended", "gamma": 0.95, "actor_hidden": (64, 64), "critic_hidden": (64, 64),
-              "updates_per_step": 2, "episodes": 100, "num_chunks": 20},
+              "updates_per_step": 2, "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0},
     # The same with the paper's literal state {x_d, y_d, psi_d, x, y, psi, u, v, r} as the observation.
     "paper-state": {"gamma": 0.95, "actor_hidden": (64, 64), "critic_hidden": (64, 64), "updates_per_step": 2,
-                    "episodes": 100, "num_chunks": 20},
+                    "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0},
     # Seconds, for smoke tests.
     "tiny": {"num_envs": 4, "episodes": 2, "horizon": 1.0, "actor_hidden": (16, 16), "critic_hidden": (16, 16),
              "batch_size": 16, "warmup_steps": 5, "num_chunks": 2, "buffer_size": 1000, "eval_rollouts": 4,
