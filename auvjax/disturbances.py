@@ -38,6 +38,11 @@ class DisturbanceConfig:
                               low=0.0, high=100.0)
     sin_amp: tuple = field((100.0, 300.0, 10.0), "max amplitude of the random sinusoids per axis [N, N, N m]; "
                            "each rollout draws U(0, max)", low=0.0, high=1e5)
+    sin_random: bool = field(True, "random sinusoids: amplitude U(0, sin_amp) and phase U(0, 2 pi) per rollout; "
+                             "false: exactly sin_amp and sin_phase (frequencies still drawn from the range, so "
+                             "sin_freq_low = sin_freq_high fixes them too)", static=True)
+    sin_phase: tuple = field((0.0, 0.0, 0.0), "sinusoid phases when --sin-random is false [rad]", low=-100.0,
+                             high=100.0)
     sin_freq_low: float = field(0.2, "lowest random-sinusoid frequency [rad/s]", low=0.0, high=100.0)
     sin_freq_high: float = field(1.5, "highest random-sinusoid frequency [rad/s]", low=0.0, high=100.0)
     noise_std: tuple = field((20.0, 60.0, 2.0), "white-noise force std per axis [N, N, N m]", low=0.0, high=1e5)
@@ -78,7 +83,11 @@ def sample_disturbance(key, cfg: DisturbanceConfig, dtype=jnp.float32) -> tuple[
     """Draw one rollout's disturbance parameters and its initial state."""
     k_amp, k_freq, k_phase, k_speed, k_dir, k_dev = jax.random.split(key, 6)
     u = lambda k, shape: jax.random.uniform(k, shape, dtype)
-    sin_amp = jnp.asarray(cfg.sin_amp, dtype) * u(k_amp, (3,))
+    if cfg.sin_random:
+        sin_amp = jnp.asarray(cfg.sin_amp, dtype) * u(k_amp, (3,))
+        sin_phase = 2 * jnp.pi * u(k_phase, (3,))
+    else:
+        sin_amp, sin_phase = jnp.asarray(cfg.sin_amp, dtype), jnp.asarray(cfg.sin_phase, dtype)
     sin_freq = cfg.sin_freq_low + (cfg.sin_freq_high - cfg.sin_freq_low) * u(k_freq, (3,))
     direction = 2 * jnp.pi * u(k_dir, ())
     speed = cfg.current_speed * u(k_speed, ())
@@ -87,7 +96,7 @@ def sample_disturbance(key, cfg: DisturbanceConfig, dtype=jnp.float32) -> tuple[
         paper_gain=jnp.asarray(cfg.paper_gain, dtype),
         sin_amp=sin_amp,
         sin_freq=sin_freq,
-        sin_phase=2 * jnp.pi * u(k_phase, (3,)),
+        sin_phase=sin_phase,
         noise_std=jnp.asarray(cfg.noise_std, dtype),
         current_mean=current_mean,
         current_sigma=jnp.asarray(cfg.current_sigma, dtype),

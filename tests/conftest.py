@@ -17,6 +17,11 @@ def pytest_configure(config):
 
     import jax
 
+    # Test shapes are tiny, so compile time dominates: trade XLA's backend optimisation for 3-5x faster compiles
+    # (in this process and in every CLI or kernel it starts). Results stay deterministic run to run.
+    fast = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    if fast not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + fast).strip()
     cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "auvjax-xla-cache"))
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
     jax.config.update("jax_compilation_cache_dir", cache)

@@ -34,8 +34,7 @@ def test_notebook_runs_in_tiny_mode(path, tmp_path, monkeypatch):
     monkeypatch.setenv("AUVJAX_NOTEBOOK_TINY", "1")
     # Prefer the kernelspec of this environment over a user-wide one named python3.
     monkeypatch.setenv("JUPYTER_PREFER_ENV_PATH", "1")
-    # Tiny shapes: XLA's compile time dominates, and its lowest backend optimisation level halves it.
-    monkeypatch.setenv("XLA_FLAGS", (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip())
+    # (conftest.py has set fast-compile XLA_FLAGS in os.environ; the kernel inherits them)
     nb = nbformat.read(path, as_version=4)
     nb.cells.insert(0, nbformat.v4.new_code_cell(
         "import sys\n"

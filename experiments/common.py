@@ -1,0 +1,147 @@
+"""Helpers shared by the experiment scripts: batched evaluation over a grid of cells, aggregation, JSON, tables.
+
+Every grid evaluation is ONE jitted program: `jax.vmap` over cells (a pytree of arrays with a leading axis:
+gains, model-error sizes, disturbance amplitudes, actor parameters, keys) of `auvjax.rollout.make_rollout`.
+Only traced config fields may vary between cells; static ones (controller kind, error mode, reference) need
+one grid each.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from auvjax.metrics import AXES, mean_ci, summarize
+from auvjax.rollout import make_rollout
+
+# The paper's Table 1 (MSE per axis) and the reductions it implies.
+PAPER_TABLE1 = {"L": {"x": 0.0053, "y": 0.0049, "psi": 0.0006}, "LRL": {"x": 0.0024, "y": 0.0014, "psi": 0.0002}}
+PAPER_REDUCTION = {a: 1.0 - PAPER_TABLE1["LRL"][a] / PAPER_TABLE1["L"][a] for a in AXES}
+METRICS = ("mse", "mse_steady")
+
+
+def grid_rollouts(sim_of: Callable, num_rollouts: int, comp_of: Callable | None = None):
+    """`f(cells, keys) -> (per_rollout, diverged)`, jitted and vmapped over the leading axis of `cells` and `keys`.
+
+    `sim_of(cell) -> SimConfig` and `comp_of(cell) -> compensator or None` build one cell's simulation; per-rollout
+    metrics come back with shape (cells, 3, N) per axis field and (cells, N) for scalars.
+    """
+    def one(cell, key):
+        comp = None if comp_of is None else comp_of(cell)
+        per, diverged, _ = make_rollout(sim_of(cell), num_rollouts, compensator=comp)(key)
+        return per, diverged
+
+    return jax.jit(jax.vmap(one))
+
+
+def split_cells(per, diverged) -> list[tuple[dict, np.ndarray]]:
+    """Per-cell (per_rollout, diverged) as NumPy, from a grid result."""
+    per, diverged = jax.device_get(per), np.asarray(jax.device_get(diverged))
+    return [({k: np.asarray(v)[i] for k, v in per.items()}, diverged[i]) for i in range(diverged.shape[0])]
+
+
+def summarize_cells(per, diverged) -> list[dict]:
+    """`auvjax.metrics.summarize` of every cell of a grid result."""
+    return [summarize(p, d) for p, d in split_cells(per, diverged)]
+
+
+def stack_keys(keys) -> jax.Array:
+    """A batch of typed PRNG keys."""
+    return jnp.stack(list(keys))
+
+
+def across_seeds(per_seed: list[dict]) -> dict:
+    """Mean and 95% CI across seeds of the per-seed means (seeds whose rollouts all diverged are left out)."""
+    out: dict = {"per_seed": per_seed}
+    for name in METRICS + ("rmse", "rmse_steady", "max_err"):
+        vals = {a: [s[name][a] for s in per_seed if s[name][a] is not None] for a in AXES}
+        stats = {a: mean_ci(np.asarray(vals[a])) for a in AXES}
+        out[name] = {a: stats[a][0] for a in AXES}
+        out[name + "_ci95"] = {a: stats[a][1] for a in AXES}
+    for name in ("energy", "sat_frac"):
+        out[name], out[name + "_ci95"] = mean_ci(np.asarray([s[name] for s in per_seed if s[name] is not None]))
+    out["diverged"] = int(sum(s["diverged"] for s in per_seed))
+    out["num_rollouts"] = int(sum(s["num_rollouts"] for s in per_seed))
+    out["diverged_per_seed"] = [int(s["diverged"]) for s in per_seed]
+    out["seeds"] = len(per_seed)
+    return out
+
+
+def reduction_vs(base: dict, row: dict) -> dict:
+    """1 - row / base per axis for mse and mse_steady (None where undefined)."""
+    return {name: {a: (1.0 - row[name][a] / base[name][a])
+                   if row[name][a] is not None and base[name][a] not in (None, 0.0) else None for a in AXES}
+            for name in METRICS}
+
+
+def common_ratio(base: tuple, learned: tuple) -> dict:
+    """Ratio of means learned / base per axis over the rollouts where NEITHER diverged, for mse and mse_steady.
+
+    `base` and `learned` are (per_rollout, diverged) of one cell on the same scenarios. None where no rollout
+    survived both or the base mean is 0.
+    """
+    (pb, db), (pl, dl) = base, learned
+    ok = ~np.asarray(db, bool) & ~np.asarray(dl, bool)
+    out = {"common_rollouts": int(ok.sum())}
+    for name in METRICS:
+        out[name] = {}
+        for i, a in enumerate(AXES):
+            if not ok.any():
+                out[name][a] = None
+                continue
+            mb, ml = float(np.mean(pb[name][i][ok])), float(np.mean(pl[name][i][ok]))
+            out[name][a] = ml / mb if mb > 0 and math.isfinite(mb) and math.isfinite(ml) else None
+    return out
+
+
+def clean(obj):
+    """A JSON-able copy: NumPy scalars to Python, non-finite floats to None (never NaN in the files)."""
+    if isinstance(obj, dict):
+        return {str(k): clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [clean(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return clean(obj.tolist())
+    if isinstance(obj, (np.bool_, bool)):
+        return bool(obj)
+    if isinstance(obj, (np.integer, int)):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(float(obj)) else None
+    return obj
+
+
+def write_json(path: Path, obj) -> None:
+    """Write `clean(obj)` (strict JSON: a NaN left anywhere is an error)."""
+    Path(path).write_text(json.dumps(clean(obj), indent=2, allow_nan=False) + "\n")
+
+
+def fmt(m, c=None, digits: int = 3) -> str:
+    """'m ± c' in scientific notation, 'n/a' for None."""
+    if m is None:
+        return "n/a"
+    return f"{m:.{digits}e}" + (f" ± {c:.1e}" if c is not None else "")
+
+
+def pct(x) -> str:
+    """A fraction as a signed percentage, 'n/a' for None."""
+    return "n/a" if x is None else f"{100 * x:+.1f} %"
+
+
+def ratio_str(x) -> str:
+    """A ratio with a marker where it is worse than 1."""
+    if x is None:
+        return "n/a"
+    return f"**{x:.3g}**" if x > 1 else f"{x:.3g}"
+
+
+def command_line() -> str:
+    """How this script was invoked (for the reports)."""
+    return " ".join(["python", os.path.relpath(sys.argv[0])] + sys.argv[1:])

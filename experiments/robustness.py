@@ -1,0 +1,371 @@
+"""Robustness of a trained compensator, without retraining: L against LRL off the training conditions.
+
+    python experiments/robustness.py [--run DIR] [--tiny] [--out experiments/results] [--eval-rollouts N]
+
+--run DIR loads a trained compensator (`auvjax.checkpoint.load_policy`, e.g. the `paper_seed0/` folder that
+paper_table1.py writes); without it one paper-preset seed (tiny preset with --tiny) is trained first with
+`auvjax.train.run`. L and LRL are then evaluated on the same held-out scenarios (`eval_key(seed)`) under
+  * model error eps_mass = eps_damp = eps for eps in EPS (error_mode uniform), and the signed corners
+    (error_mode plus / minus) at the training eps;
+  * a disturbance amplitude x frequency grid: the paper's d(t) = [200 sin t, 600 cos t, 10 sin t + 10 cos t] with
+    its amplitudes scaled by A and its frequency 1 rad/s replaced by f (see `fixed_sinusoid`);
+  * unseen references (tangent-circle, lemniscate, line) besides the training circle,
+and `robustness.md`/`.json` and heat maps are written to --out.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common import (command_line, common_ratio, grid_rollouts, ratio_str, split_cells, stack_keys,  # noqa: E402
+                    write_json)
+
+from auvjax import rollout  # noqa: E402
+from auvjax.checkpoint import load_policy  # noqa: E402
+from auvjax.evaluation import compensator, eval_key, eval_sim  # noqa: E402
+from auvjax.metrics import AXES, summarize  # noqa: E402
+
+EPS = (0.0, 0.1, 0.2, 0.3, 0.5)
+AMP_SCALES = (0.0, 0.5, 1.0, 1.5, 2.0)
+FREQS = (0.25, 0.5, 1.0, 2.0)
+REFERENCES = ("circle", "tangent-circle", "lemniscate", "line")
+# The paper's d(t) written as amp * sin(f t + phase): 200 sin t, 600 cos t = 600 sin(t + pi/2),
+# 10 sin t + 10 cos t = 10 sqrt(2) sin(t + pi/4).
+PAPER_AMP = (200.0, 600.0, 10.0 * math.sqrt(2.0))
+PAPER_PHASE = (0.0, 0.5 * math.pi, 0.25 * math.pi)
+
+
+def parse(argv) -> argparse.Namespace:
+    """Command-line options."""
+    p = argparse.ArgumentParser(prog="python experiments/robustness.py", description=__doc__.splitlines()[0])
+    p.add_argument("--run", default=None, metavar="DIR", help="trained run folder (load_policy); default: train one")
+    p.add_argument("--tiny", action="store_true", help="smoke-test size (tiny preset when training, few rollouts)")
+    p.add_argument("--out", default="experiments/results", help="output folder [experiments/results]")
+    p.add_argument("--eval-rollouts", type=int, default=None, help="rollouts per condition [256; --tiny: 4]")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the held-out key eval_key(seed) (and of the training without --run) "
+                        "[the run's seed from run.json, else 0]")
+    args = p.parse_args(argv)
+    args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
+    if args.eval_rollouts < 1:
+        p.error("argument --eval-rollouts: must be >= 1")
+    if args.run and not (Path(args.run) / "checkpoint.msgpack").exists():
+        p.error(f"argument --run: no checkpoint.msgpack in {args.run}")
+    return args
+
+
+@contextlib.contextmanager
+def fixed_sinusoid():
+    """Within this block, rollouts built by `auvjax.rollout.make_rollout` get a deterministic sinusoid disturbance.
+
+    The stock `sinusoid` component draws each rollout's amplitude from U(0, sin_amp) and its phase from
+    U(0, 2 pi). This wraps `auvjax.rollout.draw_batch` (which make_rollout calls while it is traced) so that,
+    after the usual draw, amplitude := cfg.disturbance.sin_amp and phase := PAPER_PHASE. With sin_amp = A x PAPER_AMP
+    and sin_freq_low = sin_freq_high = f the force is A [200 sin ft, 600 cos ft, 10 sin ft + 10 cos ft]: the
+    paper's d(t) with its amplitudes scaled by A and 1 rad/s replaced by f (A = f = 1 is the `paper` component;
+    the report checks it). Yields a list that records each use, so a caller can tell the wrapper was reached.
+    """
+    original = rollout.draw_batch
+    used = []
+
+    def draw(key, cfg, num_rollouts, t0=0.0):
+        scen, state, step_keys = original(key, cfg, num_rollouts, t0)
+        if "sinusoid" in cfg.disturbance.components:
+            d = scen.disturbance
+            amp = jnp.asarray(cfg.disturbance.sin_amp, d.sin_amp.dtype)
+            phase = jnp.asarray(PAPER_PHASE, d.sin_phase.dtype)
+            scen = scen.replace(disturbance=d.replace(sin_amp=jnp.broadcast_to(amp[:, None], d.sin_amp.shape),
+                                                      sin_phase=jnp.broadcast_to(phase[:, None], d.sin_phase.shape)))
+            used.append(num_rollouts)
+        return scen, state, step_keys
+
+    rollout.draw_batch = draw
+    try:
+        yield used
+    finally:
+        rollout.draw_batch = original
+
+
+class Evaluator:
+    """L and LRL on the same scenarios, one jitted grid program per controller and static configuration."""
+
+    def __init__(self, policy, horizon: float, key, num_rollouts: int):
+        self.cfg = policy.config
+        self.sim = eval_sim(self.cfg.env, horizon)
+        self.comp = compensator(self.cfg.env, self.cfg.td3, policy.actor_params)
+        self.key, self.n = key, num_rollouts
+
+    def grid(self, sim_of, cells: dict) -> list[dict]:
+        """Per cell: L and LRL summaries and the LRL/L MSE ratios on the rollouts where neither diverged.
+
+        L and LRL are one program: every cell runs twice, with the compensator's output times gate 0 (L: the
+        correction is exactly zero) and gate 1 (LRL), on the same key.
+        """
+        size = len(next(iter(cells.values())))
+        cells = {k: jnp.asarray(v, jnp.float32) for k, v in cells.items()}
+        both = {k: jnp.concatenate([v, v]) for k, v in cells.items()}
+        both["gate"] = jnp.repeat(jnp.asarray([0.0, 1.0], jnp.float32), size)
+        keys = stack_keys([self.key] * (2 * size))
+
+        def comp_of(cell):
+            return lambda meas: cell["gate"].astype(meas.nu.dtype) * self.comp(meas)
+
+        res = split_cells(*grid_rollouts(sim_of, self.n, comp_of)(both, keys))
+        base, learned = res[:size], res[size:]
+        return [{"L": summarize(*b), "LRL": summarize(*lr), "ratio": common_ratio(b, lr)}
+                for b, lr in zip(base, learned)]
+
+
+def model_error_rows(ev: Evaluator) -> list[dict]:
+    """eps sweep (uniform) and the signed corners at the training eps."""
+    sim, plant = ev.sim, ev.sim.plant
+
+    def sim_of(c):
+        return sim.replace(plant=plant.replace(eps_mass=c["eps"], eps_damp=c["eps"], error_mode="uniform"))
+
+    rows = [dict(r, label=f"eps {e:g} uniform", eps_mass=e, eps_damp=e, error_mode="uniform")
+            for e, r in zip(EPS, ev.grid(sim_of, {"eps": list(EPS)}))]
+    for mode in ("plus", "minus"):
+        corner = sim.replace(plant=plant.replace(error_mode=mode))
+        (r,) = ev.grid(lambda _, s=corner: s, {"dummy": [0.0]})
+        sign = "+" if mode == "plus" else "-"
+        rows.append(dict(r, label=f"{mode} corner (mass {sign}{plant.eps_mass:g}, damping {sign}{plant.eps_damp:g})",
+                         eps_mass=plant.eps_mass, eps_damp=plant.eps_damp, error_mode=mode))
+    return rows
+
+
+def disturbance_rows(ev: Evaluator) -> list[dict]:
+    """Amplitude scale x frequency grid of the paper-shaped sinusoidal disturbance (paper component off)."""
+    sim, dist = ev.sim, ev.sim.disturbance
+    pairs = [(a, f) for a in AMP_SCALES for f in FREQS]
+    paper_amp = jnp.asarray(PAPER_AMP, jnp.float32)
+
+    def sim_of(c):
+        return sim.replace(disturbance=dist.replace(disturbance="sinusoid", sin_amp=c["amp"] * paper_amp,
+                                                    sin_freq_low=c["freq"], sin_freq_high=c["freq"]))
+
+    with fixed_sinusoid() as used:
+        res = ev.grid(sim_of, {"amp": [a for a, _ in pairs], "freq": [f for _, f in pairs]})
+    if not used:
+        raise RuntimeError("auvjax.rollout.make_rollout no longer calls rollout.draw_batch: the fixed-amplitude "
+                           "sinusoid was not applied; update fixed_sinusoid()")
+    return [dict(r, label=f"A {a:g}, f {f:g} rad/s", amp_scale=a, freq=f) for (a, f), r in zip(pairs, res)]
+
+
+def reference_rows(ev: Evaluator) -> list[dict]:
+    """The training reference and the unseen ones, training model error and disturbance."""
+    rows = []
+    for ref in REFERENCES:
+        sim = ev.sim.replace(reference=ev.sim.reference.replace(reference=ref))
+        (r,) = ev.grid(lambda _, s=sim: s, {"dummy": [0.0]})
+        tag = " (training)" if ref == ev.sim.reference.reference else " (unseen)"
+        rows.append(dict(r, label=ref + tag, reference=ref))
+    return rows
+
+
+def worse(groups: dict) -> list[str]:
+    """Plain statements of every condition where LRL is worse than L (ratio > 1 or more divergences)."""
+    out = []
+    for gname, rows in groups.items():
+        for r in rows:
+            bad = [f"{'steady ' if m == 'mse_steady' else ''}{a} x{r['ratio'][m][a]:.3g}"
+                   for m in ("mse", "mse_steady") for a in AXES
+                   if r["ratio"][m][a] is not None and r["ratio"][m][a] > 1.0]
+            if r["LRL"]["diverged"] > r["L"]["diverged"]:
+                bad.append(f"diverged L {r['L']['diverged']} vs LRL {r['LRL']['diverged']}")
+            if r["ratio"]["common_rollouts"] == 0:
+                bad.append("no rollout survived both controllers")
+            if bad:
+                out.append(f"{gname} / {r['label']}: " + "; ".join(bad))
+    return out
+
+
+def table(rows: list[dict]) -> list[str]:
+    """Markdown rows: ratio LRL/L per axis (whole, steady), diverged counts; ratios > 1 in bold."""
+    lines = ["| condition | x | y | psi | steady x | steady y | steady psi | L steady MSE x / y / psi | "
+             "diverged L | diverged LRL |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ls = r["L"]["mse_steady"]
+        absl = " / ".join("n/a" if ls[a] is None else f"{ls[a]:.2e}" for a in AXES)
+        lines.append(f"| {r['label']} | " + " | ".join(ratio_str(r["ratio"][m][a]) for m in ("mse", "mse_steady")
+                                                        for a in AXES)
+                     + f" | {absl} | {r['L']['diverged']} | {r['LRL']['diverged']} |")
+    return lines
+
+
+def _heat(ax, mat, rows, cols, title):
+    """log10(ratio) on a diverging map centred at ratio 1; cells annotated with the ratio."""
+    import matplotlib.pyplot as plt
+
+    m = np.array([[np.nan if v is None else v for v in row] for row in mat], np.float64)
+    logm = np.log10(m)
+    lim = max(0.3, float(np.nanmax(np.abs(logm)))) if np.isfinite(logm).any() else 1.0
+    cmap = plt.get_cmap("RdBu_r").copy()
+    cmap.set_bad("0.8")
+    im = ax.imshow(np.ma.masked_invalid(logm), cmap=cmap, vmin=-lim, vmax=lim, aspect="auto")
+    for i in range(m.shape[0]):
+        for j in range(m.shape[1]):
+            dark = np.isfinite(logm[i, j]) and abs(logm[i, j]) > 0.55 * lim
+            ax.text(j, i, "n/a" if not np.isfinite(m[i, j]) else f"{m[i, j]:.2g}", ha="center", va="center",
+                    fontsize=7, color="white" if dark else "black")
+    ax.set_xticks(range(len(cols)), cols, fontsize=7)
+    ax.set_yticks(range(len(rows)), rows, fontsize=7)
+    ax.set_title(title, fontsize=9)
+    return im
+
+
+def plot_disturbance(rows: list[dict], path: Path) -> None:
+    """Heat maps of LRL/L per axis over amplitude scale x frequency (whole horizon and steady state)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(14, 8), layout="constrained")
+    for i, m in enumerate(("mse", "mse_steady")):
+        for j, a in enumerate(AXES):
+            mat = [[next(r for r in rows if r["amp_scale"] == A and r["freq"] == f)["ratio"][m][a] for f in FREQS]
+                   for A in AMP_SCALES]
+            im = _heat(axes[i, j], mat, [f"A={A:g}" for A in AMP_SCALES], [f"f={f:g}" for f in FREQS],
+                       f"{'steady ' if i else ''}MSE {a}: LRL / L")
+            axes[i, j].set_xlabel("frequency [rad/s]", fontsize=8)
+            axes[i, j].set_ylabel("amplitude scale", fontsize=8)
+    fig.colorbar(im, ax=axes, shrink=0.6, label="log10(LRL / L)  (red: LRL worse)")
+    fig.suptitle("disturbance A x paper amplitudes (200, 600, 14.1) at frequency f (training: A=1, f=1)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_rows(rows: list[dict], path: Path, title: str) -> None:
+    """Heat map of LRL/L: conditions x (axis, whole / steady)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = [f"{'steady ' if m == 'mse_steady' else ''}{a}" for m in ("mse", "mse_steady") for a in AXES]
+    mat = [[r["ratio"][m][a] for m in ("mse", "mse_steady") for a in AXES] for r in rows]
+    fig, ax = plt.subplots(figsize=(9, 0.5 * len(rows) + 2))
+    im = _heat(ax, mat, [r["label"] for r in rows], cols, title)
+    fig.colorbar(im, ax=ax, label="log10(LRL / L)  (red: LRL worse)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def load_or_train(args) -> tuple[Path, object, int]:
+    """The policy to test: --run, or one trained here with auvjax.train.run."""
+    if args.run:
+        run_dir = Path(args.run)
+        meta = run_dir / "run.json"
+        seed = args.seed if args.seed is not None else (json.loads(meta.read_text())["seed"] if meta.exists() else 0)
+        return run_dir, load_policy(run_dir), seed
+    from auvjax.train import preset_config, run
+
+    cfg = preset_config("tiny" if args.tiny else "paper")
+    if args.tiny:  # a steady window inside the tiny 2 s evaluation horizon
+        cfg = cfg.replace(env=cfg.env.replace(sim=cfg.env.sim.replace(steady_t0=0.5 * cfg.eval_horizon)))
+    seed = args.seed or 0
+    run_dir = Path(args.out) / f"robustness_train_seed{seed}"
+    print(f"training one {'tiny' if args.tiny else 'paper'}-preset seed into {run_dir}", file=sys.stderr, flush=True)
+    run(cfg, run_dir, seed, progress=False)
+    return run_dir, load_policy(run_dir), seed
+
+
+def markdown(res: dict) -> str:
+    """The report."""
+    tc = res["training_conditions"]
+    ck = res["checks"]["fixed_sinusoid_vs_paper"]
+    lines = ["# Robustness of the trained compensator (no retraining)", "",
+             f"Command: `{res['command']}`  ", f"Policy: `{res['run']}`; held-out key `eval_key({res['seed']})`, "
+             f"{res['eval_rollouts']} rollouts per condition, the same scenarios for L and LRL; horizon "
+             f"{res['horizon_s']:g} s, steady window {res['steady_window_s'][0]:g}-{res['steady_window_s'][1]:g} s; "
+             f"wall time {res['wall_s']['total']:.0f} s.", "",
+             f"Training conditions: model error eps_mass {tc['eps_mass']:g}, eps_damp {tc['eps_damp']:g} "
+             f"({tc['error_mode']}), disturbance `{tc['disturbance']}` (gain {tc['paper_gain']:g}), reference "
+             f"`{tc['reference']}`, start `{tc['start']}`.", "",
+             "Entries are MSE ratios **LRL / L** (below 1: the compensator helps; **bold**: it hurts), computed "
+             "from the mean MSE over the rollouts where neither controller diverged; the diverged columns count "
+             "rollouts flagged diverged (non-finite state, |nu| beyond the bound, or position error beyond the "
+             "bound).", "", "## Where the compensator makes things worse", ""]
+    lines += [f"- {w}" for w in res["worse"]] or ["- nowhere in these conditions."]
+    lines += ["", "## Model error (eps_mass = eps_damp = eps; corners at the training eps)", "",
+              "With error_mode plus/minus and eps = 0 the true plant is the same in every rollout and the "
+              "disturbance is deterministic, so all rollouts of those rows are identical.", ""]
+    lines += table(res["model_error"])
+    lines += ["", "## Disturbance amplitude x frequency", "",
+              "What was run: the paper component off, the `sinusoid` component on with sin_freq_low = sin_freq_high "
+              "= f, and (by `fixed_sinusoid()`, which wraps `auvjax.rollout.draw_batch`) the per-rollout amplitude "
+              "fixed to "
+              f"A x {tuple(round(v, 2) for v in PAPER_AMP)} (N, N, N m) and the phases fixed to (0, pi/2, pi/4), so "
+              "the force is A [200 sin ft, 600 cos ft, 10 sin ft + 10 cos ft], i.e. the paper's d(t) with its "
+              "amplitudes scaled by A and its 1 rad/s replaced by f. (The stock `sinusoid` component would draw "
+              "amplitude U(0, sin_amp) and a random phase per rollout.) Model error and reference as in training. "
+              "Check: the cell A = 1, f = 1 against the `paper` component (training reference row) gives max "
+              "relative MSE difference " + ("n/a" if ck["max_rel_diff"] is None else f"{ck['max_rel_diff']:.1e}")
+              + " over L and LRL and the three axes (float32 rounding of sin(ft + pi/2) against cos(ft), amplified "
+              "over the horizon by the lightly damped heading loop).", ""]
+    lines += table(res["disturbance"])
+    lines += ["", "## References (training model error and disturbance)", ""]
+    lines += table(res["reference"])
+    lines += ["", "## Figures", ""] + [f"- `{f}`" for f in res["figures"]]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    """Evaluate, write robustness.md/.json and the heat maps, print the summary."""
+    args = parse(sys.argv[1:] if argv is None else argv)
+    t_all = time.perf_counter()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    run_dir, policy, seed = load_or_train(args)
+    cfg = policy.config
+    ev = Evaluator(policy, cfg.eval_horizon, eval_key(seed), args.eval_rollouts)
+    sim = ev.sim
+    print(f"evaluating L and LRL of {run_dir} on {args.eval_rollouts} rollouts per condition", file=sys.stderr,
+          flush=True)
+    groups = {"reference": reference_rows(ev), "model_error": model_error_rows(ev),
+              "disturbance": disturbance_rows(ev)}
+    nominal = groups["reference"][REFERENCES.index(sim.reference.reference)] \
+        if sim.reference.reference in REFERENCES else None
+    cell = next(r for r in groups["disturbance"] if r["amp_scale"] == 1.0 and r["freq"] == 1.0)
+    diffs = [abs(cell[c]["mse"][a] - nominal[c]["mse"][a]) / abs(nominal[c]["mse"][a])
+             for c in ("L", "LRL") for a in AXES
+             if nominal is not None and nominal[c]["mse"][a] and cell[c]["mse"][a] is not None]
+    figures = ["robustness_disturbance.png", "robustness_model_error.png", "robustness_references.png"]
+    plot_disturbance(groups["disturbance"], out / figures[0])
+    plot_rows(groups["model_error"], out / figures[1], "model error: LRL / L")
+    plot_rows(groups["reference"], out / figures[2], "references: LRL / L")
+    res = {"command": command_line(), "run": str(run_dir), "seed": seed, "eval_rollouts": args.eval_rollouts,
+           "horizon_s": cfg.eval_horizon, "steady_window_s": [sim.steady_t0, cfg.eval_horizon],
+           "training_conditions": {"eps_mass": sim.plant.eps_mass, "eps_damp": sim.plant.eps_damp,
+                                   "error_mode": sim.plant.error_mode, "disturbance": sim.disturbance.disturbance,
+                                   "paper_gain": sim.disturbance.paper_gain, "reference": sim.reference.reference,
+                                   "start": sim.start},
+           "grids": {"eps": EPS, "amp_scales": AMP_SCALES, "freqs": FREQS, "references": REFERENCES,
+                     "paper_amp": PAPER_AMP, "paper_phase": PAPER_PHASE},
+           **groups, "worse": worse(groups),
+           "checks": {"fixed_sinusoid_vs_paper": {"max_rel_diff": max(diffs) if diffs else None,
+                                                  "cell": "A 1, f 1", "against": "reference circle (training)"}},
+           "figures": figures, "wall_s": {"total": time.perf_counter() - t_all}}
+    write_json(out / "robustness.json", res)
+    (out / "robustness.md").write_text(markdown(res))
+    print("\n".join(table(groups["model_error"])))
+    print("\n".join(table(groups["reference"])))
+    print("LRL worse than L in:\n  " + ("\n  ".join(res["worse"]) or "nowhere"))
+    print(f"wall time {res['wall_s']['total']:.1f} s; wrote {out}/robustness.md, .json and {len(figures)} figures")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

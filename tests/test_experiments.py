@@ -1,0 +1,124 @@
+"""The experiment scripts end to end at --tiny size: paper_table1.py, then robustness.py on its seed-0 checkpoint.
+
+Both run as subprocesses into tmp_path. XLA's CPU backend optimisation is turned down for them (the tiny programs
+run in milliseconds; compiling them dominates), and they share the session's persistent compilation cache
+(conftest.py), so a second run of this module takes a fraction of the first.
+"""
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+AXES = ("x", "y", "psi")
+SEEDS = 2
+
+
+def _run(script: str, *args: str) -> str:
+    # conftest.py has already set the fast-compile XLA_FLAGS in os.environ, which the script inherits
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / script), "--tiny", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return proc.stdout
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    """Run both scripts once; returns the output folder and their stdout."""
+    out = tmp_path_factory.mktemp("experiments")
+    table = _run("paper_table1.py", "--seeds", str(SEEDS), "--eval-rollouts", "3", "--tune-rollouts", "2",
+                 "--out", str(out))
+    robust = _run("robustness.py", "--run", str(out / "paper_seed0"), "--eval-rollouts", "3", "--out", str(out))
+    return out, table, robust
+
+
+def _strict_json(path: Path):
+    def no_constants(name):
+        raise AssertionError(f"{path.name} contains {name}")
+
+    return json.loads(path.read_text(), parse_constant=no_constants)
+
+
+def _assert_finite(obj, where="$"):
+    """Every number finite; None allowed (undefined), NaN/inf never."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _assert_finite(v, f"{where}.{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _assert_finite(v, f"{where}[{i}]")
+    elif isinstance(obj, float):
+        assert math.isfinite(obj), where
+
+
+def _assert_axis_block(block: dict, allow_none: bool = False):
+    assert set(block) == set(AXES)
+    for a in AXES:
+        v = block[a]
+        assert (v is None and allow_none) or (isinstance(v, (int, float)) and math.isfinite(v)), (a, v)
+
+
+def test_paper_table1_files_and_json(results):
+    out, stdout, _ = results
+    for name in ("paper_table1.md", "paper_table1.json", "fig3_trajectory.png", "fig4_errors.png", "forces.png",
+                 "training_curves.png", "paper_seed0/checkpoint.msgpack", "paper_seed0/config.json"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    res = _strict_json(out / "paper_table1.json")
+    _assert_finite(res)
+    for key in ("settings", "config", "rows", "reduction_vs_L", "lrl_reduction_per_seed", "beats_paper", "paper",
+                "retune", "td3_alone", "training", "wall_s", "seeds"):
+        assert key in res, key
+    assert res["seeds"] == list(range(SEEDS))
+    assert set(res["rows"]) == {"L", "LRL", "oracle", "retuned", "td3_alone"}
+    for name, row in res["rows"].items():
+        for m in ("mse", "mse_steady"):
+            _assert_axis_block(row[m], allow_none=name == "td3_alone")
+            assert set(row[m + "_ci95"]) == set(AXES)
+        assert len(row["per_seed"]) == (1 if name == "td3_alone" else SEEDS)
+        assert 0 <= row["diverged"] <= row["num_rollouts"]
+    assert res["rows"]["td3_alone"]["mse_ci95"]["x"] is None  # one seed: no CI, None rather than NaN
+    for m in ("mse", "mse_steady"):
+        assert set(res["reduction_vs_L"]["LRL"][m]) == set(AXES)
+    assert res["paper"]["table1"]["L"] == {"x": 0.0053, "y": 0.0049, "psi": 0.0006}
+    assert round(100 * res["paper"]["reduction"]["y"]) == 71
+    st = res["settings"]
+    for key in ("model_error", "disturbance", "dt", "episode_length_s", "eval_horizon_s", "steady_window_s",
+                "actor_hidden", "critic_hidden", "gamma", "vector_steps", "updates", "num_envs", "observation"):
+        assert key in st, key
+    assert st["model_error"]["eps_mass"] == res["config"]["env"]["sim"]["plant"]["eps_mass"]
+    assert {"k1", "kv"} <= set(res["retune"]["chosen"]) and len(res["retune"]["grid"]) >= 16
+    chunks = res["config"]["num_chunks"]
+    for k in ("reward", "mse_x", "mse_y", "mse_psi"):
+        assert len(res["training"]["per_seed"][k]) == SEEDS and len(res["training"]["per_seed"][k][0]) == chunks
+    md = (out / "paper_table1.md").read_text()
+    for text in ("0.0053", "0.0049", "0.0006", "0.0024", "0.0014", "0.0002", "oracle", "retuned", "TD3 alone",
+                 "eps_mass", "gamma", "observation"):
+        assert text in md, text
+    assert "| L (nominal backstepping) |" in stdout and "wall time" in stdout
+
+
+def test_robustness_files_and_json(results):
+    out, _, stdout = results
+    for name in ("robustness.md", "robustness.json", "robustness_disturbance.png", "robustness_model_error.png",
+                 "robustness_references.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    res = _strict_json(out / "robustness.json")
+    _assert_finite(res)
+    g = res["grids"]
+    assert len(res["model_error"]) == len(g["eps"]) + 2
+    assert [r["error_mode"] for r in res["model_error"][-2:]] == ["plus", "minus"]
+    assert len(res["disturbance"]) == len(g["amp_scales"]) * len(g["freqs"])
+    assert [r["reference"] for r in res["reference"]] == g["references"]
+    for group in ("model_error", "disturbance", "reference"):
+        for r in res[group]:
+            for m in ("mse", "mse_steady"):
+                _assert_axis_block(r["ratio"][m], allow_none=True)
+            assert isinstance(r["L"]["diverged"], int) and isinstance(r["LRL"]["diverged"], int)
+    assert isinstance(res["worse"], list)
+    # the fixed-amplitude sinusoid at A = 1, f = 1 rad/s is the paper's d(t)
+    assert res["checks"]["fixed_sinusoid_vs_paper"]["max_rel_diff"] < 1e-3
+    md = (out / "robustness.md").read_text()
+    assert "Where the compensator makes things worse" in md and "LRL worse than L" in stdout
