@@ -48,10 +48,6 @@ class Command:
 
 # --- helpers shared by subcommands ------------------------------------------------------------------------------
 
-def _positive_int(name):
-    return lambda s: cli._number(s, int, {"low": 1}, name)
-
-
 def _int_list(name):
     def parse(text):
         try:
@@ -197,12 +193,12 @@ def add_sim_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"JAX batch sizes [default: {','.join(map(str, SIM_FULL['jax_n']))}]")
     p.add_argument("--numpy-n", type=_int_list("numpy-n"), default=None, metavar="N,N,...",
                    help=f"NumPy batch sizes [default: {','.join(map(str, SIM_FULL['numpy_n']))}]")
-    p.add_argument("--steps", type=_positive_int("steps"), default=None,
+    p.add_argument("--steps", type=cli.bounded(int, 1), default=None,
                    help=f"JAX steps per rollout [default: {SIM_FULL['jax_steps']}]")
-    p.add_argument("--numpy-steps", type=_positive_int("numpy-steps"), default=None,
+    p.add_argument("--numpy-steps", type=cli.bounded(int, 1), default=None,
                    help=f"NumPy steps per rollout [default: {SIM_FULL['numpy_steps']}]")
-    p.add_argument("--repeats", type=_positive_int("repeats"), default=None, help="timed runs, best kept [default: 3]")
-    p.add_argument("--seed", type=lambda s: cli._number(s, int, {"low": 0, "high": 2**31 - 1}, "seed"), default=0)
+    p.add_argument("--repeats", type=cli.bounded(int, 1), default=None, help="timed runs, best kept [default: 3]")
+    p.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1), default=0)
 
 
 def run_sim(args: argparse.Namespace) -> int:

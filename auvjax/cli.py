@@ -43,17 +43,18 @@ def config_fields(cfg, prefix=()):
 
 
 def _describe_range(meta) -> str:
+    fmt = lambda v: str(v) if isinstance(v, int) else f"{v:g}"
     low, high = meta.get("low"), meta.get("high")
     if low is not None and high is not None:
-        return f"between {low:g} and {high:g}"
+        return f"between {fmt(low)} and {fmt(high)}"
     if low is not None:
-        return f">= {low:g}"
+        return f">= {fmt(low)}"
     if high is not None:
-        return f"<= {high:g}"
+        return f"<= {fmt(high)}"
     return "a number"
 
 
-def _number(text: str, kind, meta, name):
+def _number(text: str, kind, meta):
     try:
         value = kind(text)
     except ValueError:
@@ -67,7 +68,12 @@ def _number(text: str, kind, meta, name):
     return value
 
 
-def _parser_for(default, meta, name):
+def bounded(kind, low=None, high=None):
+    """An argparse `type` accepting an int or float (`kind`) within [low, high], with a one-line error."""
+    return lambda text: _number(text, kind, {"low": low, "high": high})
+
+
+def _parser_for(default, meta):
     if isinstance(default, bool):
         def parse_bool(text):
             if text.lower() in ("1", "true", "yes", "on"):
@@ -78,14 +84,14 @@ def _parser_for(default, meta, name):
         return parse_bool
     if isinstance(default, (int, float)):
         kind = type(default)
-        return lambda text: _number(text, kind, meta, name)
+        return lambda text: _number(text, kind, meta)
     if isinstance(default, tuple):
         n = len(default)
         kind = int if all(isinstance(v, int) and not isinstance(v, bool) for v in default) else float
 
         def parse_tuple(text):
             parts = [p for p in text.split(",") if p.strip()]
-            values = tuple(_number(p.strip(), kind, meta, name) for p in parts)
+            values = tuple(_number(p.strip(), kind, meta) for p in parts)
             if meta.get("any_length"):
                 return values
             if len(values) == 1:
@@ -109,7 +115,7 @@ def add_config_flags(parser: argparse.ArgumentParser, cfg, skip=()) -> None:
             if isinstance(default, tuple) else default
         kind = "static" if not meta.get("pytree_node", True) else "traced"
         parser.add_argument(flag_name(f.name), dest="cfg__" + "__".join(path), default=None,
-                            type=_parser_for(default, meta, f.name), choices=meta.get("choices"),
+                            type=_parser_for(default, meta), choices=meta.get("choices"),
                             metavar=None if meta.get("choices") else f.name.upper(),
                             help=f"{meta.get('help', '')} [{kind}; default: {shown}]")
 

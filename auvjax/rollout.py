@@ -114,11 +114,11 @@ def main(argv=None) -> int:
     parser = cli.ArgumentParser(prog="python -m auvjax.rollout", description=__doc__.splitlines()[0])
     base = cl.SimConfig()
     cli.add_config_flags(parser, base)
-    parser.add_argument("--model-error", type=lambda s: cli._number(s, float, {"low": 0.0, "high": 0.9}, "eps"),
+    parser.add_argument("--model-error", type=cli.bounded(float, 0.0, 0.9),
                         default=None, metavar="EPS", help="set both --eps-mass and --eps-damp to EPS (0 <= EPS <= 0.9)")
-    parser.add_argument("--num-rollouts", type=lambda s: cli._number(s, int, {"low": 1, "high": 1 << 22}, "n"),
+    parser.add_argument("--num-rollouts", type=cli.bounded(int, 1, 1 << 22),
                         default=256, metavar="N", help="randomised rollouts (1 to 4194304) [default: 256]")
-    parser.add_argument("--seed", type=lambda s: cli._number(s, int, {"low": 0, "high": 2**31 - 1}, "seed"),
+    parser.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1),
                         default=0, help="PRNG seed [default: 0]")
     parser.add_argument("--out", default="runs/rollout", help="output folder [default: runs/rollout]")
     args = parser.parse_args(argv)

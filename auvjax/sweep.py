@@ -53,7 +53,9 @@ overrides it); a population that does not fit is refused with exit 2 and a sugge
 kept between chunks (each chunk donates its input state); XLA's temporaries within a chunk come on top.
 
 Outputs (`--out DIR`): members.csv and members.json (one row per member: swept values, seed, held-out per-axis MSE
-and steady MSE of L and LRL, reduction, diverged counts, training summary), curves.jsonl (per chunk, per member),
+and steady MSE of L and LRL, reduction, diverged counts, last-chunk training reward, training divergences, and
+train_seconds_per_member = its program's wall time, compilation included, over its members), curves.jsonl (per
+chunk, per member),
 actors.msgpack (every member's final actor parameters), best_config.json and an identical config.json (so
 `checkpoint.load_config(DIR, TrainConfig())` rebuilds the best member's config), best/ (config.json, the best
 member's final state as checkpoint.msgpack without the replay buffer, eval.json: `checkpoint.load_policy(DIR/best)`
@@ -693,8 +695,9 @@ def plot_reduction(rows: list[dict], names: list[str], path: Path) -> None:
             ax.set_xscale("log")
         ax.axhline(0.0, color="k", lw=0.6)
         ax.set_xlabel(label)
-        ax.set_ylabel("MSE reduction L -> LRL [%] (mean of x, y, psi)")
         ax.legend(fontsize=8)
+    axes[0][0].set_ylabel("MSE reduction [%]")
+    fig.suptitle("held-out MSE reduction L -> LRL (mean of x, y, psi) per member", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -80,7 +80,7 @@ def parse(argv):
     parser = cli.ArgumentParser(prog="python -m auvjax.train", description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
                         help=f"starting configuration that the other flags modify [default: {DEFAULT_PRESET}]")
-    parser.add_argument("--seed", type=lambda s: cli._number(s, int, {"low": 0, "high": 2**31 - 1}, "seed"),
+    parser.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1),
                         default=0, help="PRNG seed (0 to 2147483647) [default: 0]")
     parser.add_argument("--out", default=None, help="output folder [default: runs/<preset>-<seed>-<time>]")
     parser.add_argument("--resume", default=None, metavar="DIR",

@@ -8,14 +8,14 @@ paper_table1.py writes); without it one paper-preset seed (tiny preset with --ti
   * model error eps_mass = eps_damp = eps for eps in EPS (error_mode uniform), and the signed corners
     (error_mode plus / minus) at the training eps;
   * a disturbance amplitude x frequency grid: the paper's d(t) = [200 sin t, 600 cos t, 10 sin t + 10 cos t] with
-    its amplitudes scaled by A and its frequency 1 rad/s replaced by f (see `fixed_sinusoid`);
+    its amplitudes scaled by A and its frequency 1 rad/s replaced by f: the deterministic `sinusoid` component
+    (sin_random=False, sin_amp = A x PAPER_AMP, sin_phase = PAPER_PHASE, sin_freq_low = sin_freq_high = f);
   * unseen references (tangent-circle, lemniscate, line) besides the training circle,
 and `robustness.md`/`.json` and heat maps are written to --out.
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import sys
@@ -30,7 +30,6 @@ import numpy as np  # noqa: E402
 from common import (command_line, common_ratio, grid_rollouts, ratio_str, split_cells, stack_keys,  # noqa: E402
                     write_json)
 
-from auvjax import rollout  # noqa: E402
 from auvjax.checkpoint import load_policy  # noqa: E402
 from auvjax.evaluation import compensator, eval_key, eval_sim  # noqa: E402
 from auvjax.metrics import AXES, summarize  # noqa: E402
@@ -62,38 +61,6 @@ def parse(argv) -> argparse.Namespace:
     if args.run and not (Path(args.run) / "checkpoint.msgpack").exists():
         p.error(f"argument --run: no checkpoint.msgpack in {args.run}")
     return args
-
-
-@contextlib.contextmanager
-def fixed_sinusoid():
-    """Within this block, rollouts built by `auvjax.rollout.make_rollout` get a deterministic sinusoid disturbance.
-
-    The stock `sinusoid` component draws each rollout's amplitude from U(0, sin_amp) and its phase from
-    U(0, 2 pi). This wraps `auvjax.rollout.draw_batch` (which make_rollout calls while it is traced) so that,
-    after the usual draw, amplitude := cfg.disturbance.sin_amp and phase := PAPER_PHASE. With sin_amp = A x PAPER_AMP
-    and sin_freq_low = sin_freq_high = f the force is A [200 sin ft, 600 cos ft, 10 sin ft + 10 cos ft]: the
-    paper's d(t) with its amplitudes scaled by A and 1 rad/s replaced by f (A = f = 1 is the `paper` component;
-    the report checks it). Yields a list that records each use, so a caller can tell the wrapper was reached.
-    """
-    original = rollout.draw_batch
-    used = []
-
-    def draw(key, cfg, num_rollouts, t0=0.0):
-        scen, state, step_keys = original(key, cfg, num_rollouts, t0)
-        if "sinusoid" in cfg.disturbance.components:
-            d = scen.disturbance
-            amp = jnp.asarray(cfg.disturbance.sin_amp, d.sin_amp.dtype)
-            phase = jnp.asarray(PAPER_PHASE, d.sin_phase.dtype)
-            scen = scen.replace(disturbance=d.replace(sin_amp=jnp.broadcast_to(amp[:, None], d.sin_amp.shape),
-                                                      sin_phase=jnp.broadcast_to(phase[:, None], d.sin_phase.shape)))
-            used.append(num_rollouts)
-        return scen, state, step_keys
-
-    rollout.draw_batch = draw
-    try:
-        yield used
-    finally:
-        rollout.draw_batch = original
 
 
 class Evaluator:
@@ -145,20 +112,22 @@ def model_error_rows(ev: Evaluator) -> list[dict]:
 
 
 def disturbance_rows(ev: Evaluator) -> list[dict]:
-    """Amplitude scale x frequency grid of the paper-shaped sinusoidal disturbance (paper component off)."""
+    """Amplitude scale x frequency grid of the paper-shaped sinusoidal disturbance (paper component off).
+
+    The `sinusoid` component with sin_random=False: every rollout gets exactly amplitude A x PAPER_AMP and phase
+    PAPER_PHASE, and sin_freq_low = sin_freq_high = f fixes the frequency, so the force is
+    A [200 sin ft, 600 cos ft, 10 sin ft + 10 cos ft] (A = f = 1 is the `paper` component; the report checks it).
+    """
     sim, dist = ev.sim, ev.sim.disturbance
     pairs = [(a, f) for a in AMP_SCALES for f in FREQS]
     paper_amp = jnp.asarray(PAPER_AMP, jnp.float32)
+    fixed = dist.replace(disturbance="sinusoid", sin_random=False, sin_phase=PAPER_PHASE)
 
     def sim_of(c):
-        return sim.replace(disturbance=dist.replace(disturbance="sinusoid", sin_amp=c["amp"] * paper_amp,
-                                                    sin_freq_low=c["freq"], sin_freq_high=c["freq"]))
+        return sim.replace(disturbance=fixed.replace(sin_amp=c["amp"] * paper_amp, sin_freq_low=c["freq"],
+                                                     sin_freq_high=c["freq"]))
 
-    with fixed_sinusoid() as used:
-        res = ev.grid(sim_of, {"amp": [a for a, _ in pairs], "freq": [f for _, f in pairs]})
-    if not used:
-        raise RuntimeError("auvjax.rollout.make_rollout no longer calls rollout.draw_batch: the fixed-amplitude "
-                           "sinusoid was not applied; update fixed_sinusoid()")
+    res = ev.grid(sim_of, {"amp": [a for a, _ in pairs], "freq": [f for _, f in pairs]})
     return [dict(r, label=f"A {a:g}, f {f:g} rad/s", amp_scale=a, freq=f) for (a, f), r in zip(pairs, res)]
 
 
@@ -304,13 +273,13 @@ def markdown(res: dict) -> str:
               "disturbance is deterministic, so all rollouts of those rows are identical.", ""]
     lines += table(res["model_error"])
     lines += ["", "## Disturbance amplitude x frequency", "",
-              "What was run: the paper component off, the `sinusoid` component on with sin_freq_low = sin_freq_high "
-              "= f, and (by `fixed_sinusoid()`, which wraps `auvjax.rollout.draw_batch`) the per-rollout amplitude "
-              "fixed to "
-              f"A x {tuple(round(v, 2) for v in PAPER_AMP)} (N, N, N m) and the phases fixed to (0, pi/2, pi/4), so "
-              "the force is A [200 sin ft, 600 cos ft, 10 sin ft + 10 cos ft], i.e. the paper's d(t) with its "
-              "amplitudes scaled by A and its 1 rad/s replaced by f. (The stock `sinusoid` component would draw "
-              "amplitude U(0, sin_amp) and a random phase per rollout.) Model error and reference as in training. "
+              "What was run: the paper component off, the `sinusoid` component on and deterministic "
+              "(sin_random = false: every rollout gets exactly sin_amp and sin_phase) with sin_amp = "
+              f"A x {tuple(round(v, 2) for v in PAPER_AMP)} (N, N, N m), sin_phase = (0, pi/2, pi/4) and "
+              "sin_freq_low = sin_freq_high = f, so the force is A [200 sin ft, 600 cos ft, 10 sin ft + 10 cos ft], "
+              "i.e. the paper's d(t) with its amplitudes scaled by A and its 1 rad/s replaced by f. (With the "
+              "default sin_random = true the component would draw amplitude U(0, sin_amp) and a random phase per "
+              "rollout.) Model error and reference as in training. "
               "Check: the cell A = 1, f = 1 against the `paper` component (training reference row) gives max "
               "relative MSE difference " + ("n/a" if ck["max_rel_diff"] is None else f"{ck['max_rel_diff']:.1e}")
               + " over L and LRL and the three axes (float32 rounding of sin(ft + pi/2) against cos(ft), amplified "
