@@ -73,7 +73,8 @@ def bounded(kind, low=None, high=None):
     return lambda text: _number(text, kind, {"low": low, "high": high})
 
 
-def _parser_for(default, meta):
+def value_parser(default, meta):
+    """The argparse `type` for a config field with this default and metadata (bounds, choices, tuple length)."""
     if isinstance(default, bool):
         def parse_bool(text):
             if text.lower() in ("1", "true", "yes", "on"):
@@ -115,7 +116,7 @@ def add_config_flags(parser: argparse.ArgumentParser, cfg, skip=()) -> None:
             if isinstance(default, tuple) else default
         kind = "static" if not meta.get("pytree_node", True) else "traced"
         parser.add_argument(flag_name(f.name), dest="cfg__" + "__".join(path), default=None,
-                            type=_parser_for(default, meta), choices=meta.get("choices"),
+                            type=value_parser(default, meta), choices=meta.get("choices"),
                             metavar=None if meta.get("choices") else f.name.upper(),
                             help=f"{meta.get('help', '')} [{kind}; default: {shown}]")
 

@@ -197,7 +197,7 @@ class Fields:
         meta = dict(f.metadata)
         if isinstance(default, tuple) and name.endswith("hidden"):
             meta["any_length"] = True
-        parse = cli._parser_for(default, meta, name)
+        parse = cli.value_parser(default, meta)
         text = str(text).strip()
         try:
             value = parse(text.replace("/", ",") if isinstance(default, tuple) else text)
@@ -838,19 +838,19 @@ def build_parser(base: TrainConfig) -> cli.ArgumentParser:
                    help="grid over a traced field (repeatable: Cartesian product); tuples as a/b/c")
     p.add_argument("--random", action="append", default=[], metavar="NAME=DIST:LOW:HIGH",
                    help="random search over a traced field: uniform, loguniform or choice:V1:V2:...")
-    p.add_argument("--num-samples", type=lambda s: cli._number(s, int, {"low": 1, "high": 10**6}, "n"), default=None,
+    p.add_argument("--num-samples", type=cli.bounded(int, 1, 10**6), default=None,
                    metavar="N", help="random samples (each combined with every grid point) [default: 1]")
     p.add_argument("--static-grid", action="append", default=[], metavar="NAME=V1,V2",
                    help="grid over a static field: an outer loop over separately compiled programs")
     p.add_argument("--seeds", default=None, metavar="N|S1,S2",
                    help="training seeds per setting: a count (from --seed) or a list [default: 1]")
-    p.add_argument("--seed", type=lambda s: cli._number(s, int, {"low": 0, "high": 2**31 - 1}, "seed"), default=None,
+    p.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1), default=None,
                    help="first seed when --seeds is a count [default: 0]")
-    p.add_argument("--sample-seed", type=lambda s: cli._number(s, int, {"low": 0, "high": 2**63 - 1}, "seed"),
+    p.add_argument("--sample-seed", type=cli.bounded(int, 0, 2**63 - 1),
                    default=None, help="seed of the random-search draws [default: 0]")
-    p.add_argument("--members-per-program", type=lambda s: cli._number(s, int, {"low": 1, "high": 10**7}, "k"),
+    p.add_argument("--members-per-program", type=cli.bounded(int, 1, 10**7),
                    default=None, metavar="K", help="at most K members per compiled program [default: all]")
-    p.add_argument("--max-memory-gb", type=lambda s: cli._number(s, float, {"low": 0.0}, "gb"), default=None,
+    p.add_argument("--max-memory-gb", type=cli.bounded(float, 0.0), default=None,
                    metavar="GB", help="memory assumed available (per device on accelerators, per host on CPU)")
     p.add_argument("--select", choices=SELECT, default=None,
                    help="best-member criterion: mean reduction of whole-horizon (mse) or steady MSE [default: mse]")

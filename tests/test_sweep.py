@@ -1,0 +1,220 @@
+"""Sweeps: a vmapped member equals the member trained alone, sharded == unsharded, expansion, refusals, outputs.
+
+Floating point: a member trained inside the vmapped population is not bit-identical to the same config trained
+alone, nor is a 4-device run to a 1-device run. XLA:CPU compiles the batched (or per-device, smaller) program
+with different fusion/vectorisation, which moves single TD3 updates by ~1 ulp (even the nominal-law evaluation
+rollouts, which involve no training, move by ~1e-7 relative); over the tiny run the final parameters agree to
+~1e-7. The tests therefore compare to a tolerance of 1e-5.
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import serialization
+
+from auvjax import checkpoint, sweep
+from auvjax.evaluation import compare, eval_key
+from auvjax.metrics import AXES
+from auvjax.trainer import TrainConfig, make_trainer
+
+ROOT = Path(__file__).resolve().parents[1]
+TOL = 1e-5
+SPEC = {"preset": "tiny", "grid": {"actor_lr": [1e-3, 5e-3]}, "seeds": 2}
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def _close(a, b, tol=TOL):
+    if a is None or b is None:
+        return a is None and b is None
+    return abs(a - b) <= tol * max(1.0, abs(a), abs(b))
+
+
+@pytest.fixture(scope="module")
+def spec_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("spec") / "sweep.json"
+    path.write_text(json.dumps(SPEC))
+    return path
+
+
+@pytest.fixture(scope="module", autouse=True)
+def sharded(spec_file, tmp_path_factory):
+    """The CLI on a forced 4-device CPU mesh, started first so it compiles while the other tests run."""
+    out = tmp_path_factory.mktemp("sharded") / "sweep"
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()  # keep conftest's
+    env = dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "auvjax.sweep", "--spec", str(spec_file), "--out", str(out),
+                             "--no-progress"], cwd=out.parent, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    state = {"proc": proc, "out": out, "result": None}
+
+    def wait():
+        if state["result"] is None:
+            stdout, stderr = proc.communicate(timeout=600)
+            state["result"] = (proc.returncode, stdout, stderr)
+        return state["result"]
+
+    state["wait"] = wait
+    yield state
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+
+
+@pytest.fixture(scope="module")
+def unsharded(spec_file, tmp_path_factory):
+    """The same sweep in this process (one CPU device), outputs written too."""
+    spec, members, _, _ = sweep.parse(["--spec", str(spec_file)])
+    out = tmp_path_factory.mktemp("unsharded")
+    result = sweep.run_sweep(spec, members, out, progress=False, plot=False)
+    return spec, members, result, out
+
+
+def test_grid_and_random_expansion_is_reproducible(tiny_cfg):
+    spec = sweep.SweepSpec(preset="tiny", grid={"gamma": [0.9, 0.95], "q_weight": [(1.0, 1.0, 1.0), (2.0, 2.0, 1.0)]},
+                           random={"critic_lr": sweep.Distribution("loguniform", 1e-4, 1e-2),
+                                   "sin_amp": sweep.Distribution("uniform", (50.0, 150.0, 5.0), (200.0, 600.0, 20.0))},
+                           num_samples=3, seeds=(0, 1), sample_seed=7)
+    members = sweep.expand(spec, tiny_cfg)
+    assert len(members) == 2 * 2 * 3 * 2
+    assert [m.seed for m in members[:4]] == [0, 1, 0, 1] and members[0].setting == members[1].setting
+    q1, q2 = (1.0, 1.0, 1.0), (2.0, 2.0, 1.0)  # grid product, last name fastest; 3 samples x 2 seeds each
+    assert [(m.values["gamma"], m.values["q_weight"]) for m in members[::6]] == [(0.9, q1), (0.9, q2), (0.95, q1),
+                                                                                 (0.95, q2)]
+    again = sweep.expand(spec, tiny_cfg)
+    assert [m.values for m in again] == [m.values for m in members] and [m.cfg for m in again] == [m.cfg for m in members]
+    other = sweep.expand(sweep.SweepSpec(**{**spec.__dict__, "sample_seed": 8}), tiny_cfg)
+    assert [m.values["critic_lr"] for m in other] != [m.values["critic_lr"] for m in members]
+    for m in members:
+        assert 1e-4 <= m.values["critic_lr"] <= 1e-2 and m.cfg.td3.critic_lr == m.values["critic_lr"]
+        amp = m.values["sin_amp"]
+        assert 50 <= amp[0] <= 200 and 150 <= amp[1] <= 600 and 5 <= amp[2] <= 20
+        assert m.cfg.env.sim.disturbance.sin_amp == amp and m.cfg.env.q_weight == m.values["q_weight"]
+        assert m.cfg.td3.actor_hidden == tiny_cfg.td3.actor_hidden
+    # The same through the flags: parsing twice gives the same population.
+    argv = ["--preset", "tiny", "--grid", "gamma=0.9,0.95", "--random", "xi=uniform:0.001:0.01", "--num-samples",
+            "2", "--seeds", "2", "--static-grid", "batch_size=8,16"]
+    a, b = sweep.parse(argv)[1], sweep.parse(argv)[1]
+    assert [(m.values, m.seed, m.group) for m in a] == [(m.values, m.seed, m.group) for m in b]
+    assert len(a) == 2 * 2 * 2 * 2 and len(sweep.programs(a)) == 2
+    assert {m.cfg.td3.batch_size for m in a} == {8, 16}
+
+
+def test_stack_and_unstack_configs(tiny_cfg):
+    cfgs = [tiny_cfg.replace(td3=tiny_cfg.td3.replace(actor_lr=lr)) for lr in (1e-3, 2e-3)]
+    stacked = sweep.stack_configs(cfgs)
+    assert stacked.td3.actor_lr.shape == (2,) and stacked.num_envs == tiny_cfg.num_envs
+    back = sweep.unstack_config(stacked, 1)
+    assert type(back.td3.actor_lr) is float and isinstance(back.env.q_weight, tuple)
+    assert np.float32(back.td3.actor_lr) == np.float32(2e-3) and back.td3.actor_hidden == (16, 16)
+    json.dumps(checkpoint.config_to_dict(back))
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--grid", "batch_size=8,16"], ["--grid", "static", "--static-grid"]),
+    (["--random", "num_envs=uniform:2:8"], ["--random", "static"]),
+    (["--grid", "actr_lr=1e-3"], ["unknown", "actor_lr"]),
+    (["--grid", "actor_lr=2"], ["--grid", "actor_lr"]),
+    (["--static-grid", "gamma=0.9"], ["--static-grid", "traced"]),
+])
+def test_bad_sweeps_exit_2_with_one_line(argv, words, capsys):
+    with pytest.raises(SystemExit) as exc:
+        sweep.main(["--preset", "tiny", "--dry-run", *argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("python -m auvjax.sweep: error:"), err
+    for w in words:
+        assert w in err
+
+
+def test_memory_estimate_and_refusal(tiny_cfg, capsys):
+    mem = sweep.member_memory(tiny_cfg)
+    assert mem["buffer"] == tiny_cfg.buffer_size * (2 * 11 + 3 + 2) * 4
+    assert 0 < mem["state"] < mem["buffer"]
+    with pytest.raises(SystemExit) as exc:
+        sweep.main(["--preset", "tiny", "--seeds", "4", "--max-memory-gb", "0.0001", "--dry-run"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--buffer-size" in err and "0.0001 GB" in err, err
+    with pytest.raises(SystemExit) as exc:  # two members would not fit, one would: suggest fewer per program
+        sweep.main(["--preset", "tiny", "--seeds", "8", "--max-memory-gb", str(1.5 * mem["total"] / 1e9),
+                    "--dry-run"])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and "--members-per-program 1 " in err, err
+
+
+def test_population_member_equals_member_trained_alone(unsharded, tiny_cfg):
+    spec, members, result, _ = unsharded
+    assert len(result.rows) == 4 and [r["member"] for r in result.rows] == [0, 1, 2, 3]
+    m = members[3]
+    assert m.values == {"actor_lr": 5e-3} and m.seed == 1 and m.cfg == tiny_cfg.replace(
+        td3=tiny_cfg.td3.replace(actor_lr=5e-3))
+    tr = make_trainer(m.cfg)
+    state = jax.jit(tr.init)(jax.random.key(m.seed), m.cfg)
+    chunk = jax.jit(tr.chunk)
+    for _ in range(m.cfg.num_chunks):
+        state, _ = chunk(state, m.cfg)
+    for x, y in zip(_leaves(state.agent.actor_params), _leaves(result.actors[3])):
+        np.testing.assert_allclose(y, x, rtol=TOL, atol=TOL)
+    # The vmapped held-out evaluation equals evaluation.compare on the member's own config and key.
+    ref = compare(m.cfg.env, m.cfg.td3, state.agent.actor_params, eval_key(m.seed), m.cfg.eval_rollouts,
+                  m.cfg.eval_horizon)
+    got = result.evals[3]
+    for ctrl in ("L", "LRL"):
+        assert got[ctrl]["diverged"] == ref[ctrl]["diverged"]
+        for name in ("mse", "mse_steady"):
+            for a in AXES:
+                assert _close(got[ctrl][name][a], ref[ctrl][name][a]), (ctrl, name, a)
+
+
+def test_sharded_4_devices_equals_unsharded(sharded, unsharded):
+    code, stdout, stderr = sharded["wait"]()
+    assert code == 0, stderr
+    assert "on 4 device(s)" in stderr
+    _, _, result, _ = unsharded
+    rows = json.loads((sharded["out"] / "members.json").read_text())
+    assert len(rows) == 4  # no padding members in the outputs
+    for got, ref in zip(rows, result.rows):
+        assert (got["member"], got["seed"], got["actor_lr"]) == (ref["member"], ref["seed"], ref["actor_lr"])
+        for k, v in ref.items():
+            if k.startswith(("L_", "LRL_", "red_")) or k in ("score", "train_reward"):
+                assert _close(got[k], v), (k, got[k], v)
+    actors = serialization.msgpack_restore((sharded["out"] / "actors.msgpack").read_bytes())
+    for i in range(4):
+        for x, y in zip(_leaves(actors[str(i)]), _leaves(result.actors[i])):
+            np.testing.assert_allclose(x, y, rtol=TOL, atol=TOL)
+
+
+def test_cli_writes_outputs_and_loadable_best_config(sharded, unsharded):
+    code, stdout, stderr = sharded["wait"]()
+    assert code == 0, stderr
+    out = sharded["out"]
+    for name in ("members.csv", "members.json", "curves.jsonl", "best_config.json", "config.json", "actors.msgpack",
+                 "reduction.png", "sweep.json", "best/config.json", "best/checkpoint.msgpack", "best/eval.json"):
+        assert (out / name).exists(), name
+    csv_lines = (out / "members.csv").read_text().splitlines()
+    assert len(csv_lines) == 5 and csv_lines[0].startswith("member,setting,group,seed,actor_lr,score")
+    curves = [json.loads(line) for line in (out / "curves.jsonl").read_text().splitlines()]
+    assert len(curves) == 4 * 2 and {c["member"] for c in curves} == {0, 1, 2, 3}
+    assert {"reward", "critic_loss", "mse_x", "chunk", "vector_steps"} <= set(curves[0])
+    _, members, result, _ = unsharded
+    best = json.loads((out / "members.json").read_text())[result.best["member"]]
+    assert "best member" in stdout and f"best member {best['member']} " in stdout
+    cfg = checkpoint.load_config(out, TrainConfig())
+    assert cfg == members[best["member"]].cfg
+    assert json.loads((out / "best_config.json").read_text()) == json.loads((out / "config.json").read_text())
+    policy = checkpoint.load_policy(out / "best")
+    assert policy.config == cfg
+    actors = serialization.msgpack_restore((out / "actors.msgpack").read_bytes())
+    for x, y in zip(_leaves(policy.actor_params), _leaves(actors[str(best["member"])])):
+        np.testing.assert_array_equal(x, y)
+    a = jax.jit(policy.act)(jnp.zeros((2, 11)))
+    assert a.shape == (2, 3)
