@@ -1,7 +1,6 @@
 """Config building blocks: fields that carry help text, a static/traced split and bounds for the CLI."""
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, Sequence
 
 from flax import struct
@@ -25,7 +24,3 @@ def field(
     meta = {"help": help, "choices": tuple(choices) if choices else None, "low": low, "high": high, "flag": flag}
     return struct.field(pytree_node=not static, default=default, metadata=meta)
 
-
-def static_fields(cfg) -> dict[str, Any]:
-    """The static (shape- and loop-defining) fields of a config dataclass, by name."""
-    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if not f.metadata.get("pytree_node", True)}
