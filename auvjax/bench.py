@@ -283,6 +283,21 @@ def _update_program(td3_cfg, obs_dim: int, num_updates: int):
     return jax.jit(fill), jax.jit(many), jax.jit(single)
 
 
+def update_matmul_flops(td3_cfg, obs_dim: int, act_dim: int) -> float:
+    """Matmul FLOPs of one TD3 update, averaged over the policy delay (backward passes counted as 2x forward).
+
+    Critic step: target actor and twin target critics forward, twin critics forward and backward.
+    Actor step (every `policy_delay`): actor forward and backward, Q1 forward and its input gradient.
+    """
+    def macs(widths):
+        return sum(a * b for a, b in zip(widths[:-1], widths[1:]))
+
+    q = macs([obs_dim + act_dim, *td3_cfg.critic_hidden, 1])
+    pi = macs([obs_dim, *td3_cfg.actor_hidden, act_dim])
+    per_sample = pi + 2 * q + 2 * q * 3 + (3 * pi + 2 * q) / td3_cfg.policy_delay
+    return 2.0 * td3_cfg.batch_size * per_sample
+
+
 def _matmul_chain(batch: int, widths: list[int], repeats: int):
     """A jitted scan of plain matmul chains batch x w0 -> w1 -> ...; returns (fn, flops per call)."""
     def chain(x, ws):
@@ -340,10 +355,14 @@ def bench_train(args) -> int:
           enumerate(zip(widths[:-1], widths[1:]))]
     jax.block_until_ready(mm(x, ws))
     mm_s = min(_timed(mm, x, ws)[1] for _ in range(3))
+    mm_flops = update_matmul_flops(big, obs_dim, 3)
     report["td3_256x256_batch256"] = {
-        "updates_per_s": n_upd / upd_s, "flops_per_update": flops, "update_gflops": flops * n_upd / upd_s / 1e9,
+        "updates_per_s": n_upd / upd_s, "flops_per_update": mm_flops, "update_gflops": mm_flops * n_upd / upd_s / 1e9,
+        "xla_cost_analysis_flops_per_update": flops,
         "matmul_chain_gflops": mm_flops_per_call / mm_s / 1e9,
-        "note": "FLOPs of one update from XLA cost analysis; the matmul chain has the critic's layer shapes"}
+        "note": "flops_per_update counts the update's matmuls (update_matmul_flops); XLA's cost analysis counts "
+                "both branches of the delayed-actor lax.cond and elementwise work, so it is an upper bound; the "
+                "matmul chain has the critic's layer shapes"}
     # 3. time to quality: wall seconds (compile included) until held-out steady MSE beats the paper's reductions
     report["time_to_quality"] = time_to_quality(cfg, n_eval=16 if args.quick else 64)
     out = Path(args.out or "runs/bench/train.json")
