@@ -1,4 +1,5 @@
-"""The scanned TD3 trainer: `make_trainer(cfg)` gives pure `init`, `chunk` and `train` functions.
+"""The scanned TD3 trainer: `make_trainer(cfg)` gives pure `init`, `chunk` and `train` functions;
+`make_train(cfg)` the pure `train(key)` of one config.
 
 All of training is `jax.lax.scan`: a chunk is one jitted scan over many vector steps (reset at episode
 boundaries, act, step N vmapped environments, add to the replay buffer, `updates_per_step` TD3 updates);
@@ -194,3 +195,9 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         return jax.lax.scan(lambda s, _: chunk(s, c), ts, None, length=cfg.num_chunks)
 
     return Trainer(init, chunk, train)
+
+
+def make_train(cfg: TrainConfig):
+    """A pure `train(key) -> (final TrainState, per-chunk metrics)` for one fixed config (purejaxrl style)."""
+    trainer = make_trainer(cfg)
+    return lambda key: trainer.train(key, cfg)

@@ -129,3 +129,12 @@ def test_cli_bad_flags_exit_2_with_one_line(args, flag, tmp_path):
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and flag in lines[0], done.stderr
+
+
+def test_make_train_is_the_scanned_train(tiny_cfg, jitted):
+    from auvjax.trainer import make_train
+
+    a, _ = jax.jit(make_train(tiny_cfg))(jax.random.key(7))
+    b, _ = jitted[2](jax.random.key(7), tiny_cfg)
+    for x, y in zip(_leaves(a.agent.actor_params), _leaves(b.agent.actor_params)):
+        np.testing.assert_array_equal(x, y)
