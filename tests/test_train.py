@@ -136,5 +136,9 @@ def test_make_train_is_the_scanned_train(tiny_cfg, jitted):
 
     a, _ = jax.jit(make_train(tiny_cfg))(jax.random.key(7))
     b, _ = jitted[2](jax.random.key(7), tiny_cfg)
-    for x, y in zip(_leaves(a.agent.actor_params), _leaves(b.agent.actor_params)):
-        np.testing.assert_array_equal(x, y)
+    c, _ = jitted[2](jax.random.key(8), tiny_cfg)
+    # make_train closes over the config, so XLA folds its values as constants: the same computation up to float
+    # rounding (~1e-7), not bit for bit; another seed differs by far more
+    for x, y, z in zip(_leaves(a.agent.actor_params), _leaves(b.agent.actor_params), _leaves(c.agent.actor_params)):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+        assert np.max(np.abs(x - z)) > 1e-4
