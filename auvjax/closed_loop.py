@@ -13,7 +13,7 @@ from auvjax import disturbances as dist
 from auvjax.config import field
 from auvjax.controller import ControllerConfig, Tracking, backstepping, virtual_control
 from auvjax.disturbances import DisturbanceConfig, DisturbanceParams, DisturbanceState
-from auvjax.dynamics import AUVParams, column, columns
+from auvjax.dynamics import AUVParams, column, columns, rotate_T
 from auvjax.plant import PlantConfig, PlantState, nominal_params, plant_step, saturate, true_params
 from auvjax.references import ReferenceConfig, reference
 
@@ -102,10 +102,8 @@ def initial_state(cfg: SimConfig, scen: Scenario, dstate: DisturbanceState, offs
     if cfg.start == "origin":
         eta, nu = zeros, zeros
     else:
-        eta_d, eta_d_dot, _ = reference(scen.t0, cfg.reference)
-        c, s = jnp.cos(eta_d[2]), jnp.sin(eta_d[2])
-        eta = eta_d
-        nu = jnp.stack([c * eta_d_dot[0] + s * eta_d_dot[1], -s * eta_d_dot[0] + c * eta_d_dot[1], eta_d_dot[2]])
+        eta, eta_d_dot, _ = reference(scen.t0, cfg.reference)
+        nu = rotate_T(jnp.cos(eta[2]), jnp.sin(eta[2]), eta_d_dot)
     if offset is not None:
         eta = eta + offset
     return LoopState(PlantState(eta, nu, zeros), zeros, dstate, zeros, jnp.asarray(False))

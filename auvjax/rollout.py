@@ -138,7 +138,6 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary["config"] = config_to_dict(cfg)
-    summary["num_rollouts"] = args.num_rollouts
     summary["seed"] = args.seed
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
     print(format_table({cfg.controller.controller: summary}))

@@ -74,13 +74,6 @@ def across_seeds(per_seed: list[dict]) -> dict:
     return out
 
 
-def reduction_vs(base: dict, row: dict) -> dict:
-    """1 - row / base per axis for mse and mse_steady (None where undefined)."""
-    return {name: {a: (1.0 - row[name][a] / base[name][a])
-                   if row[name][a] is not None and base[name][a] not in (None, 0.0) else None for a in AXES}
-            for name in METRICS}
-
-
 def common_ratio(base: tuple, learned: tuple) -> dict:
     """Ratio of means learned / base per axis over the rollouts where NEITHER diverged, for mse and mse_steady.
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import (PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, fmt, grid_rollouts,  # noqa: E402
-                    pct, reduction_vs, stack_keys, summarize_cells, write_json)
+                    pct, stack_keys, summarize_cells, write_json)
 
 from auvjax import checkpoint  # noqa: E402
 from auvjax.env import obs_dim  # noqa: E402
@@ -434,7 +434,7 @@ def main(argv=None) -> int:
     wall["eval"] = eval_s
     wall["total"] = time.perf_counter() - t_all
 
-    red = {name: reduction_vs(rows["L"], row) for name, row in rows.items() if name != "L"}
+    red = {name: reduction(rows["L"], row) for name, row in rows.items() if name != "L"}
     lrl_ps = {}
     for m in ("mse", "mse_steady"):
         lrl_ps[m] = {}
