@@ -2,8 +2,10 @@
 
 `sim` measures closed-loop env-steps/s (rollouts x steps / wall seconds, best of several runs after a warm-up
 compile) of `rollout.make_rollout` on the paper case (paper disturbance, start on the reference, dt 0.1, float32,
-reduced metrics) at several batch sizes N, and of the plain NumPy loop in `experiments/numpy_reference.py` on the
-same closed loop; it checks that one NumPy and one JAX trajectory agree and writes a JSON report.
+reduced metrics) at several batch sizes N, on one device and with the batch split over `--devices` devices (on a
+CPU: the host split into one device per core, the default), and of the plain NumPy loop in
+`experiments/numpy_reference.py` on the same closed loop; it checks that one NumPy and one JAX trajectory agree and
+compares the split batch's metrics with one device's (same bits, max relative difference), and writes a JSON report.
 
 `train` measures the default trainer (compile time, env-steps/s, updates/s), TD3 updates/s and achieved GFLOP/s
 at 256x256 networks and batch 256 against a plain matmul chain of the critic's shapes, and the time to quality:
@@ -134,15 +136,27 @@ def _numpy_plant(npr, scen_plant):
     return npr.Model(*(np.asarray(getattr(scen_plant, f)) for f in ("mass", "damp_lin", "damp_quad")))
 
 
-def bench_jax(n: int, steps: int, repeats: int, key) -> dict:
-    """env-steps/s of the jitted, vmapped rollout with reduced (per-rollout) metrics."""
-    run = rollout.make_rollout(sim_config(steps), n)
+def bench_jax(n: int, steps: int, repeats: int, key, mesh=None) -> tuple[dict, tuple]:
+    """env-steps/s of the jitted, vmapped rollout with reduced (per-rollout) metrics, on one device or split over
+    `mesh`; also returns the outputs (to compare a split batch with one device)."""
+    run = rollout.make_rollout(sim_config(steps), n, mesh=mesh)
     t = time.perf_counter()
-    jax.block_until_ready(run(key))  # warm-up: compile (or load from a persistent cache) plus one run
+    outputs = jax.block_until_ready(run(key))  # warm-up: compile (or load from a persistent cache) plus one run
     first_call_s = time.perf_counter() - t
     best, times = best_of(lambda: jax.block_until_ready(run(key)), repeats)
-    return {"num_rollouts": n, "steps": steps, "env_steps": n * steps, "first_call_s": first_call_s, "best_s": best,
-            "times_s": times, "env_steps_per_s": n * steps / best}
+    row = {"num_rollouts": n, "steps": steps, "devices": 1 if mesh is None else mesh.size,
+           "env_steps": n * steps, "first_call_s": first_call_s, "best_s": best, "times_s": times,
+           "env_steps_per_s": n * steps / best}
+    return row, jax.device_get(outputs[:2])
+
+
+def _max_rel_diff(a, b) -> float:
+    """max |a - b| / |a| over the finite entries of two arrays (0 where a = 0 = b)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    ok = np.isfinite(a) & np.isfinite(b)
+    if not ok.any():
+        return 0.0
+    return float(np.max(np.abs(a[ok] - b[ok]) / np.maximum(np.abs(a[ok]), np.finfo(np.float32).tiny)))
 
 
 def bench_numpy(npr, n: int, steps: int, repeats: int, seed: int) -> dict:
@@ -172,17 +186,19 @@ def check_agreement(npr, steps: int, key) -> dict:
 
 
 def format_sim_table(report: dict) -> str:
-    """N | JAX env-steps/s | NumPy env-steps/s | JAX/NumPy."""
-    jx = {r["num_rollouts"]: r for r in report["jax"]}
-    nps = {r["num_rollouts"]: r for r in report["numpy"]}
-    fmt = lambda r: f"{r['env_steps_per_s']:>16.4g}" if r else f"{'-':>16}"
-    head = f"{'N':>7} | {'JAX env-steps/s':>16} | {'NumPy env-steps/s':>17} | {'JAX/NumPy':>9} | {'JAX 1st call s':>14}"
-    lines = [head, "-" * len(head)]
-    for n in sorted(set(jx) | set(nps)):
-        j, p = jx.get(n), nps.get(n)
-        ratio = f"{report['ratio'][str(n)]:>9.1f}" if str(n) in report["ratio"] else f"{'-':>9}"
+    """N | JAX env-steps/s on 1 and K devices | NumPy env-steps/s | JAX/NumPy for both."""
+    k = report["plan"]["devices"]
+    rows = {name: {r["num_rollouts"]: r for r in report[name]} for name in ("jax", "jax_devices", "numpy")}
+    rate = lambda r, w: f"{r['env_steps_per_s']:>{w}.4g}" if r else f"{'-':>{w}}"
+    ratio = lambda name, n: f"{report[name][str(n)]:>11.1f}" if str(n) in report[name] else f"{'-':>11}"
+    head = (f"{'N':>7} | {'JAX 1 device':>13} | {f'JAX {k} devices':>14} | {'NumPy':>10} | {'JAX/NumPy':>11} | "
+            f"{f'{k} dev/NumPy':>11} | {'JAX 1st call s':>14}")
+    lines = ["env-steps/s", head, "-" * len(head)]
+    for n in sorted(set().union(*rows.values())):
+        j, jd, p = (rows[name].get(n) for name in ("jax", "jax_devices", "numpy"))
         comp = f"{j['first_call_s']:>14.2f}" if j else f"{'-':>14}"
-        lines.append(f"{n:>7} | {fmt(j)} | {fmt(p):>17} | {ratio} | {comp}")
+        lines.append(f"{n:>7} | {rate(j, 13)} | {rate(jd, 14)} | {rate(p, 10)} | {ratio('ratio', n)} | "
+                     f"{ratio('ratio_devices', n)} | {comp}")
     return "\n".join(lines)
 
 
@@ -199,6 +215,7 @@ def add_sim_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"NumPy steps per rollout [default: {SIM_FULL['numpy_steps']}]")
     p.add_argument("--repeats", type=cli.bounded(int, 1), default=None, help="timed runs, best kept [default: 3]")
     p.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1), default=0)
+    cli.add_devices_flag(p, default=os.cpu_count() or 1)
 
 
 def run_sim(args: argparse.Namespace) -> int:
@@ -207,6 +224,8 @@ def run_sim(args: argparse.Namespace) -> int:
                         ("numpy_steps", args.numpy_steps), ("repeats", args.repeats)):
         if value is not None:
             plan[name] = value
+    plan["devices"] = args.devices
+    mesh = cli.devices_mesh("python -m auvjax.bench sim", args.devices)  # before the first JAX operation
     load_at_start = load_average()
     npr = load_numpy_reference()
     key = jax.random.key(args.seed)
@@ -214,28 +233,39 @@ def run_sim(args: argparse.Namespace) -> int:
     print(f"sim benchmark on {jax.default_backend()} ({jax.devices()[0]}); paper case: disturbance "
           f"{cfg.disturbance.disturbance}, start {cfg.start}, dt {cfg.dt}, {cfg.dtype}, eps_mass "
           f"{cfg.plant.eps_mass}, eps_damp {cfg.plant.eps_damp}; best of {plan['repeats']}; "
-          f"{os.cpu_count()} CPUs, load average {load_at_start}", flush=True)
+          f"{os.cpu_count()} CPUs, split over {args.devices} devices; load average {load_at_start}", flush=True)
 
     agreement = check_agreement(npr, plan["check_steps"], key)
     print(f"NumPy vs JAX, one rollout over {agreement['steps']} steps: max |d eta| = "
           f"{agreement['max_abs_diff_eta']:.3g}, max |d nu| = {agreement['max_abs_diff_nu']:.3g}, "
           f"max rel d mse = {agreement['max_rel_diff_mse']:.3g}", flush=True)
 
-    jax_rows, numpy_rows = [], []
+    jax_rows, split_rows, numpy_rows = [], [], []
     for n in plan["jax_n"]:
-        jax_rows.append(bench_jax(n, plan["jax_steps"], plan["repeats"], key))
-        print(f"  jax   N={n:>6}: {jax_rows[-1]['env_steps_per_s']:.4g} env-steps/s", flush=True)
+        row, one = bench_jax(n, plan["jax_steps"], plan["repeats"], key)
+        jax_rows.append(row)
+        print(f"  jax   N={n:>6}, 1 device: {row['env_steps_per_s']:.4g} env-steps/s", flush=True)
+        if mesh is not None and n % mesh.size == 0:
+            row, split = bench_jax(n, plan["jax_steps"], plan["repeats"], key, mesh)
+            pairs = list(zip(jax.tree.leaves(one), jax.tree.leaves(split)))
+            row["same_as_one_device"] = all(bool(np.array_equal(a, b, equal_nan=True)) for a, b in pairs)
+            row["max_rel_diff_to_one_device"] = max(_max_rel_diff(a, b) for a, b in pairs)
+            split_rows.append(row)
+            print(f"  jax   N={n:>6}, {mesh.size} devices: {row['env_steps_per_s']:.4g} env-steps/s "
+                  f"(same bits as 1 device: {row['same_as_one_device']}, max rel diff "
+                  f"{row['max_rel_diff_to_one_device']:.1e})", flush=True)
     for n in plan["numpy_n"]:
         numpy_rows.append(bench_numpy(npr, n, plan["numpy_steps"], plan["repeats"], args.seed))
         print(f"  numpy N={n:>6}: {numpy_rows[-1]['env_steps_per_s']:.4g} env-steps/s", flush=True)
     np_rate = {r["num_rollouts"]: r["env_steps_per_s"] for r in numpy_rows}
-    ratio = {str(r["num_rollouts"]): r["env_steps_per_s"] / np_rate[r["num_rollouts"]]
-             for r in jax_rows if r["num_rollouts"] in np_rate}
+    ratios = lambda rows: {str(r["num_rollouts"]): r["env_steps_per_s"] / np_rate[r["num_rollouts"]]
+                           for r in rows if r["num_rollouts"] in np_rate}
 
     report = {"benchmark": "sim", "quick": bool(args.quick), "seed": args.seed, "plan": plan,
               "environment": environment(load_at_start), "config": config_to_dict(cfg),
               "metric": "env-steps/s = rollouts x steps / best wall seconds (after a warm-up compile)",
-              "jax": jax_rows, "numpy": numpy_rows, "ratio": ratio, "agreement": agreement}
+              "jax": jax_rows, "jax_devices": split_rows, "numpy": numpy_rows, "ratio": ratios(jax_rows),
+              "ratio_devices": ratios(split_rows), "agreement": agreement}
     report["config"]["horizon"] = "steps x dt (per row)"
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

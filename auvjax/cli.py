@@ -156,3 +156,27 @@ def fail(prog: str, message: str) -> None:
     """Print one usage-error line and exit 2."""
     print(f"{prog}: error: {message}", file=sys.stderr)
     raise SystemExit(2)
+
+
+def add_devices_flag(parser: argparse.ArgumentParser, default: int = 1) -> None:
+    """Add `--devices K`: split the rollout batch over K devices (on a CPU, K devices of the host, one per core)."""
+    parser.add_argument("--devices", type=bounded(int, 1, 4096), default=default, metavar="K",
+                        help="split the rollouts over K devices (1 to 4096; on a CPU the host is split into K "
+                             "devices, so K = the number of cores uses them all; results equal one device's to "
+                             f"float rounding; the rollout count must be a multiple of K) [default: {default}]")
+
+
+def devices_mesh(prog: str, count: int):
+    """The batch mesh for `--devices count` (None for one device); call before any JAX operation."""
+    from auvjax import sharding
+
+    if count == 1:
+        return None
+    sharding.use_cpu_devices(count)
+    import jax
+
+    visible = len(jax.devices())
+    if count > visible:
+        fail(prog, f"argument --devices: must be between 1 and {visible} (the {jax.default_backend()} devices "
+                   f"visible), got {count}")
+    return sharding.batch_mesh(count)

@@ -13,7 +13,7 @@ from auvjax import disturbances as dist
 from auvjax.config import field
 from auvjax.controller import ControllerConfig, Tracking, backstepping, virtual_control
 from auvjax.disturbances import DisturbanceConfig, DisturbanceParams, DisturbanceState
-from auvjax.dynamics import AUVParams, column, columns, rotate_T
+from auvjax.dynamics import AUVParams, column, columns, cos_sin, rotate_T
 from auvjax.plant import PlantConfig, PlantState, nominal_params, plant_step, saturate, true_params
 from auvjax.references import ReferenceConfig, reference
 
@@ -103,7 +103,7 @@ def initial_state(cfg: SimConfig, scen: Scenario, dstate: DisturbanceState, offs
         eta, nu = zeros, zeros
     else:
         eta, eta_d_dot, _ = reference(scen.t0, cfg.reference)
-        nu = rotate_T(jnp.cos(eta[2]), jnp.sin(eta[2]), eta_d_dot)
+        nu = rotate_T(*cos_sin(eta[2]), eta_d_dot)
     if offset is not None:
         eta = eta + offset
     return LoopState(PlantState(eta, nu, zeros), zeros, dstate, zeros, jnp.asarray(False))
@@ -120,7 +120,7 @@ def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
         tau = backstepping(columns(nominal_params(cfg.plant, eta.dtype), nu), nu, trk, cfg.controller)
     elif kind == "oracle":
         comps = cfg.disturbance.components
-        c, s = jnp.cos(eta[2]), jnp.sin(eta[2])
+        c, s = cos_sin(eta[2])
         nu_cur = dist.current_body(c, s, comps, state.dist)
         nu_r = nu if nu_cur is None else nu - nu_cur
         d_mid = dist.force(time + 0.5 * cfg.dt, comps, scen.disturbance, state.dist)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from auvjax.config import field
-from auvjax.dynamics import AUVParams, column, hydro, rotate, rotate_T, ssa
+from auvjax.dynamics import AUVParams, column, cos_sin, hydro, rotate, rotate_T, ssa
 
 CONTROLLERS = ("nominal", "oracle", "none")
 
@@ -41,7 +41,7 @@ def virtual_control(eta, nu, z, ref, cfg: ControllerConfig) -> Tracking:
     """nu_c = J^T (eta_d_dot - k1 e - k2 z) and its exact time derivative along the motion (closed form)."""
     eta_d, eta_d_dot, eta_d_ddot = ref
     k1, k2 = column(cfg.k1, eta), column(cfg.k2, eta)
-    c, s = jnp.cos(eta[2]), jnp.sin(eta[2])
+    c, s = cos_sin(eta[2])
     e = tracking_error(eta, eta_d)
     w = eta_d_dot - k1 * e - k2 * z
     e_dot = rotate(c, s, nu) - eta_d_dot

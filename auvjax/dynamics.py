@@ -49,9 +49,45 @@ def ssa(angle):
     return angle - two_pi * jnp.floor((angle + jnp.pi) / two_pi)
 
 
+# cos_sin in float32: Cephes' single-precision minimax polynomials for sin and cos on [-pi/4, pi/4], after a
+# Cody-Waite reduction psi = k pi/2 + r with pi/2 split in three parts (exact for |k| < 2^16). It is a few
+# multiply-adds and selects that XLA vectorises; XLA:CPU's jnp.cos and jnp.sin are several times slower per element,
+# and the closed loop needs them at every Runge-Kutta stage (the change alone made the rollout about 2x faster on
+# one device at N = 4096; README, Performance).
+_SIN_COEF = (-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1)
+_COS_COEF = (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2)
+_HALF_PI_PARTS = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
+
+
+def _horner(coef, z):
+    acc = coef[0]
+    for c in coef[1:]:
+        acc = acc * z + c
+    return acc
+
+
+def cos_sin(psi):
+    """(cos psi, sin psi): float32 by a vectorised polynomial (abs error < 2e-7 for |psi| < 1e4), else jnp.cos/sin."""
+    psi = jnp.asarray(psi)
+    if psi.dtype != jnp.float32:
+        return jnp.cos(psi), jnp.sin(psi)
+    k = jnp.round(psi * (2 / jnp.pi))
+    r = psi
+    for part in _HALF_PI_PARTS:
+        r = r - k * part
+    z = r * r
+    sin_r = r + r * z * _horner(_SIN_COEF, z)
+    cos_r = 1 - 0.5 * z + z * z * _horner(_COS_COEF, z)
+    quadrant = k - 4 * jnp.floor(0.25 * k)  # k mod 4: psi = k pi/2 + r
+    odd = (quadrant == 1) | (quadrant == 3)
+    c = jnp.where(odd, sin_r, cos_r)
+    s = jnp.where(odd, cos_r, sin_r)
+    return jnp.where((quadrant == 1) | (quadrant == 2), -c, c), jnp.where(quadrant >= 2, -s, s)
+
+
 def J(psi):
     """Rotation matrix J(psi) from body to earth frame (eq. 2), shape (3, 3, ...)."""
-    c, s = jnp.cos(psi), jnp.sin(psi)
+    c, s = cos_sin(psi)
     o, z = jnp.ones_like(psi), jnp.zeros_like(psi)
     return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
 

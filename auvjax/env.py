@@ -13,6 +13,7 @@ from flax import struct
 
 from auvjax import closed_loop as cl
 from auvjax.config import field
+from auvjax.dynamics import cos_sin
 
 OBSERVATIONS = ("paper", "extended")
 
@@ -61,7 +62,7 @@ def obs_dim(cfg: EnvConfig) -> int:
 def observe(cfg: EnvConfig, meas: cl.Measurement) -> jax.Array:
     """Normalised observation; angles enter as sin/cos, never as the raw growing psi_d."""
     vel = jnp.asarray([cfg.vel_scale, cfg.vel_scale, cfg.vel_scale / 10], meas.nu.dtype)
-    angle = lambda a: jnp.stack([jnp.sin(a), jnp.cos(a)])
+    angle = lambda a: jnp.stack(cos_sin(a)[::-1])
     parts = [meas.eta_d[:2] / cfg.pos_scale, angle(meas.eta_d[2]), meas.eta[:2] / cfg.pos_scale, angle(meas.eta[2]),
              meas.nu / vel]
     if cfg.observation == "extended":

@@ -7,8 +7,8 @@ from flax import struct
 
 from auvjax import disturbances as dist
 from auvjax.config import field
-from auvjax.dynamics import (PAPER_DAMP_LIN, PAPER_DAMP_QUAD, PAPER_MASS, AUVParams, column, integrate, make_params,
-                             nu_dot, rotate)
+from auvjax.dynamics import (PAPER_DAMP_LIN, PAPER_DAMP_QUAD, PAPER_MASS, AUVParams, column, cos_sin, integrate,
+                             make_params, nu_dot, rotate)
 
 ERROR_MODES = ("uniform", "plus", "minus")
 
@@ -71,7 +71,7 @@ def plant_step(cfg: PlantConfig, components, params: AUVParams, dparams, dstate,
 
     def f(time, x):
         eta, nu, tau = x
-        c, s = jnp.cos(eta[2]), jnp.sin(eta[2])
+        c, s = cos_sin(eta[2])
         tau_now = tau if lag > 0 else tau_cmd
         d = dist.force(time, components, dparams, dstate)
         nu_cur = dist.current_body(c, s, components, dstate)

@@ -1,7 +1,7 @@
 """Vectorised closed-loop rollouts: `lax.scan` over time, `vmap` over N randomised rollouts (batch last).
 
 `python -m auvjax.rollout` simulates a controller on randomised rollouts, prints a per-axis table and writes
-`metrics.json` and `trajectory.png`.
+`metrics.json` and `trajectory.png`; `--devices K` splits the rollouts over K devices (on a CPU, one per core).
 """
 from __future__ import annotations
 
@@ -13,9 +13,11 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.sharding import Mesh
 
 from auvjax import closed_loop as cl
 from auvjax.metrics import Accum, accum_init, accumulate, finalize, summarize
+from auvjax.sharding import constrain_batch
 
 Compensator = Callable[[cl.Measurement], jax.Array]
 
@@ -56,7 +58,7 @@ def draw_batch(key, cfg: cl.SimConfig, num_rollouts: int, t0=0.0):
 
 
 def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
-                 compensator: Compensator | None = None):
+                 compensator: Compensator | None = None, mesh: Mesh | None = None):
     """A jitted `run(key, *comp_args) -> (per_rollout_metrics, diverged, trace or None)` for N randomised rollouts.
 
     Draws are vmapped per rollout; the closed-loop step then runs natively on the batch-last arrays (3, N), so
@@ -64,7 +66,12 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
     measurement in, its correction out) adds a learned or any other correction to the law's tau; it is vmapped.
     Extra arguments of `run` are passed on as `compensator(measurement, *comp_args)`: pass the policy parameters
     that way to compile once and evaluate many parameter sets.
+
+    `mesh` (a `sharding.batch_mesh()`) splits the rollouts into one block per device, with the results of one
+    device to float rounding; num_rollouts must then be a multiple of the mesh size.
     """
+    if mesh is not None and num_rollouts % mesh.size:
+        raise ValueError(f"num_rollouts ({num_rollouts}) must be a multiple of the number of devices ({mesh.size})")
     steps, dt = cfg.num_steps, cfg.dt
     stochastic = is_stochastic(cfg)
 
@@ -85,13 +92,14 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
     def run(key, *comp_args):
         scen, state, step_keys = draw_batch(key, cfg, num_rollouts)
         acc = batched(lambda _: accum_init(cfg.jdtype), -1)(jnp.zeros(num_rollouts))
+        scen, state, step_keys, acc = constrain_batch((scen, state, step_keys, acc), mesh)
 
         def body(carry, k):
             state, acc = carry
             t = k.astype(cfg.jdtype) * dt
             keys = jax.vmap(jax.random.fold_in, (0, None))(step_keys, k) if stochastic else step_keys
             state, acc, rec = step_all(scen, state, acc, keys, t, t >= cfg.steady_t0, comp_args)
-            return (state, acc), rec
+            return constrain_batch((state, acc), mesh), rec
 
         (state, acc), trace = jax.lax.scan(body, (state, acc), jnp.arange(steps))
         return finalize(acc), state.diverged, trace
@@ -110,6 +118,7 @@ def main(argv=None) -> int:
     from auvjax import cli
     from auvjax.checkpoint import config_to_dict
     from auvjax.plots import plot_trajectory
+    from auvjax.sharding import to_host
 
     parser = cli.ArgumentParser(prog="python -m auvjax.rollout", description=__doc__.splitlines()[0])
     base = cl.SimConfig()
@@ -121,24 +130,31 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1),
                         default=0, help="PRNG seed [default: 0]")
     parser.add_argument("--out", default="runs/rollout", help="output folder [default: runs/rollout]")
+    cli.add_devices_flag(parser)
     args = parser.parse_args(argv)
     try:
         cfg = cli.config_from_args(base, args)
         if args.model_error is not None:
             cfg = cfg.replace(plant=cfg.plant.replace(eps_mass=args.model_error, eps_damp=args.model_error))
         validate(cfg)
+        if args.num_rollouts % args.devices:
+            raise cli.UsageError(f"argument --num-rollouts: must be a multiple of --devices ({args.devices}), "
+                                 f"got {args.num_rollouts}")
     except cli.UsageError as err:
         cli.fail(parser.prog, str(err))
+    mesh = cli.devices_mesh(parser.prog, args.devices)
 
     start = time.perf_counter()
     key = jax.random.key(args.seed)
-    per, diverged, _ = make_rollout(cfg, args.num_rollouts)(key)
-    summary = summarize(jax.device_get(per), jax.device_get(diverged))
+    per, diverged, _ = make_rollout(cfg, args.num_rollouts, mesh=mesh)(key)
+    devices_used = len(diverged.sharding.device_set)
+    summary = summarize(*to_host((per, diverged)))
     elapsed = time.perf_counter() - start
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary["config"] = config_to_dict(cfg)
     summary["seed"] = args.seed
+    summary["devices"] = devices_used  # the rollouts ran split over this many devices
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
     print(format_table({cfg.controller.controller: summary}))
     print(f"diverged: {summary['diverged']} of {args.num_rollouts}   ({elapsed:.1f} s, compile included)")

@@ -7,8 +7,14 @@ same vmapped program on its own block of members and no data crosses devices. Ar
 `put` (`jax.make_array_from_callback`, which works with several processes) and leave through `to_host`
 (`process_allgather` when there are several processes).
 
-Not done: sharding the environment batch of a single member over devices (a one-member sweep is padded to one
-copy per device instead; the copies are dropped from the outputs).
+The rollouts of one simulation are split the other way: `batch_mesh()` is a 1-D mesh named `batch`, and
+`constrain_batch` lays every batched array (batch on the last axis) out in blocks over it, so `rollout.make_rollout`
+runs each device's block of rollouts through the same compiled scan (GSPMD partitions it). The results are those
+of one device to float rounding (XLA may fuse and reduce a block's loop differently from the whole batch's). On a
+CPU, `use_cpu_devices(k)` first splits the host into k devices, one per core.
+
+Not done: sharding the environment batch of a single training member over devices (a one-member sweep is padded
+to one copy per device instead; the copies are dropped from the outputs).
 """
 from __future__ import annotations
 
@@ -20,6 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 AXIS = "pop"
+BATCH = "batch"
 
 
 def population_mesh(devices=None) -> Mesh:
@@ -59,6 +66,39 @@ def put(tree, mesh: Mesh, specs=None):
         sharding = NamedSharding(mesh, s)
         out.append(jax.make_array_from_callback(x.shape, sharding, lambda idx, x=x: x[idx]))
     return treedef.unflatten(out)
+
+
+def use_cpu_devices(count: int) -> None:
+    """Split the host CPU into `count` JAX devices; call before the first JAX operation (GPUs are unaffected)."""
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:
+        raise RuntimeError("use_cpu_devices must be called before the first JAX operation (JAX is already "
+                           "initialised); or set XLA_FLAGS=--xla_force_host_platform_device_count=K") from None
+
+
+def batch_mesh(num_devices: int | None = None) -> Mesh:
+    """A 1-D mesh named `batch` over the first `num_devices` devices (default: all) to split rollouts over."""
+    devices = jax.devices()
+    if num_devices is not None:
+        if not 1 <= num_devices <= len(devices):
+            raise ValueError(f"num_devices must be between 1 and {len(devices)} (the visible devices), "
+                             f"got {num_devices}")
+        devices = devices[:num_devices]
+    return Mesh(np.asarray(devices), (BATCH,))
+
+
+def constrain_batch(tree, mesh: Mesh | None):
+    """Lay every leaf of rank >= 1 out split along its last (batch) axis over `mesh`; scalars stay replicated."""
+    if mesh is None:
+        return tree
+
+    def constrain(x):
+        if x.ndim == 0:
+            return x
+        return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, PartitionSpec(*(None,) * (x.ndim - 1), BATCH)))
+
+    return jax.tree.map(constrain, tree)
 
 
 def to_host(tree):

@@ -21,11 +21,13 @@ def _strict(text):
 def test_sim_quick_writes_report(tmp_path):
     out = tmp_path / "sim.json"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.run([sys.executable, "-m", "auvjax.bench", "sim", "--quick", "--out", str(out)], cwd=tmp_path,
+    proc = subprocess.run([sys.executable, "-m", "auvjax.bench", "sim", "--quick", "--devices", "2", "--out", str(out)],
+                          cwd=tmp_path,
                           env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     report = _strict(out.read_text())
-    for key in ("benchmark", "quick", "plan", "environment", "config", "jax", "numpy", "ratio", "agreement"):
+    for key in ("benchmark", "quick", "plan", "environment", "config", "jax", "jax_devices", "numpy", "ratio",
+                "ratio_devices", "agreement"):
         assert key in report, key
     assert report["benchmark"] == "sim" and report["quick"] is True
     assert report["config"]["start"] == "on-reference" and report["config"]["dt"] == 0.1
@@ -45,15 +47,27 @@ def test_sim_quick_writes_report(tmp_path):
         j = next(r for r in report["jax"] if r["num_rollouts"] == n)["env_steps_per_s"]
         p = next(r for r in report["numpy"] if r["num_rollouts"] == n)["env_steps_per_s"]
         assert report["ratio"][str(n)] == pytest.approx(j / p)
+    # the batch split over two CPU devices: every size that two divide, the same metrics as one device to rounding
+    assert plan["devices"] == 2
+    split = report["jax_devices"]
+    assert [r["num_rollouts"] for r in split] == [n for n in plan["jax_n"] if n % 2 == 0] and split
+    assert all(r["devices"] == 2 and isinstance(r["same_as_one_device"], bool) for r in split)
+    assert all(0.0 <= r["max_rel_diff_to_one_device"] < 1e-5 for r in split)
+    assert all(r["devices"] == 1 for r in report["jax"])
+    for r in split:
+        n = r["num_rollouts"]
+        if n in plan["numpy_n"]:
+            p = next(q for q in report["numpy"] if q["num_rollouts"] == n)["env_steps_per_s"]
+            assert report["ratio_devices"][str(n)] == pytest.approx(r["env_steps_per_s"] / p)
     agree = report["agreement"]
     assert agree["max_abs_diff_eta"] < 1e-3 and agree["max_abs_diff_nu"] < 1e-3, agree
     assert not agree["diverged_jax"] and not agree["diverged_numpy"]
     # the table and the agreement line are printed
-    assert "JAX/NumPy" in proc.stdout and "max |d eta|" in proc.stdout
+    assert "JAX/NumPy" in proc.stdout and "2 dev/NumPy" in proc.stdout and "max |d eta|" in proc.stdout
 
 
 def test_bad_flags_exit_2(capsys):
-    for argv in ([], ["sim", "--jax-n", "0"], ["sim", "--repeats", "1.5"], ["nope"]):
+    for argv in ([], ["sim", "--jax-n", "0"], ["sim", "--repeats", "1.5"], ["sim", "--devices", "0"], ["nope"]):
         with pytest.raises(SystemExit) as exc:
             bench.main(argv)
         assert exc.value.code == 2, argv

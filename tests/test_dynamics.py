@@ -35,6 +35,26 @@ def test_J_orthogonal_det_one(rng):
     np.testing.assert_allclose(np.asarray(dyn.J(jnp.float32(np.pi / 2))) @ [1.0, 0, 0], [0, 1, 0], atol=1e-6)
 
 
+def test_cos_sin_float32_accurate_and_exact_in_float64(rng):
+    # the float32 polynomial: every quadrant, the quadrant edges k pi/4, and headings up to 1e4 rad
+    edges = np.arange(-40, 41) * (np.pi / 4)
+    psi = np.concatenate([np.linspace(-1e4, 1e4, 200_001), rng.uniform(-7, 7, 10_000), edges]).astype(np.float32)
+    c, s = jax.jit(dyn.cos_sin)(jnp.asarray(psi))
+    assert c.dtype == s.dtype == jnp.float32
+    exact = psi.astype(np.float64)
+    assert np.abs(np.asarray(c, np.float64) - np.cos(exact)).max() < 2e-7
+    assert np.abs(np.asarray(s, np.float64) - np.sin(exact)).max() < 2e-7
+    # its derivative is the other function (jvp through the polynomial, not a library call)
+    ds = jax.jvp(lambda x: dyn.cos_sin(x)[1], (jnp.asarray(psi[:1000]),), (jnp.ones(1000, jnp.float32),))[1]
+    np.testing.assert_allclose(np.asarray(ds), np.cos(exact[:1000]), atol=3e-6)
+    with jax.enable_x64(True):
+        x = jnp.asarray(rng.uniform(-50, 50, 100), jnp.float64)
+        c64, s64 = dyn.cos_sin(x)
+        assert c64.dtype == jnp.float64
+        np.testing.assert_array_equal(np.asarray(c64), np.cos(np.asarray(x)))
+        np.testing.assert_array_equal(np.asarray(s64), np.sin(np.asarray(x)))
+
+
 def test_rotate_matches_J(rng):
     psi = jnp.asarray(rng.uniform(-7, 7, 32), jnp.float32)
     v = jnp.asarray(rng.normal(size=(3, 32)) * 3, jnp.float32)

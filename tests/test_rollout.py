@@ -247,3 +247,28 @@ def test_cli_writes_metrics_and_plot(tmp_path):
     # strict JSON: no Infinity/NaN tokens (the config's tau_max = inf is written as the string "inf")
     json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
     assert metrics["config"]["plant"]["tau_max"] == ["inf", "inf", "inf"]
+
+
+def test_cli_split_over_two_devices_gives_the_same_results(tmp_path):
+    # stochastic disturbances (per-rollout keys) and model error, on one device and split over two CPU devices
+    common = ["--horizon", "3", "--steady-t0", "1", "--num-rollouts", "8", "--disturbance", "paper+noise+current",
+              "--model-error", "0.3"]
+    procs = {d: _cli([*common, "--devices", str(d), "--out", f"d{d}"], tmp_path) for d in (1, 2)}
+    odd = _cli([*common, "--num-rollouts", "7", "--devices", "2", "--out", "odd"], tmp_path)
+    results = {}
+    for d, proc in procs.items():
+        _, err = proc.communicate(timeout=240)
+        assert proc.returncode == 0, err
+        results[d] = json.loads((tmp_path / f"d{d}" / "metrics.json").read_text())
+    # the outputs really were laid out over two devices
+    assert results[2].pop("devices") == 2 and results[1].pop("devices") == 1
+    # the same rollouts: every metric to float32 rounding (XLA may compile a device's block differently; `bench sim`
+    # reports whether the bits are equal), the same diverged count
+    assert results[1]["diverged"] == results[2]["diverged"] and results[1]["num_rollouts"] == 8
+    for name in ("mse", "mse_steady", "iae", "max_err"):
+        for axis in ("x", "y", "psi"):
+            assert results[2][name][axis] == pytest.approx(results[1][name][axis], rel=1e-5), (name, axis)
+    assert results[2]["energy"] == pytest.approx(results[1]["energy"], rel=1e-5)
+    _, err = odd.communicate(timeout=120)
+    assert odd.returncode == 2 and len(err.strip().splitlines()) == 1 and "--num-rollouts" in err, err
+    assert not (tmp_path / "odd").exists()
