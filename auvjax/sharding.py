@@ -1,4 +1,4 @@
-"""Population sharding: one mesh axis over every visible device, members padded to a multiple of its size.
+"""Device meshes: a sweep's population (members padded to a multiple of the devices) or one simulation's rollouts.
 
 `population_mesh()` is a 1-D `jax.sharding.Mesh` named `pop` over `jax.devices()` (all processes' devices after
 `jax.distributed.initialize()`), so the same code runs on one CPU, several GPUs or several hosts. A vmapped
