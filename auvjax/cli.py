@@ -173,10 +173,7 @@ def devices_mesh(prog: str, count: int):
     if count == 1:
         return None
     sharding.use_cpu_devices(count)
-    import jax
-
-    visible = len(jax.devices())
-    if count > visible:
-        fail(prog, f"argument --devices: must be between 1 and {visible} (the {jax.default_backend()} devices "
-                   f"visible), got {count}")
-    return sharding.batch_mesh(count)
+    try:
+        return sharding.batch_mesh(count)
+    except ValueError as err:
+        fail(prog, f"argument --devices: {err}")

@@ -137,16 +137,17 @@ def main(argv=None) -> int:
         if args.model_error is not None:
             cfg = cfg.replace(plant=cfg.plant.replace(eps_mass=args.model_error, eps_damp=args.model_error))
         validate(cfg)
-        if args.num_rollouts % args.devices:
-            raise cli.UsageError(f"argument --num-rollouts: must be a multiple of --devices ({args.devices}), "
-                                 f"got {args.num_rollouts}")
     except cli.UsageError as err:
         cli.fail(parser.prog, str(err))
     mesh = cli.devices_mesh(parser.prog, args.devices)
+    try:
+        run = make_rollout(cfg, args.num_rollouts, mesh=mesh)
+    except ValueError as err:  # num_rollouts not a multiple of --devices
+        cli.fail(parser.prog, f"argument --num-rollouts: {err}")
 
     start = time.perf_counter()
     key = jax.random.key(args.seed)
-    per, diverged, _ = make_rollout(cfg, args.num_rollouts, mesh=mesh)(key)
+    per, diverged, _ = run(key)
     devices_used = len(diverged.sharding.device_set)
     summary = summarize(*to_host((per, diverged)))
     elapsed = time.perf_counter() - start

@@ -82,7 +82,7 @@ def batch_mesh(num_devices: int | None = None) -> Mesh:
     devices = jax.devices()
     if num_devices is not None:
         if not 1 <= num_devices <= len(devices):
-            raise ValueError(f"num_devices must be between 1 and {len(devices)} (the visible devices), "
+            raise ValueError(f"must be between 1 and {len(devices)} (the visible {jax.default_backend()} devices), "
                              f"got {num_devices}")
         devices = devices[:num_devices]
     return Mesh(np.asarray(devices), (BATCH,))
