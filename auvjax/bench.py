@@ -1,4 +1,4 @@
-"""Benchmarks: `python -m auvjax.bench {sim,train} [--quick] [--out FILE]`.
+"""Benchmarks: `python -m auvjax.bench {sim,train} [--quick] [--out FILE] [flags]`.
 
 `sim` measures closed-loop env-steps/s (rollouts x steps / wall seconds, best of several runs after a warm-up
 compile) of `rollout.make_rollout` on the paper case (paper disturbance, start on the reference, dt 0.1, float32,
@@ -8,8 +8,13 @@ CPU: the host split into one device per core, the default), and of the plain Num
 compares the split batch's metrics with one device's (same bits, max relative difference), and writes a JSON report.
 
 `train` measures the default trainer (compile time, env-steps/s, updates/s), TD3 updates/s and achieved GFLOP/s
-at 256x256 networks and batch 256 against a plain matmul chain of the critic's shapes, and the time to quality:
-training wall seconds (compile included) until the held-out steady-state MSE beats the paper's reductions.
+at 256x256 networks and batch 256 against a plain matmul chain of the critic's shapes, and the time to quality
+per seed (`--seeds`, default 100,101,102): training wall seconds (compile included, evaluation excluded) until,
+on the seed's validation stream, the paired steady-window reduction of means beats the paper's on every axis and
+LRL loses no more rollouts (diverged or heading_lost) than L; the seed's test stream, evaluated once at that chunk,
+gives the reported reductions and outcomes (`auvjax.streams`: the stop never sees the test stream). `--ttq-out
+PATH` writes that part alone as strict JSON (seeds, stop_stream, report_stream, criterion, per_seed, summary,
+eval_rollouts, environment, command).
 
 Subcommands are registered in `COMMANDS` (name -> Command(help, add_arguments, run)); add one there.
 """
@@ -21,6 +26,7 @@ import json
 import math
 import os
 import platform
+import shlex
 import sys
 import time
 from dataclasses import dataclass
@@ -35,6 +41,7 @@ from auvjax import cli
 from auvjax import closed_loop as cl
 from auvjax import rollout
 from auvjax.checkpoint import config_to_dict
+from auvjax.metrics import AXES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,24 +74,46 @@ def load_average() -> float | None:
     return os.getloadavg()[0] if hasattr(os, "getloadavg") else None
 
 
+def cpu_model() -> str | None:
+    """The CPU's model name (from /proc/cpuinfo on Linux, else `platform.processor()`; None when unknown)."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            for line in info:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
 def environment(load_at_start: float | None = None) -> dict:
     """What the numbers were measured on."""
     dev = jax.devices()[0]
     return {"backend": jax.default_backend(), "device": str(getattr(dev, "device_kind", dev)),
-            "cpu_count": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),
+            "cpu_model": cpu_model(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
+            "python": platform.python_version(),
             "jax": jax.__version__, "numpy": np.__version__,
             "load_avg_1min_start": load_at_start, "load_avg_1min_end": load_average()}
 
 
-def json_safe(obj):
-    """Replace non-finite floats (e.g. an infinite thrust limit) by strings so the report is strict JSON."""
+def json_safe(obj, nonfinite=str):
+    """Replace every non-finite float by `nonfinite(value)` (default its string, e.g. "inf" for an infinite thrust
+    limit) and NumPy floats by Python floats, so the report is strict JSON."""
     if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
+        return {k: json_safe(v, nonfinite) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return str(obj)
+        return [json_safe(v, nonfinite) for v in obj]
+    if isinstance(obj, float):
+        return float(obj) if math.isfinite(obj) else nonfinite(obj)
     return obj
+
+
+def write_json(path, obj) -> Path:
+    """Write `obj` (already `json_safe`) as strict, indented JSON to `path`, creating its folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=2, allow_nan=False))
+    return path
 
 
 def best_of(fn, repeats: int) -> tuple[float, list[float]]:
@@ -267,9 +296,7 @@ def run_sim(args: argparse.Namespace) -> int:
               "jax": jax_rows, "jax_devices": split_rows, "numpy": numpy_rows, "ratio": ratios(jax_rows),
               "ratio_devices": ratios(split_rows), "agreement": agreement}
     report["config"]["horizon"] = "steps x dt (per row)"
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(json_safe(report), indent=2, allow_nan=False))
+    out = write_json(args.out, json_safe(report))
     print(format_sim_table(report))
     print(f"wrote {out}")
     return 0
@@ -278,6 +305,8 @@ def run_sim(args: argparse.Namespace) -> int:
 # --- train --------------------------------------------------------------------------------------------------------
 
 PAPER_REDUCTION = {"x": 0.55, "y": 0.71, "psi": 0.67}
+TTQ_SEEDS = (100, 101, 102)  # default time-to-quality seeds
+MIN_SEEDS, MAX_SEEDS = 3, 64
 
 
 def _timed(fn, *args):
@@ -349,10 +378,8 @@ def bench_train(args) -> int:
     from auvjax.train import preset_config
     from auvjax.trainer import make_trainer
 
-    report: dict = {"environment": environment()}
-    cfg = preset_config("tiny" if args.quick else "paper")
-    if args.quick:
-        cfg = cfg.replace(episodes=4, num_chunks=4)
+    report: dict = {"environment": environment(), "command": args.command_line}
+    cfg = quick_config() if args.quick else preset_config("paper")
     # 1. the default trainer: compile time, env-steps/s and updates/s of a chunk past the warm-up
     trainer = make_trainer(cfg)
     state = jax.jit(trainer.init)(jax.random.key(0), cfg)
@@ -393,71 +420,195 @@ def bench_train(args) -> int:
         "note": "flops_per_update counts the update's matmuls (update_matmul_flops); XLA's cost analysis counts "
                 "both branches of the delayed-actor lax.cond and elementwise work, so it is an upper bound; the "
                 "matmul chain has the critic's layer shapes"}
-    # 3. time to quality: wall seconds (compile included) until held-out steady MSE beats the paper's reductions
-    report["time_to_quality"] = time_to_quality(cfg, n_eval=16 if args.quick else 64)
-    out = Path(args.out or "runs/bench/train.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(json_safe(report), indent=2))
-    d, u, q = report["default"], report["td3_256x256_batch256"], report["time_to_quality"]
+    d, u = report["default"], report["td3_256x256_batch256"]
     print(f"default ({d['preset']}): compile {d['compile_s']:.1f} s, {d['env_steps_per_s']:.0f} env-steps/s, "
           f"{d['updates_per_s']:.0f} updates/s ({d['num_envs']} envs, {d['actor_hidden']} nets, batch "
           f"{d['batch_size']})")
     print(f"256x256 batch 256: {u['updates_per_s']:.0f} updates/s, {u['update_gflops']:.1f} GFLOP/s in the update vs "
           f"{u['matmul_chain_gflops']:.1f} GFLOP/s in a plain matmul chain "
-          f"({u['update_gflops'] / u['matmul_chain_gflops']:.0%})")
-    reached = q["reached_s"]
-    print(f"time to the paper's reductions (train wall incl. compile, eval excluded): "
-          f"{'not reached' if reached is None else f'{reached:.1f} s'}; final reductions {q['final_reduction']}")
+          f"({u['update_gflops'] / u['matmul_chain_gflops']:.0%})", flush=True)
+    # 3. time to quality per seed: stop on the validation stream, report the test stream
+    n_val = args.validation_rollouts or (16 if args.quick else 64)
+    n_test = args.test_rollouts or (32 if args.quick else 256)
+    print(f"time to quality: {len(args.seeds)} seeds, {n_val} validation and {n_test} test rollouts each", flush=True)
+    q = report["time_to_quality"] = time_to_quality(cfg, args.seeds, n_val, n_test)
+    out = write_json(args.out or "runs/bench/train.json", json_safe(report))
+    print(format_summary(q))
     print(f"wrote {out}")
+    if args.ttq_out:
+        print(f"wrote {write_json(args.ttq_out, time_to_quality_report(q, report['environment'], args.command_line))}")
     return 0
 
 
-def time_to_quality(cfg, n_eval: int) -> dict:
-    """Train chunk by chunk; after each, evaluate on held-out rollouts; record when every steady-state reduction
-    beats the paper's (55% x, 71% y, 67% psi). Evaluation time is measured and excluded from the training clock."""
-    from auvjax.evaluation import compensator, eval_key, eval_sim, reduction
+CRITERION = ("stop after the first chunk at which, on the seed's validation stream, the paired steady-window "
+             "reduction of means 1 - mean(LRL)/mean(L) (over the scenarios that diverged under neither) beats the "
+             f"paper's on every axis (x {PAPER_REDUCTION['x']}, y {PAPER_REDUCTION['y']}, psi "
+             f"{PAPER_REDUCTION['psi']}) and LRL has no more diverged plus heading_lost validation rollouts than L; "
+             "the seed's test stream is evaluated once, at that chunk (after the last chunk when never reached), "
+             "and only reported")
+
+
+def beats_paper(paired: dict, base: dict, learned: dict) -> bool:
+    """The stop rule (CRITERION) on one comparison's `paired` block and the L and LRL summaries (`outcomes`)."""
+    red = paired["steady"]["reduction_of_means"]
+    better = all(red[a] is not None and red[a] > PAPER_REDUCTION[a] for a in PAPER_REDUCTION)
+    lost = lambda summary: summary["outcomes"]["diverged"] + summary["outcomes"]["heading_lost"]
+    return better and lost(learned) <= lost(base)
+
+
+def quick_config():
+    """The `--quick` training config: the tiny preset, 4 chunks, the steady window from 1 s of its 2 s rollouts."""
+    from auvjax.train import preset_config
+
+    cfg = preset_config("tiny").replace(episodes=4, num_chunks=4)
+    return cli.apply_updates(cfg, {("env", "sim", "steady_t0"): 1.0})
+
+
+def time_to_quality(cfg, seeds: list[int], n_validation: int, n_test: int) -> dict:
+    """Per seed, the training wall seconds until the stop rule holds on validation, and the test stream's numbers.
+
+    Each seed trains from `stream_key(seed, "train")` chunk by chunk; after every chunk L and LRL run on
+    `n_validation` scenarios of the seed's validation stream, and training stops at the first chunk where
+    `beats_paper` holds: the paired steady-window reduction of means beats PAPER_REDUCTION on every axis and LRL has
+    no more diverged plus heading_lost rollouts than L. Only then (or after the last chunk) do L and LRL run once
+    on `n_test` scenarios of the seed's test stream; the test numbers are reported, never looked at to stop.
+    The clock counts init and chunks plus the one-off compile of both (measured once, charged to every seed);
+    evaluation is timed apart and excluded. The evaluation programs take the actor parameters as an argument and
+    are compiled once for all chunks and seeds.
+    """
+    from auvjax.evaluation import comparison, compensator, eval_sim
     from auvjax.rollout import make_rollout
-    from auvjax.metrics import summarize
+    from auvjax.streams import stream_key
     from auvjax.trainer import make_trainer
 
-    trainer = make_trainer(cfg)
     sim = eval_sim(cfg.env, cfg.eval_horizon)
-    base_run = make_rollout(sim, n_eval)
-    learned_run = jax.jit(make_rollout(sim, n_eval, compensator=compensator(cfg.env, cfg.td3)))
-    key = eval_key(0)
-    base = summarize(*jax.device_get(base_run(key)[:2]))
-    eval_clock, history, reached, red = 0.0, [], None, {}
+    comp = compensator(cfg.env, cfg.td3)
+    programs = {stream: (make_rollout(sim, n), make_rollout(sim, n, compensator=comp))
+                for stream, n in (("validation", n_validation), ("test", n_test))}
+    trainer = make_trainer(cfg)
     start = time.perf_counter()
-    state = jax.jit(trainer.init)(jax.random.key(0), cfg)
-    chunk = jax.jit(trainer.chunk, donate_argnums=0)
-    for i in range(cfg.num_chunks):
-        state, _ = chunk(state, cfg)
-        jax.block_until_ready(state)
-        train_clock = time.perf_counter() - start - eval_clock
-        t_eval = time.perf_counter()
-        learned = summarize(*jax.device_get(learned_run(key, state.agent.actor_params)[:2]))
-        red = reduction(base, learned)["mse_steady"]
-        eval_clock += time.perf_counter() - t_eval
-        history.append({"chunk": i, "train_s": train_clock, "reduction_steady": red,
-                        "diverged": learned["diverged"]})
-        if all(red[a] is not None and red[a] > PAPER_REDUCTION[a] for a in PAPER_REDUCTION):
-            reached = train_clock
-            break
-    return {"reached_s": reached, "paper_reduction": PAPER_REDUCTION, "eval_rollouts": n_eval,
-            "final_reduction": {a: round(v, 3) if v is not None else None for a, v in red.items()},
-            "history": history}
+    key = stream_key(seeds[0], "train")
+    init = jax.jit(trainer.init).lower(key, cfg).compile()
+    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(jax.eval_shape(trainer.init, key, cfg), cfg).compile()
+    compile_s = time.perf_counter() - start
+
+    def seed_run(seed: int) -> dict:
+        t = time.perf_counter()
+        base = {s: jax.device_get(run(stream_key(seed, s))[:2]) for s, (run, _) in programs.items()}
+        versus = lambda s, params: comparison(base[s], jax.device_get(programs[s][1](stream_key(seed, s), params)[:2]))
+        eval_s = time.perf_counter() - t  # L's runs, before the training clock starts
+        train_start, loop_eval_s = time.perf_counter(), 0.0
+        state, history = init(stream_key(seed, "train"), cfg), []
+        for i in range(cfg.num_chunks):
+            state = jax.block_until_ready(chunk(state, cfg)[0])
+            train_s = compile_s + time.perf_counter() - train_start - loop_eval_s
+            t = time.perf_counter()
+            val = versus("validation", state.agent.actor_params)
+            passed = beats_paper(val["paired"], val["L"], val["LRL"])
+            loop_eval_s += time.perf_counter() - t
+            history.append({"chunk": i, "vector_steps": int(state.step), "train_s": train_s,
+                            "reduction_of_means": val["paired"]["steady"]["reduction_of_means"],
+                            "outcomes": {c: val[c]["outcomes"] for c in ("L", "LRL")}, "passed": passed})
+            if passed:
+                break
+        t = time.perf_counter()
+        test = versus("test", state.agent.actor_params)
+        eval_s += loop_eval_s + time.perf_counter() - t
+        steady = test["paired"]["steady"]
+        return {"seed": seed, "reached_s": train_s if passed else None, "train_s": train_s, "chunk": i,
+                "vector_steps": int(state.step), "eval_s": eval_s, "test_reduction": steady["reduction_of_means"],
+                "test_reduction_median": steady["reduction_median"],
+                "test_paired": {"n": test["paired"]["n"], "excluded": test["paired"]["excluded"]},
+                "test_outcomes": {c: test[c]["outcomes"] for c in ("L", "LRL")}, "validation_history": history}
+
+    per_seed = []
+    for seed in seeds:
+        per_seed.append(seed_run(seed))
+        print(format_seed(per_seed[-1], n_test), flush=True)
+    reached = [r["reached_s"] for r in per_seed if r["reached_s"] is not None]
+    median = float(np.median(reached + [math.inf] * (len(seeds) - len(reached))))
+    block = {"seeds": list(seeds), "stop_stream": "validation", "report_stream": "test", "criterion": CRITERION,
+             "paper_reduction": PAPER_REDUCTION, "eval_rollouts": {"validation": n_validation, "test": n_test},
+             "eval_horizon_s": cfg.eval_horizon, "steady_t0_s": cfg.env.sim.steady_t0, "compile_s": compile_s,
+             "clock": "train_s: wall seconds of init and chunks plus the one-off compile of both (measured once, "
+                      "charged to every seed); evaluation timed apart (eval_s) and excluded",
+             "per_seed": per_seed,
+             "summary": {"median_reached_s": median if math.isfinite(median) else None,
+                         "seeds_reached": len(reached), "seeds": len(seeds),
+                         "median_test_reduction": {a: float(np.median([_or_nan(r["test_reduction"][a])
+                                                                       for r in per_seed])) for a in AXES},
+                         "note": "median_reached_s is over all seeds, a seed that never reached counting as "
+                                 "infinitely late (null when half or more never reached); median_test_reduction "
+                                 "is the median over seeds of test_reduction"}}
+    return json_safe(block, nonfinite=lambda v: None)
+
+
+def _or_nan(value) -> float:
+    return math.nan if value is None else float(value)
+
+
+def _pct(value) -> str:
+    return "n/a" if value is None else f"{100 * value:+.1f}%"
+
+
+def format_seed(row: dict, n_test: int) -> str:
+    """One line: when the seed reached the stop rule and its test reductions and outcomes."""
+    when = (f"reached in {row['reached_s']:.1f} s" if row["reached_s"] is not None
+            else f"not reached ({row['train_s']:.1f} s)")
+    red = "  ".join(f"{a} {_pct(row['test_reduction'][a])} / {_pct(row['test_reduction_median'][a])}"
+                    for a in AXES)
+    lost = {c: o["diverged"] + o["heading_lost"] for c, o in row["test_outcomes"].items()}
+    return (f"  seed {row['seed']}: {when} at chunk {row['chunk']} ({row['vector_steps']} vector steps); test "
+            f"({n_test} rollouts) steady reduction of means / median: {red}; diverged + heading_lost L "
+            f"{lost['L']}, LRL {lost['LRL']}")
+
+
+def format_summary(block: dict) -> str:
+    """One line: the median time to quality over seeds and how many reached it."""
+    s = block["summary"]
+    median = "not reached" if s["median_reached_s"] is None else f"{s['median_reached_s']:.1f} s"
+    return (f"time to the paper's reductions (stop on validation, report on test; train wall incl. compile, eval "
+            f"excluded): median {median} over {s['seeds']} seeds, {s['seeds_reached']} of {s['seeds']} reached; "
+            f"median test reduction of means " + "  ".join(f"{a} {_pct(s['median_test_reduction'][a])}"
+                                                             for a in AXES))
+
+
+def time_to_quality_report(block: dict, env: dict, command: str) -> dict:
+    """The standalone time-to-quality JSON: the block, the machine and the command line (non-finite -> None)."""
+    return json_safe({**block, "environment": env, "command": command}, nonfinite=lambda v: None)
+
+
+def _seed_list(text: str) -> list[int]:
+    seeds = [cli.bounded(int, 0, 2**31 - 1)(p.strip()) for p in text.split(",") if p.strip()]
+    if not MIN_SEEDS <= len(seeds) <= MAX_SEEDS or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"expected {MIN_SEEDS} to {MAX_SEEDS} distinct comma-separated seeds, "
+                                         f"got {text!r}")
+    return seeds
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of `bench train`."""
     parser.add_argument("--quick", action="store_true", help="tiny sizes, for a smoke test")
     parser.add_argument("--out", default=None, help="JSON report [default: runs/bench/train.json]")
+    parser.add_argument("--seeds", type=_seed_list, default=list(TTQ_SEEDS), metavar="S,S,S",
+                        help=f"time-to-quality seeds: {MIN_SEEDS} to {MAX_SEEDS} distinct integers 0 to 2147483647, "
+                             f"each with its own train, validation and test streams "
+                             f"[default: {','.join(map(str, TTQ_SEEDS))}]")
+    parser.add_argument("--validation-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None, metavar="N",
+                        help="validation scenarios per seed, evaluated after every chunk to decide when to stop "
+                             "(1 to 1048576) [default: 64; --quick: 16]")
+    parser.add_argument("--test-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None, metavar="N",
+                        help="test scenarios per seed, evaluated once at the stop and only reported (1 to 1048576) "
+                             "[default: 256; --quick: 32]")
+    parser.add_argument("--ttq-out", default=None, metavar="PATH",
+                        help="also write the time-to-quality results alone, as strict JSON, to PATH")
 
 
 COMMANDS: dict[str, Command] = {
     "sim": Command("closed-loop env-steps/s: JAX make_rollout vs a NumPy per-step loop", add_sim_arguments, run_sim),
-    "train": Command("trainer env-steps/s and updates/s, TD3 256x256 updates/s and GFLOP/s, time to the paper's "
-                     "quality", add_train_arguments, bench_train),
+    "train": Command("trainer env-steps/s and updates/s, TD3 256x256 updates/s and GFLOP/s, and per seed the time "
+                     "to the paper's reductions (stop on the validation stream, report the test stream)",
+                     add_train_arguments, bench_train),
 }
 
 
@@ -467,7 +618,9 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, command in COMMANDS.items():
         command.add_arguments(sub.add_parser(name, help=command.help, description=command.help))
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    args.command_line = shlex.join(["python", "-m", "auvjax.bench", *argv])
     return COMMANDS[args.command].run(args)
 
 

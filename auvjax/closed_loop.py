@@ -36,8 +36,15 @@ class SimConfig:
                        "(eta = nu = 0, the paper: asks ~20 m/s surge for the 20 m initial error and diverges under "
                        "model error; README)", static=True, choices=STARTS)
     steady_t0: float = field(30.0, "start of the steady-state window for mse_steady [s]", low=0.0)
-    nu_max: float = field(20.0, "divergence bound on |u|, |v| [m/s] and |r| [rad/s]", low=0.0)
+    nu_max: float = field(20.0, "divergence bound on |u| and |v| [m/s]", low=0.0)
+    r_max: float = field(2.0, "divergence bound on the yaw rate |r| [rad/s] (20x the paper circle's 0.1 rad/s; "
+                         "a vehicle turning faster is spinning out of control)", low=0.0)
     err_max: float = field(500.0, "divergence bound on the position error [m]", low=0.0)
+    heading_slip_max: float = field(3.141592653589793, "outcome heading_lost when the heading error, unwrapped, "
+                                    "exceeds this [rad] (past pi the wrapped law pulls the vehicle on to the next "
+                                    "full turn: a full-turn slip)", low=0.0)
+    heading_rms_max: float = field(0.3, "outcome heading_lost when the RMS heading error over the steady window "
+                                   "exceeds this [rad] (a settled offset or a limit cycle; README)", low=0.0)
     dtype: str = field("float32", "floating-point precision (float64 needs JAX_ENABLE_X64=1)", static=True,
                        choices=DTYPES)
 
@@ -131,9 +138,11 @@ def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
 
 
 def is_bad(cfg: SimConfig, plant: PlantState, e) -> jax.Array:
-    """Divergence test: a non-finite state, |nu| beyond nu_max, or a position error beyond err_max."""
+    """Divergence test: a non-finite state, |u| or |v| beyond nu_max, |r| beyond r_max, or a position error beyond
+    err_max."""
     finite = jnp.all(jnp.isfinite(plant.eta), axis=0) & jnp.all(jnp.isfinite(plant.nu), axis=0)
-    too_fast = jnp.any(jnp.abs(plant.nu) > cfg.nu_max, axis=0)
+    too_fast = (jnp.abs(plant.nu[0]) > cfg.nu_max) | (jnp.abs(plant.nu[1]) > cfg.nu_max) \
+        | (jnp.abs(plant.nu[2]) > cfg.r_max)
     too_far = jnp.hypot(e[0], e[1]) > cfg.err_max
     return ~finite | too_fast | too_far
 

@@ -1,4 +1,4 @@
-"""Held-out evaluation of L (nominal law) against LRL (nominal law + learned compensator)."""
+"""Held-out evaluation of L (nominal law) against LRL (nominal law + learned compensator) on the same scenarios."""
 from __future__ import annotations
 
 import jax
@@ -7,10 +7,9 @@ import jax.numpy as jnp
 from auvjax import closed_loop as cl
 from auvjax.env import EnvConfig, observe
 from auvjax.metrics import AXES
-from auvjax.rollout import evaluate, make_rollout
+from auvjax.rollout import make_rollout
+from auvjax.stats import paired, summarize
 from auvjax.td3 import TD3Config, policy_apply
-
-EVAL_STREAM = 0x5EED_E7A1  # folded into the seed: evaluation draws never coincide with training draws
 
 
 def compensator(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params=None):
@@ -29,13 +28,9 @@ def eval_sim(env_cfg: EnvConfig, horizon: float) -> cl.SimConfig:
     return env_cfg.sim.replace(horizon=horizon)
 
 
-def eval_key(seed: int):
-    """The held-out evaluation key of a seed."""
-    return jax.random.fold_in(jax.random.key(seed), EVAL_STREAM)
-
-
 def reduction(base: dict, learned: dict) -> dict:
-    """Relative MSE reduction 1 - LRL/L per axis, whole horizon and steady state (None where undefined)."""
+    """Unpaired relative MSE reduction 1 - LRL/L of the means, each over its own non-diverged rollouts, per axis,
+    whole horizon and steady state (None where undefined)."""
     out = {}
     for name in ("mse", "mse_steady"):
         out[name] = {a: (1.0 - learned[name][a] / base[name][a]) if base[name][a] and learned[name][a] is not None
@@ -43,12 +38,26 @@ def reduction(base: dict, learned: dict) -> dict:
     return out
 
 
+def comparison(base_run: tuple, learned_run: tuple) -> dict:
+    """{"L", "LRL": summaries over each one's non-diverged rollouts, "reduction": unpaired, "paired": ...} from the
+    (per_rollout, diverged) of L and LRL on the same scenarios.
+
+    `paired` leaves out every scenario that diverged under either: `n`, `excluded`, `reduction_median` (1 - median
+    of the per-rollout MSE ratios LRL/L), `reduction_of_means`, `ratio` quartiles, `steady` (the same for the steady
+    MSE), and `L`/`LRL` summaries over the kept scenarios.
+    """
+    base, learned = summarize(*base_run), summarize(*learned_run)
+    pair = paired({"L": base_run, "LRL": learned_run}, base="L")
+    block = {"n": pair["n"], "excluded": pair["excluded"], **pair["vs_base"]["LRL"], **pair["summaries"]}
+    return {"L": base, "LRL": learned, "reduction": reduction(base, learned), "paired": block}
+
+
 def compare(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params, key, num_rollouts: int, horizon: float) -> dict:
-    """{"L": metrics, "LRL": metrics, "reduction": {...}} on the same held-out scenarios for both."""
+    """`comparison` of L and LRL on `num_rollouts` scenarios drawn from `key` (use a validation or test stream key)."""
     sim = eval_sim(env_cfg, horizon)
-    base = evaluate(sim, key, num_rollouts)
-    learned = evaluate(sim, key, num_rollouts, compensator(env_cfg, td3_cfg), actor_params)
-    return {"L": base, "LRL": learned, "reduction": reduction(base, learned)}
+    base = make_rollout(sim, num_rollouts)(key)[:2]
+    learned = make_rollout(sim, num_rollouts, compensator=compensator(env_cfg, td3_cfg))(key, actor_params)[:2]
+    return comparison(jax.device_get(base), jax.device_get(learned))
 
 
 def traces(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params, key, horizon: float) -> dict:

@@ -16,8 +16,10 @@ from flax import struct
 from jax.sharding import Mesh
 
 from auvjax import closed_loop as cl
-from auvjax.metrics import Accum, accum_init, accumulate, finalize, summarize
+from auvjax.metrics import AXES, Accum, accum_init, accumulate, finalize
+from auvjax.outcomes import OUTCOMES, classify
 from auvjax.sharding import constrain_batch
+from auvjax.stats import summarize
 
 Compensator = Callable[[cl.Measurement], jax.Array]
 
@@ -61,6 +63,8 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
                  compensator: Compensator | None = None, mesh: Mesh | None = None):
     """A jitted `run(key, *comp_args) -> (per_rollout_metrics, diverged, trace or None)` for N randomised rollouts.
 
+    The per-rollout metrics include `outcome`, each rollout's code in `outcomes.OUTCOMES`.
+
     Draws are vmapped per rollout; the closed-loop step then runs natively on the batch-last arrays (3, N), so
     each sample is a few fused elementwise loops. `compensator(measurement) -> tau_extra` (one rollout's
     measurement in, its correction out) adds a learned or any other correction to the law's tau; it is vmapped.
@@ -102,13 +106,15 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
             return constrain_batch((state, acc), mesh), rec
 
         (state, acc), trace = jax.lax.scan(body, (state, acc), jnp.arange(steps))
-        return finalize(acc), state.diverged, trace
+        per = finalize(acc)
+        per["outcome"] = classify(per, state.diverged, cfg)
+        return per, state.diverged, trace
 
     return jax.jit(run)
 
 
 def evaluate(cfg: cl.SimConfig, key, num_rollouts: int, compensator: Compensator | None = None, *comp_args) -> dict:
-    """Run N rollouts and return the aggregated metrics (mean, 95% CI, diverged count) as plain Python."""
+    """Run N rollouts and return the aggregated metrics (`stats.summarize`) as plain Python."""
     per, diverged, _ = make_rollout(cfg, num_rollouts, compensator=compensator)(key, *comp_args)
     return summarize(jax.device_get(per), jax.device_get(diverged))
 
@@ -158,7 +164,7 @@ def main(argv=None) -> int:
     summary["devices"] = devices_used  # the rollouts ran split over this many devices
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
     print(format_table({cfg.controller.controller: summary}))
-    print(f"diverged: {summary['diverged']} of {args.num_rollouts}   ({elapsed:.1f} s, compile included)")
+    print(f"{args.num_rollouts} rollouts in {elapsed:.1f} s, compile included")
     _, _, trace = make_rollout(cfg, 1, trajectory=True)(key)
     plot_trajectory(jax.device_get(trace), out / "trajectory.png", title=f"{cfg.controller.controller} controller")
     print(f"wrote {out / 'metrics.json'} and {out / 'trajectory.png'}")
@@ -182,20 +188,31 @@ def validate(cfg: cl.SimConfig) -> None:
         raise UsageError("argument --dtype: float64 needs the environment variable JAX_ENABLE_X64=1")
 
 
-def format_table(rows: dict[str, dict]) -> str:
-    """A per-axis text table of MSE (whole horizon and steady state) with 95% CIs, one row per controller."""
-    def cell(s, name, a):
-        m, c = s[name][a], s[name + "_ci95"][a]
-        if m is None:
-            return "n/a".rjust(22)
-        return (f"{m:.3e}" + (f" ± {c:.1e}" if c is not None else "")).rjust(22)
+def _cell(value, ci=None, width: int = 27) -> str:
+    if value is None:
+        return "n/a".rjust(width)
+    return (f"{value:.3e}" + (f" ± {ci:.1e}" if ci is not None else "")).rjust(width)
 
-    head = f"{'controller':<12}" + "".join(f"{'mse ' + a:>22}" for a in ("x", "y", "psi")) \
-        + "".join(f"{'steady ' + a:>22}" for a in ("x", "y", "psi"))
-    lines = [head]
+
+def _quartile_cell(block: dict, name: str, a: str, width: int = 27) -> str:
+    med, q25, q75 = (block[f"{name}_{k}"][a] for k in ("median", "q25", "q75"))
+    return ("n/a" if med is None else f"{med:.2e} [{q25:.1e},{q75:.1e}]").rjust(width)
+
+
+def format_table(rows: dict[str, dict]) -> str:
+    """Per-axis MSE, whole horizon then steady window, one block per controller: the mean with its 95% CI, the
+    median with quartiles and the mean over `tracked` rollouts only; then each controller's outcome counts."""
+    lines = []
+    for name, title in (("mse", "MSE, whole horizon"), ("mse_steady", "MSE, steady window")):
+        lines.append(f"{title:<30}" + "".join(a.rjust(27) for a in AXES))
+        for label, s in rows.items():
+            lines.append(f"{label:<12}{'mean ± 95% CI':<18}" + "".join(_cell(s[name][a], s[name + "_ci95"][a])
+                                                                        for a in AXES))
+            lines.append(f"{'':<12}{'median [q25,q75]':<18}" + "".join(_quartile_cell(s, name, a) for a in AXES))
+            lines.append(f"{'':<12}{'mean, tracked':<18}" + "".join(_cell(s["tracked"][name][a]) for a in AXES))
     for label, s in rows.items():
-        lines.append(f"{label:<12}" + "".join(cell(s, "mse", a) for a in ("x", "y", "psi"))
-                     + "".join(cell(s, "mse_steady", a) for a in ("x", "y", "psi")))
+        lines.append(f"{label:<12}outcomes of {s['num_rollouts']}: "
+                     + ", ".join(f"{name} {s['outcomes'][name]}" for name in OUTCOMES))
     return "\n".join(lines)
 
 

@@ -52,20 +52,27 @@ member) and the rest of its train state (from `jax.eval_shape` of init) are comp
 overrides it); a population that does not fit is refused with exit 2 and a suggestion. The estimate is the state
 kept between chunks (each chunk donates its input state); XLA's temporaries within a chunk come on top.
 
-Outputs (`--out DIR`): members.csv and members.json (one row per member: swept values, seed, held-out per-axis MSE
-and steady MSE of L and LRL, reduction, diverged counts, last-chunk training reward, training divergences, and
-train_seconds_per_member = its program's wall time, compilation included, over its members), curves.jsonl (per
-chunk, per member),
+Evaluation: three disjoint key streams per seed (`auvjax.streams`). Training draws come from the seed's train
+stream. Every member is evaluated on its seed's VALIDATION stream (`evaluation.compare`'s layout: the member's
+config, eval_rollouts rollouts of eval_horizon seconds, L and LRL on the same scenarios, here vmapped over the
+population); only those numbers choose. The best member: the setting (hyperparameter point) with the fewest extra
+diverged validation rollouts (LRL beyond L), then the highest mean over its seeds of the score, the mean over x,
+y, psi of the paired median MSE reduction (1 - median of the per-scenario ratios LRL/L over the scenarios neither
+diverged on; whole horizon with `--select mse`, steady window with `steady`); its best seed. That winner alone is
+then re-evaluated with `evaluation.compare` on its seed's TEST stream, never looked at before: the reported
+numbers.
+
+Outputs (`--out DIR`): members.csv and members.json (one row per member, validation numbers, `eval_stream`:
+swept values, seed, score, per-axis MSE and steady MSE of L and LRL, their outcome counts (`L_tracked`,
+`L_heading_lost`, `L_diverged`, `LRL_...`), the unpaired reductions of the means (`red_mse_*`, `red_steady_*`),
+the paired count `paired_n` and median reductions (`red_median_*`, `red_median_steady_*`), last-chunk training
+reward, training divergences, and train_seconds_per_member = its program's wall time, compilation included, over
+its members; members.json adds the full evaluation under `eval`), curves.jsonl (per chunk, per member),
 actors.msgpack (every member's final actor parameters), best_config.json and an identical config.json (so
 `checkpoint.load_config(DIR, TrainConfig())` rebuilds the best member's config), best/ (config.json, the best
-member's final state as checkpoint.msgpack without the replay buffer, eval.json: `checkpoint.load_policy(DIR/best)`
-works), reduction.png (reduction against each swept hyperparameter) and sweep.json (the resolved sweep).
-The best member: the setting (hyperparameter point) with the fewest extra diverged held-out rollouts (LRL beyond
-L), then the highest mean over its seeds of the per-axis mean MSE reduction (`--select mse`, or `steady`); its
-best seed.
-
-Held-out evaluation per member is `evaluation.compare`'s: the member's config, `evaluation.eval_key(seed)`,
-eval_rollouts rollouts of eval_horizon seconds, L and LRL on the same scenarios, here vmapped over the population.
+member's final state as checkpoint.msgpack without the replay buffer, eval.json: its TEST stream evaluation;
+`checkpoint.load_policy(DIR/best)` works), reduction.png (validation paired median reduction against each swept
+hyperparameter) and sweep.json (the resolved sweep, with `select_stream` and `report_stream`).
 """
 from __future__ import annotations
 
@@ -86,11 +93,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import checkpoint, cli, sharding
-from auvjax.evaluation import compensator, eval_key, eval_sim, reduction
-from auvjax.metrics import AXES, summarize
+from auvjax.evaluation import compare, comparison, compensator, eval_sim
+from auvjax.metrics import AXES
+from auvjax.outcomes import OUTCOMES
 from auvjax.rollout import make_rollout
 from auvjax.rollout import validate as validate_sim
-from auvjax.train import DEFAULT_PRESET, PRESETS, Progress, preset_config
+from auvjax.streams import stream_key
+from auvjax.train import DEFAULT_PRESET, PRESETS, Progress, format_paired, preset_config
 from auvjax.trainer import ACT_DIM, TrainConfig, make_trainer
 from auvjax.trainer import validate as validate_train
 
@@ -100,6 +109,9 @@ SELECT = ("mse", "steady")
 SPEC_KEYS = ("preset", "base", "grid", "random", "num_samples", "static_grid", "seeds", "seed", "sample_seed",
              "members_per_program", "select")
 CONTROLLERS = ("L", "LRL")
+# Every member is scored on the first stream (it chooses); only the winner is evaluated on the second (reported).
+SELECT_STREAM, REPORT_STREAM = "validation", "test"
+REDUCTIONS = ("mse", "steady", "median", "median_steady")  # the red_{kind}_{axis} columns, averaged per setting
 
 
 # --- the sweep description ---------------------------------------------------------------------------------------
@@ -405,12 +417,8 @@ def _is_key(x) -> bool:
     return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def _key_data(seeds) -> np.ndarray:
-    return np.stack([np.asarray(jax.random.key_data(jax.random.key(int(s)))) for s in seeds])
-
-
-def _eval_key_data(seeds) -> np.ndarray:
-    return np.stack([np.asarray(jax.random.key_data(eval_key(int(s)))) for s in seeds])
+def _stream_key_data(seeds, stream: str) -> np.ndarray:
+    return np.stack([np.asarray(jax.random.key_data(stream_key(int(s), stream))) for s in seeds])
 
 
 class Program:
@@ -459,15 +467,17 @@ class Program:
 
     def init(self, seeds, cfgs_stacked):
         """The population's initial state from per-member seeds."""
-        return self._init(sharding.put(_key_data(seeds), self.mesh), cfgs_stacked)
+        return self._init(sharding.put(_stream_key_data(seeds, "train"), self.mesh), cfgs_stacked)
 
     def chunk(self, state, cfgs_stacked):
         """One chunk for every member (the state is donated); returns (state, per-member metrics)."""
         return self._chunk(state, cfgs_stacked)
 
     def evaluate(self, state, seeds, cfgs_stacked):
-        """Held-out rollouts of L and LRL per member: (base, base_diverged, learned, learned_diverged), batched."""
-        return self._evaluate(cfgs_stacked, state.agent.actor_params, sharding.put(_eval_key_data(seeds), self.mesh))
+        """Validation-stream rollouts of L and LRL per member: (base, base_diverged, learned, learned_diverged),
+        batched."""
+        return self._evaluate(cfgs_stacked, state.agent.actor_params,
+                              sharding.put(_stream_key_data(seeds, SELECT_STREAM), self.mesh))
 
     def host_state(self, state):
         """The state without its replay buffer, keys as key data, gathered to numpy."""
@@ -505,14 +515,11 @@ def train_population(program: Program, members: list[Member], size: int | None =
 
 
 def evaluation_results(program: Program, state, seeds, cfgs, n_real: int) -> list[dict]:
-    """Per real member: {"L", "LRL", "reduction"} exactly as `evaluation.compare` lays them out."""
+    """Per real member: `evaluation.comparison` of its validation rollouts, plus "stream": "validation"."""
     base, base_div, learned, learned_div = sharding.to_host(program.evaluate(state, seeds, cfgs))
-    out = []
-    for i in range(n_real):
-        b = summarize({k: v[i] for k, v in base.items()}, base_div[i])
-        lr = summarize({k: v[i] for k, v in learned.items()}, learned_div[i])
-        out.append({"L": b, "LRL": lr, "reduction": reduction(b, lr)})
-    return out
+    return [{**comparison(({k: v[i] for k, v in base.items()}, base_div[i]),
+                          ({k: v[i] for k, v in learned.items()}, learned_div[i])), "stream": SELECT_STREAM}
+            for i in range(n_real)]
 
 
 # --- memory ----------------------------------------------------------------------------------------------------------
@@ -604,11 +611,15 @@ def _mb(b) -> str:
 
 # --- results -----------------------------------------------------------------------------------------------------
 
-def score(result: dict, select: str = "mse") -> float | None:
-    """Mean over x, y, psi of the MSE reduction 1 - LRL/L (whole horizon, or steady with select='steady')."""
-    red = result["reduction"]["mse" if select == "mse" else "mse_steady"]
-    vals = [red[a] for a in AXES]
+def _axis_mean(per_axis: dict) -> float | None:
+    vals = [per_axis[a] for a in AXES]
     return None if any(v is None for v in vals) else float(np.mean(vals))
+
+
+def score(result: dict, select: str = "mse") -> float | None:
+    """Mean over x, y, psi of the paired median MSE reduction (whole horizon, or steady with select='steady')."""
+    pair = result["paired"]
+    return _axis_mean((pair if select == "mse" else pair["steady"])["reduction_median"])
 
 
 def member_row(m: Member, result: dict, train: dict, select: str) -> dict:
@@ -616,16 +627,19 @@ def member_row(m: Member, result: dict, train: dict, select: str) -> dict:
     row = {"member": m.index, "setting": m.setting, "group": m.group, "seed": m.seed}
     row.update({k: _jsonable(v) for k, v in m.values.items()})
     row["score"] = score(result, select)
+    row["eval_stream"] = result["stream"]
     for ctrl in CONTROLLERS:
         for a in AXES:
             row[f"{ctrl}_mse_{a}"] = result[ctrl]["mse"][a]
         for a in AXES:
             row[f"{ctrl}_steady_{a}"] = result[ctrl]["mse_steady"][a]
-        row[f"{ctrl}_diverged"] = result[ctrl]["diverged"]
-    for a in AXES:
-        row[f"red_mse_{a}"] = result["reduction"]["mse"][a]
-    for a in AXES:
-        row[f"red_steady_{a}"] = result["reduction"]["mse_steady"][a]
+        row.update({f"{ctrl}_{o}": result[ctrl]["outcomes"][o] for o in OUTCOMES})
+    pair = result["paired"]
+    blocks = {"mse": result["reduction"]["mse"], "steady": result["reduction"]["mse_steady"],
+              "median": pair["reduction_median"], "median_steady": pair["steady"]["reduction_median"]}
+    for kind in REDUCTIONS:
+        row.update({f"red_{kind}_{a}": blocks[kind][a] for a in AXES})
+    row["paired_n"] = pair["n"]
     row["eval_rollouts"] = result["L"]["num_rollouts"]
     row.update(train)
     return row
@@ -644,7 +658,7 @@ def select_best(rows: list[dict]) -> tuple[dict, list[dict]]:
                        "extra_diverged": float(np.mean([extra(r) for r in rs])),
                        "score": float(np.mean([value(r) for r in rs])),
                        **{k: float(np.mean([r[k] if r[k] is not None else np.nan for r in rs]))
-                          for k in [f"red_mse_{a}" for a in AXES] + [f"red_steady_{a}" for a in AXES]},
+                          for k in [f"red_{kind}_{a}" for kind in REDUCTIONS for a in AXES]},
                        "rows": rs})
     ranked.sort(key=lambda s: (s["extra_diverged"], -s["score"]))
     best = max(ranked[0]["rows"], key=lambda r: (-extra(r), value(r)))
@@ -663,7 +677,8 @@ def write_csv(rows: list[dict], path: Path) -> None:
 
 
 def plot_reduction(rows: list[dict], names: list[str], path: Path) -> None:
-    """reduction.png: per-axis-mean MSE reduction (whole horizon and steady) against each swept hyperparameter."""
+    """reduction.png: per-axis-mean paired median MSE reduction on the validation stream (whole horizon and steady)
+    against each swept hyperparameter."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -672,8 +687,8 @@ def plot_reduction(rows: list[dict], names: list[str], path: Path) -> None:
     names = names or ["seed"]
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
     def mean(r, kind):
-        vals = [r[f"red_{kind}_{a}"] for a in AXES]
-        return np.nan if any(v is None for v in vals) else float(np.mean(vals))
+        value = _axis_mean({a: r[f"red_{kind}_{a}"] for a in AXES})
+        return np.nan if value is None else value
 
     for ax, name in zip(axes[0], names):
         vals = [r[name] for r in rows]
@@ -689,15 +704,15 @@ def plot_reduction(rows: list[dict], names: list[str], path: Path) -> None:
             cats = list(dict.fromkeys(format_value(tuple(v) if isinstance(v, list) else v) for v in vals))
             x = np.asarray([cats.index(format_value(tuple(v) if isinstance(v, list) else v)) for v in vals], float)
             ax.set_xticks(range(len(cats)), cats, rotation=30)
-        for kind, marker in (("mse", "o"), ("steady", "x")):
-            ax.scatter(x, [100 * mean(r, kind) for r in rows], marker=marker, label=kind, alpha=0.8)
+        for kind, label, marker in (("median", "mse", "o"), ("median_steady", "steady", "x")):
+            ax.scatter(x, [100 * mean(r, kind) for r in rows], marker=marker, label=label, alpha=0.8)
         if numeric and np.all(x > 0) and x.max() / x.min() > 20:
             ax.set_xscale("log")
         ax.axhline(0.0, color="k", lw=0.6)
         ax.set_xlabel(label)
         ax.legend(fontsize=8)
-    axes[0][0].set_ylabel("MSE reduction [%]")
-    fig.suptitle("held-out MSE reduction L -> LRL (mean of x, y, psi) per member", fontsize=10)
+    axes[0][0].set_ylabel("paired median MSE reduction [%]")
+    fig.suptitle("validation paired median MSE reduction L -> LRL (mean of x, y, psi) per member", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -705,12 +720,14 @@ def plot_reduction(rows: list[dict], names: list[str], path: Path) -> None:
 
 @dataclasses.dataclass
 class SweepResult:
-    """What `run_sweep` returns: one row per member, per-member actor params and eval, the best member."""
+    """What `run_sweep` returns: one row per member, per-member actor params and validation eval, the best member
+    (chosen on validation), its test-stream eval `best_test`, the ranked settings."""
 
     rows: list
     actors: dict
     evals: list
     best: dict
+    best_test: dict
     ranked: list
     seconds: float
 
@@ -774,12 +791,20 @@ def run_sweep(spec: SweepSpec, members: list[Member], out: Path | None = None, m
         host_states[("program", pi)] = (program, host)
     seconds = time.perf_counter() - t_start
     best, ranked = select_best(rows)
-    result = SweepResult(rows, actors, evals, best, ranked, seconds)
+    result = SweepResult(rows, actors, evals, best, report_eval(members[best["member"]], actors[best["member"]]),
+                         ranked, seconds)
     if writer:
         pi, i = host_states[best["member"]]
         program, host = host_states[("program", pi)]
         write_outputs(out, spec, members, result, program.member_state(host, i), mesh, plot)
     return result
+
+
+def report_eval(m: Member, actor_params) -> dict:
+    """`evaluation.compare` of a member on its seed's test stream (every process computes it), plus "stream"."""
+    cfg = m.cfg
+    return {**compare(cfg.env, cfg.td3, actor_params, stream_key(m.seed, REPORT_STREAM), cfg.eval_rollouts,
+                      cfg.eval_horizon), "stream": REPORT_STREAM}
 
 
 def write_outputs(out: Path, spec: SweepSpec, members: list[Member], result: SweepResult, best_state, mesh,
@@ -799,12 +824,13 @@ def write_outputs(out: Path, spec: SweepSpec, members: list[Member], result: Swe
     best_dir = out / "best"
     checkpoint.save(best_dir, best_state, best_member.cfg, include_buffer=False)
     (best_dir / "run.json").write_text(json.dumps({"seed": best_member.seed, "save_buffer": False}))
-    (best_dir / "eval.json").write_text(json.dumps({**result.evals[result.best["member"]], "seed": best_member.seed,
+    (best_dir / "eval.json").write_text(json.dumps({**result.best_test, "seed": best_member.seed,
                                                     "member": best_member.index,
                                                     "values": {k: _jsonable(v) for k, v in best_member.values.items()}},
                                                    indent=2))
     swept = list(dict.fromkeys(k for m in members for k in m.values))
     (out / "sweep.json").write_text(json.dumps({**spec.to_dict(), "swept": swept, "num_members": len(members),
+                                                "select_stream": SELECT_STREAM, "report_stream": REPORT_STREAM,
                                                 "devices": mesh.size, "processes": jax.process_count(),
                                                 "seconds": result.seconds}, indent=2))
     if plot:
@@ -853,7 +879,8 @@ def build_parser(base: TrainConfig) -> cli.ArgumentParser:
     p.add_argument("--max-memory-gb", type=cli.bounded(float, 0.0), default=None,
                    metavar="GB", help="memory assumed available (per device on accelerators, per host on CPU)")
     p.add_argument("--select", choices=SELECT, default=None,
-                   help="best-member criterion: mean reduction of whole-horizon (mse) or steady MSE [default: mse]")
+                   help="best-member criterion on the validation stream: mean over x, y, psi of the paired median "
+                        "reduction of the whole-horizon (mse) or steady MSE [default: mse]")
     p.add_argument("--out", default=None, help="output folder [default: runs/sweep-<preset>-<time>]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip reduction.png")
@@ -1033,27 +1060,29 @@ def main(argv=None) -> int:
 
 
 def format_summary(result: SweepResult, members: list[Member], top: int = 10) -> str:
-    """The ranked settings (top ones) and the best member, as text."""
+    """The settings ranked on the validation stream (top ones), then the best member's test-stream numbers, as text."""
     pct = lambda x: "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:+.1f}%"
-    lines = [f"{'rank':>4} {'setting':>7} {'seeds':>5} {'score':>8} {'extra div':>9}  "
-             + " ".join(f"{'mse ' + a:>8}" for a in AXES) + "  " + " ".join(f"{'st ' + a:>8}" for a in AXES)
+    lines = [f"settings ranked on the {SELECT_STREAM} stream (score: mean over {', '.join(AXES)} of the paired "
+             f"median MSE reduction; med = whole horizon, st = steady window)",
+             f"{'rank':>4} {'setting':>7} {'seeds':>5} {'score':>8} {'extra div':>9}  "
+             + " ".join(f"{'med ' + a:>8}" for a in AXES) + "  " + " ".join(f"{'st ' + a:>8}" for a in AXES)
              + "  values"]
     for rank, s in enumerate(result.ranked[:top]):
         m = members[s["members"][0]]
         vals = " ".join(f"{k}={format_value(v)}" for k, v in m.values.items()) or "(base)"
         lines.append(f"{rank + 1:>4} {s['setting']:>7} {len(s['seeds']):>5} "
                      f"{pct(s['score'] if math.isfinite(s['score']) else None):>8} {s['extra_diverged']:>9.2f}  "
-                     + " ".join(f"{pct(s[f'red_mse_{a}']):>8}" for a in AXES) + "  "
-                     + " ".join(f"{pct(s[f'red_steady_{a}']):>8}" for a in AXES) + f"  {vals}")
-    b = result.best
+                     + " ".join(f"{pct(s[f'red_median_{a}']):>8}" for a in AXES) + "  "
+                     + " ".join(f"{pct(s[f'red_median_steady_{a}']):>8}" for a in AXES) + f"  {vals}")
+    b, t = result.best, result.best_test
     m = members[b["member"]]
     lines.append(f"best member {b['member']} (setting {b['setting']}, seed {b['seed']}): "
                  + (" ".join(f"{k}={format_value(v)}" for k, v in m.values.items()) or "(base config)")
-                 + f"; reduction mse " + " ".join(f"{a} {pct(b[f'red_mse_{a}'])}" for a in AXES)
-                 + "; steady " + " ".join(f"{a} {pct(b[f'red_steady_{a}'])}" for a in AXES)
-                 + f"; diverged L {b['L_diverged']} LRL {b['LRL_diverged']} of {b['eval_rollouts']}")
+                 + f"; {SELECT_STREAM} score {pct(b['score'])}")
+    lines.append(f"best member on its {t['stream']} stream ({t['L']['num_rollouts']} rollouts, never used to choose):")
+    lines.append(format_paired(t["paired"]))
+    lines += [f"  outcomes {c}: " + ", ".join(f"{o} {t[c]['outcomes'][o]}" for o in OUTCOMES) for c in CONTROLLERS]
     return "\n".join(lines)
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,7 +1,8 @@
 """Train a TD3 compensator on top of the backstepping law: `python -m auvjax.train [--preset NAME] [flags]`.
 
 Writes config.json, metrics.jsonl (one line per chunk), a checkpoint after every chunk, and at the end
-eval.json (L against LRL on held-out rollouts) with figures. `--resume DIR` continues a run.
+eval.json (L against LRL on the seed's test stream: outcomes, medians, paired ratios) with figures. Training draws
+come from the seed's train stream (`auvjax.streams`). `--resume DIR` continues a run.
 """
 from __future__ import annotations
 
@@ -13,9 +14,10 @@ from pathlib import Path
 import jax
 
 from auvjax import checkpoint, cli
-from auvjax.evaluation import compare, eval_key, traces
+from auvjax.evaluation import compare, traces
 from auvjax.metrics import AXES
 from auvjax.rollout import format_table
+from auvjax.streams import stream_key
 from auvjax.rollout import validate as validate_sim
 from auvjax.trainer import TrainConfig, make_trainer
 from auvjax.trainer import validate as validate_train
@@ -114,7 +116,7 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
     out.mkdir(parents=True, exist_ok=True)
     trainer = make_trainer(cfg)
     t_start = time.perf_counter()
-    state = jax.jit(trainer.init)(jax.random.key(seed), cfg)
+    state = jax.jit(trainer.init)(stream_key(seed, "train"), cfg)
     if resume:
         state = checkpoint.restore(out, state)
         meta = json.loads((out / "run.json").read_text())
@@ -135,10 +137,10 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
             checkpoint.save(out, state, cfg, include_buffer=save_buffer)
             bar.update(metrics)
     train_s = time.perf_counter() - t_start
-    result = compare(cfg.env, cfg.td3, state.agent.actor_params, eval_key(seed), cfg.eval_rollouts, cfg.eval_horizon)
-    result["train_seconds"] = train_s
-    result["seed"] = seed
-    (out / "eval.json").write_text(json.dumps(result, indent=2))
+    result = compare(cfg.env, cfg.td3, state.agent.actor_params, stream_key(seed, "test"), cfg.eval_rollouts,
+                     cfg.eval_horizon)
+    result.update(train_seconds=train_s, seed=seed, stream="test")
+    (out / "eval.json").write_text(json.dumps(result, indent=2, allow_nan=False))
     write_figures(cfg, state.agent.actor_params, seed, out)
     return result
 
@@ -147,7 +149,7 @@ def write_figures(cfg: TrainConfig, actor_params, seed: int, out: Path) -> None:
     """components.png, errors.png and forces.png of one held-out rollout under L and LRL."""
     from auvjax.plots import plot_errors, plot_forces, plot_trajectory
 
-    tr = traces(cfg.env, cfg.td3, actor_params, eval_key(seed), cfg.eval_horizon)
+    tr = traces(cfg.env, cfg.td3, actor_params, stream_key(seed, "test"), cfg.eval_horizon)
     plot_trajectory(None, out / "components.png", "L (nominal) vs LRL (nominal + TD3)", others=tr)
     plot_errors(tr, out / "errors.png", "tracking errors e = eta - eta_d")
     plot_forces(tr["LRL"], out / "forces.png", cfg.env.sim.plant.tau_max, "LRL forces")
@@ -167,16 +169,24 @@ def main(argv=None) -> int:
     result = run(cfg, out, seed, resume=bool(args.resume), save_buffer=args.save_buffer,
                  progress=not args.no_progress)
     print(format_table({"L": result["L"], "LRL": result["LRL"]}))
-    red = result["reduction"]
-    print("reduction L -> LRL   mse: " + "  ".join(f"{a} {_pct(red['mse'][a])}" for a in AXES)
-          + "   steady: " + "  ".join(f"{a} {_pct(red['mse_steady'][a])}" for a in AXES))
-    print(f"diverged: L {result['L']['diverged']}, LRL {result['LRL']['diverged']} of {cfg.eval_rollouts}; "
-          f"training {result['train_seconds']:.1f} s; wrote {out}/eval.json and figures")
+    print(format_paired(result["paired"]))
+    print(f"test stream of seed {seed}, {cfg.eval_rollouts} rollouts; training {result['train_seconds']:.1f} s; "
+          f"wrote {out}/eval.json and figures")
     return 0
 
 
 def _pct(x) -> str:
     return "n/a" if x is None else f"{100 * x:+.1f}%"
+
+
+def format_paired(pair: dict) -> str:
+    """The paired L -> LRL reductions (median of per-rollout ratios, and of means) as text."""
+    line = lambda block, key: "  ".join(f"{a} {_pct(block[key][a])}" for a in AXES)
+    return (f"paired over {pair['n']} scenarios ({pair['excluded']} left out: diverged under L or LRL)\n"
+            f"  reduction, median of per-rollout ratios   mse: {line(pair, 'reduction_median')}   "
+            f"steady: {line(pair['steady'], 'reduction_median')}\n"
+            f"  reduction of the means                    mse: {line(pair, 'reduction_of_means')}   "
+            f"steady: {line(pair['steady'], 'reduction_of_means')}")
 
 
 if __name__ == "__main__":

@@ -18,8 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax.metrics import AXES, mean_ci, summarize
+from auvjax.metrics import AXES
+from auvjax.stats import mean_ci, summarize
 from auvjax.rollout import make_rollout
+from auvjax.stats import mean_ci, summarize
 
 # The paper's Table 1 (MSE per axis) and the reductions it implies.
 PAPER_TABLE1 = {"L": {"x": 0.0053, "y": 0.0049, "psi": 0.0006}, "LRL": {"x": 0.0024, "y": 0.0014, "psi": 0.0002}}
@@ -48,7 +50,7 @@ def split_cells(per, diverged) -> list[tuple[dict, np.ndarray]]:
 
 
 def summarize_cells(per, diverged) -> list[dict]:
-    """`auvjax.metrics.summarize` of every cell of a grid result."""
+    """`auvjax.stats.summarize` of every cell of a grid result."""
     return [summarize(p, d) for p, d in split_cells(per, diverged)]
 
 
@@ -71,26 +73,6 @@ def across_seeds(per_seed: list[dict]) -> dict:
     out["num_rollouts"] = int(sum(s["num_rollouts"] for s in per_seed))
     out["diverged_per_seed"] = [int(s["diverged"]) for s in per_seed]
     out["seeds"] = len(per_seed)
-    return out
-
-
-def common_ratio(base: tuple, learned: tuple) -> dict:
-    """Ratio of means learned / base per axis over the rollouts where NEITHER diverged, for mse and mse_steady.
-
-    `base` and `learned` are (per_rollout, diverged) of one cell on the same scenarios. None where no rollout
-    survived both or the base mean is 0.
-    """
-    (pb, db), (pl, dl) = base, learned
-    ok = ~np.asarray(db, bool) & ~np.asarray(dl, bool)
-    out = {"common_rollouts": int(ok.sum())}
-    for name in METRICS:
-        out[name] = {}
-        for i, a in enumerate(AXES):
-            if not ok.any():
-                out[name][a] = None
-                continue
-            mb, ml = float(np.mean(pb[name][i][ok])), float(np.mean(pl[name][i][ok]))
-            out[name][a] = ml / mb if mb > 0 and math.isfinite(mb) and math.isfinite(ml) else None
     return out
 
 

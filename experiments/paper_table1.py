@@ -1,12 +1,16 @@
 """Reproduce the paper's Table 1 (per-axis tracking MSE of L and LRL) across seeds, with stronger baselines.
 
-    python experiments/paper_table1.py [--seeds 5] [--eval-rollouts 256] [--tiny] [--out experiments/results]
+    python experiments/paper_table1.py [--seeds 100-104] [--eval-rollouts 256] [--tiny] [--out experiments/results]
 
-Trains the `paper` preset for S seeds in ONE program (`jit(vmap(trainer.train))`), evaluates every seed on
-held-out rollouts (`evaluation.compare` with `eval_key(seed)`, see `compare_seeds`), and writes `paper_table1.md`/`.json` and
-figures into --out. Rows: L (nominal backstepping), LRL (L + TD3), oracle (true model and disturbance fed
-forward), L with (k1, kv) retuned by a grid search on a separate key, and TD3 alone (no nominal law, same
-budget, one seed). Seed 0's train state (no buffer) is saved to --out/paper_seed0/ for robustness.py.
+Trains the `paper` preset for the given seeds in ONE program (`jit(vmap(trainer.train))`, each on its seed's train
+stream), evaluates every seed on its TEST stream (`streams.stream_key(seed, "test")`, see `evaluate_seeds`) and
+writes `paper_table1.md`/`.json` and figures into --out. Rows: L (nominal backstepping), LRL (L + TD3), oracle
+(true model and disturbance fed forward), L with (k1, kv) retuned by a grid search on the VALIDATION stream of the
+first seed, and TD3 alone (no nominal law, same budget, first seed). Every row is reported with outcome counts,
+medians and quartiles, and paired: a scenario that diverged under any of L, LRL, oracle and retuned L is left out
+for all of them; the heading-stable regime repeats the paired comparison on the scenarios L tracks. The default
+seeds 100-104 were never used while the preset was developed. The first seed's train state (no buffer) is saved to
+--out/paper_seed<seed>/ for robustness.py.
 """
 from __future__ import annotations
 
@@ -24,18 +28,21 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import (PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, fmt, grid_rollouts,  # noqa: E402
-                    pct, stack_keys, summarize_cells, write_json)
+                    pct, split_cells, stack_keys, write_json)
 
 from auvjax import checkpoint  # noqa: E402
 from auvjax.env import obs_dim  # noqa: E402
-from auvjax.evaluation import compare, compensator, eval_key, eval_sim, reduction, traces  # noqa: E402
-from auvjax.metrics import AXES, mean_ci, summarize  # noqa: E402
+from auvjax.evaluation import compare, compensator, eval_sim, reduction, traces  # noqa: E402
+from auvjax.metrics import AXES  # noqa: E402
+from auvjax.outcomes import OUTCOMES, TRACKED  # noqa: E402
 from auvjax.rollout import make_rollout  # noqa: E402
+from auvjax.stats import mean_ci, paired, summarize  # noqa: E402
+from auvjax.streams import stream_key  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
 from auvjax.trainer import TrainConfig, make_trainer  # noqa: E402
 
 GAIN_GRID = (0.5, 1.0, 2.0, 4.0, 8.0)  # k1 and kv candidates (the same value on all three axes)
-TUNE_KEY = 0x7E_7E_7E  # jax.random.key(TUNE_KEY): the retuning scenarios, disjoint from every eval_key(seed)
+PAIRED = ("L", "LRL", "oracle", "retuned")  # the rows evaluated on the same test scenarios of every seed
 TRAIN_METRICS = ("reward", "mse_x", "mse_y", "mse_psi", "critic_loss", "q_mean", "actor_loss", "return",
                  "diverged", "updates")
 
@@ -43,7 +50,8 @@ TRAIN_METRICS = ("reward", "mse_x", "mse_y", "mse_psi", "critic_loss", "q_mean",
 def parse(argv) -> argparse.Namespace:
     """Command-line options."""
     p = argparse.ArgumentParser(prog="python experiments/paper_table1.py", description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, default=None, help="seeds 0..S-1 trained in one program [5; --tiny: 2]")
+    p.add_argument("--seeds", default=None, help="seeds trained in one program: a range A-B or a comma list; "
+                   "fresh ones, never used while developing [100-104; --tiny: 100,101]")
     p.add_argument("--eval-rollouts", type=int, default=None,
                    help="held-out rollouts per seed and controller [256; --tiny: 4]")
     p.add_argument("--tune-rollouts", type=int, default=None,
@@ -54,13 +62,28 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--render-only", action="store_true",
                    help="only rewrite paper_table1.md (and print the table) from the paper_table1.json in --out")
     args = p.parse_args(argv)
-    args.seeds = args.seeds or (2 if args.tiny else 5)
+    args.seeds = parse_seeds(p, args.seeds or ("100,101" if args.tiny else "100-104"))
     args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
     args.tune_rollouts = args.tune_rollouts or (4 if args.tiny else 128)
-    for name in ("seeds", "eval_rollouts", "tune_rollouts"):
+    for name in ("eval_rollouts", "tune_rollouts"):
         if getattr(args, name) < 1:
             p.error(f"argument --{name.replace('_', '-')}: must be >= 1")
     return args
+
+
+def parse_seeds(p: argparse.ArgumentParser, text: str) -> list[int]:
+    """'100-104' or '100,102' -> distinct non-negative seeds, or a one-line usage error."""
+    try:
+        if "-" in text:
+            low, high = (int(v) for v in text.split("-"))
+            seeds = list(range(low, high + 1))
+        else:
+            seeds = [int(v) for v in text.split(",")]
+    except ValueError:
+        p.error(f"argument --seeds: expected A-B or a comma list of integers, got {text!r}")
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) >= 2**31:
+        p.error(f"argument --seeds: need distinct seeds between 0 and 2147483647, got {text!r}")
+    return seeds
 
 
 def experiment_config(tiny: bool) -> TrainConfig:
@@ -104,32 +127,29 @@ def open_settings(cfg: TrainConfig) -> dict:
         "observation": env.observation, "obs_dim": obs_dim(env), "action_scale": list(env.action_scale),
         "q_weight": list(env.q_weight), "r_weight": list(env.r_weight), "diverge_penalty": env.diverge_penalty,
         "tau_max": [v if math.isfinite(v) else "inf" for v in plant.tau_max], "thrust_lag": plant.thrust_lag,
-        "divergence": {"nu_max": sim.nu_max, "err_max": sim.err_max},
+        "divergence": {"nu_max": sim.nu_max, "r_max": sim.r_max, "err_max": sim.err_max},
+        "heading_lost": {"heading_slip_max": sim.heading_slip_max, "heading_rms_max": sim.heading_rms_max},
     }
 
 
-def compare_seeds(cfg: TrainConfig, actor: list, seeds: list[int], num_rollouts: int) -> list[dict]:
-    """`evaluation.compare(cfg.env, cfg.td3, actor[i], eval_key(seed_i), ...)` for every seed.
-
-    The same make_rollout programs and keys as compare, but each compiled once and called per seed (the
-    policy parameters are an argument of the LRL program), instead of twice per seed.
-    """
+def evaluate_seeds(cfg: TrainConfig, actor: list, seeds: list[int], num_rollouts: int) -> list[dict]:
+    """Per seed, (per_rollout, diverged) of L and LRL on the seed's test stream (each program compiled once; the
+    policy parameters are an argument of the LRL program)."""
     sim = eval_sim(cfg.env, cfg.eval_horizon)
-    run_l = make_rollout(sim, num_rollouts)
-    run_lrl = make_rollout(sim, num_rollouts, compensator=compensator(cfg.env, cfg.td3))
+    run_l = jax.jit(make_rollout(sim, num_rollouts))
+    run_lrl = jax.jit(make_rollout(sim, num_rollouts, compensator=compensator(cfg.env, cfg.td3)))
     out = []
     for params, seed in zip(actor, seeds):
-        key = eval_key(seed)
-        base = summarize(*jax.device_get(run_l(key)[:2]))
-        learned = summarize(*jax.device_get(run_lrl(key, params)[:2]))
-        out.append({"L": base, "LRL": learned, "reduction": reduction(base, learned)})
+        key = stream_key(seed, "test")
+        out.append({"L": jax.device_get(run_l(key)[:2]), "LRL": jax.device_get(run_lrl(key, params)[:2])})
     return out
 
 
-def retune(cfg: TrainConfig, num_rollouts: int) -> dict:
-    """Grid search over uniform (k1, kv) for the nominal law on the tuning key; the lowest steady MSE sum wins.
+def retune(cfg: TrainConfig, num_rollouts: int, seed: int) -> dict:
+    """Grid search over uniform (k1, kv) for the nominal law on the seed's VALIDATION stream; fewest diverged plus
+    heading-lost rollouts first, then the lowest sum over axes of the median steady MSE.
 
-    Candidates with fewer diverged rollouts win first. Returns the grid results and the chosen gains.
+    Returns the grid results and the chosen gains.
     """
     sim = eval_sim(cfg.env, cfg.eval_horizon)
     pairs = list(itertools.product(GAIN_GRID, GAIN_GRID))
@@ -139,38 +159,50 @@ def retune(cfg: TrainConfig, num_rollouts: int) -> dict:
     def sim_of(cell):
         return sim.replace(controller=sim.controller.replace(k1=cell["k1"], kv=cell["kv"]))
 
-    key = jax.random.key(TUNE_KEY)
-    summaries = summarize_cells(*grid_rollouts(sim_of, num_rollouts)(cells, stack_keys([key] * len(pairs))))
+    key = stream_key(seed, "validation")
+    runs = split_cells(*grid_rollouts(sim_of, num_rollouts)(cells, stack_keys([key] * len(pairs))))
     grid = []
-    for (k1, kv), s in zip(pairs, summaries):
-        score = sum(s["mse_steady"][a] for a in AXES) if s["mse_steady"]["x"] is not None else None
-        grid.append({"k1": k1, "kv": kv, "steady_mse_sum": score, "diverged": s["diverged"],
-                     "mse_steady": s["mse_steady"]})
-    ok = [g for g in grid if g["steady_mse_sum"] is not None]
-    best = min(ok, key=lambda g: (g["diverged"], g["steady_mse_sum"]))
-    return {"grid": grid, "chosen": {"k1": best["k1"], "kv": best["kv"]}, "tune_key": f"jax.random.key({TUNE_KEY})",
-            "tune_rollouts": num_rollouts, "criterion": "fewest diverged, then lowest sum over axes of steady MSE"}
+    for (k1, kv), run in zip(pairs, runs):
+        s = summarize(*run)
+        med = s["mse_steady_median"]
+        score = sum(med[a] for a in AXES) if med["x"] is not None else None
+        grid.append({"k1": k1, "kv": kv, "steady_median_sum": score, "outcomes": s["outcomes"],
+                     "mse_steady_median": med})
+    ok = [g for g in grid if g["steady_median_sum"] is not None]
+    lost = lambda g: g["outcomes"]["diverged"] + g["outcomes"]["heading_lost"]
+    best = min(ok, key=lambda g: (lost(g), g["steady_median_sum"]))
+    return {"grid": grid, "chosen": {"k1": best["k1"], "kv": best["kv"]},
+            "tune_key": f"stream_key({seed}, 'validation')", "tune_rollouts": num_rollouts,
+            "criterion": "fewest diverged plus heading-lost rollouts, then the lowest sum over axes of the median "
+                         "steady MSE"}
 
 
-def fixed_law_rows(cfg: TrainConfig, seeds: list[int], num_rollouts: int, gains: dict) -> dict:
-    """Oracle and retuned-L per-seed summaries on each seed's held-out key (one program each)."""
+def fixed_law_runs(cfg: TrainConfig, seeds: list[int], num_rollouts: int, gains: dict) -> dict:
+    """Per seed, (per_rollout, diverged) of the oracle and the retuned L on the seed's test stream (one program
+    each)."""
     sim = eval_sim(cfg.env, cfg.eval_horizon)
-    keys = stack_keys([eval_key(s) for s in seeds])
+    keys = stack_keys([stream_key(s, "test") for s in seeds])
     oracle_sim = sim.replace(controller=sim.controller.replace(controller="oracle"))
-    oracle = summarize_cells(*grid_rollouts(lambda _: oracle_sim, num_rollouts)(jnp.zeros(len(seeds)), keys))
     tuned_sim = sim.replace(controller=sim.controller.replace(k1=(gains["k1"],) * 3, kv=(gains["kv"],) * 3))
-    tuned = summarize_cells(*grid_rollouts(lambda _: tuned_sim, num_rollouts)(jnp.zeros(len(seeds)), keys))
-    return {"oracle": oracle, "retuned": tuned}
+    return {name: split_cells(*grid_rollouts(lambda _, s=s: s, num_rollouts)(jnp.zeros(len(seeds)), keys))
+            for name, s in (("oracle", oracle_sim), ("retuned", tuned_sim))}
 
 
-def td3_alone(cfg: TrainConfig, num_rollouts: int) -> dict:
-    """Train TD3 with no nominal law (controller none), same budget, seed 0, and evaluate it held out."""
+def pool(runs: list[tuple]) -> tuple[dict, np.ndarray]:
+    """Concatenate (per_rollout, diverged) of several seeds along the rollout axis (scenarios stay paired)."""
+    per = {k: np.concatenate([np.asarray(p[k]) for p, _ in runs], axis=-1) for k in runs[0][0]}
+    return per, np.concatenate([np.asarray(d) for _, d in runs])
+
+
+def td3_alone(cfg: TrainConfig, num_rollouts: int, seed: int) -> dict:
+    """Train TD3 with no nominal law (controller none), same budget, one seed, and evaluate it on its test stream."""
     cfg_none = with_controller(cfg, "none")
     t = time.perf_counter()
-    state, metrics = jax.jit(make_trainer(cfg_none).train)(jax.random.key(0), cfg_none)
+    state, metrics = jax.jit(make_trainer(cfg_none).train)(stream_key(seed, "train"), cfg_none)
     metrics = jax.device_get(metrics)
     train_s = time.perf_counter() - t
-    res = compare(cfg_none.env, cfg_none.td3, state.agent.actor_params, eval_key(0), num_rollouts, cfg.eval_horizon)
+    res = compare(cfg_none.env, cfg_none.td3, state.agent.actor_params, stream_key(seed, "test"), num_rollouts,
+                  cfg.eval_horizon)
     div = res["LRL"]["diverged"]
     finite_losses = bool(np.all(np.isfinite(np.asarray(metrics["critic_loss"]))))
     status = (f"all {div} held-out rollouts diverged" if div == num_rollouts else
@@ -182,7 +214,7 @@ def td3_alone(cfg: TrainConfig, num_rollouts: int) -> dict:
         sway = (plant.damp_lin[1] + plant.damp_quad[1] * speed) * speed
     return {"summary": res["LRL"], "no_control": res["L"], "status": status, "finite_losses": finite_losses,
             "train_seconds": train_s, "sway_force_needed": sway,
-            "training": {k: np.asarray(metrics[k])[None] for k in TRAIN_METRICS}, "seed": 0}
+            "training": {k: np.asarray(metrics[k])[None] for k in TRAIN_METRICS}, "seed": seed}
 
 
 def plot_training(metrics: dict, cfg: TrainConfig, path: Path, alone: dict | None = None) -> None:
@@ -201,7 +233,7 @@ def plot_training(metrics: dict, cfg: TrainConfig, path: Path, alone: dict | Non
         ax.plot(steps, v.mean(0), color="C1", label=f"LRL mean of {v.shape[0]} seeds")
         ax.fill_between(steps, v.min(0), v.max(0), color="C1", alpha=0.25, label="min/max over seeds")
         if alone is not None:
-            ax.plot(steps, np.asarray(alone[k], np.float64)[0], "C2--", lw=1, label="TD3 alone (seed 0)")
+            ax.plot(steps, np.asarray(alone[k], np.float64)[0], "C2--", lw=1, label="TD3 alone (first seed)")
         if k.startswith("mse") or k == "critic_loss":
             ax.set_yscale("log")
         ax.set_title(label)
@@ -216,13 +248,14 @@ def plot_training(metrics: dict, cfg: TrainConfig, path: Path, alone: dict | Non
     plt.close(fig)
 
 
-def write_figures(cfg: TrainConfig, params0, out: Path, metrics: dict, alone: dict | None) -> list[str]:
-    """Fig. 3 and Fig. 4 analogues, forces (seed 0, held-out rollout 0) and training curves."""
+def write_figures(cfg: TrainConfig, params0, seed: int, out: Path, metrics: dict, alone: dict | None) -> list[str]:
+    """Fig. 3 and Fig. 4 analogues, forces (first seed, test rollout 0) and training curves."""
     from auvjax.plots import plot_errors, plot_forces, plot_trajectory
 
-    tr = traces(cfg.env, cfg.td3, params0, eval_key(0), cfg.eval_horizon)
+    tr = traces(cfg.env, cfg.td3, params0, stream_key(seed, "test"), cfg.eval_horizon)
     files = {"fig3_trajectory.png": lambda p: plot_trajectory(None, p, "Fig. 3 analogue: L (nominal) vs LRL "
-                                                              "(nominal + TD3), seed 0, held-out rollout 0", others=tr),
+                                                              f"(nominal + TD3), seed {seed}, test rollout 0",
+                                                              others=tr),
              "fig4_errors.png": lambda p: plot_errors(tr, p, "Fig. 4 analogue: tracking errors e = eta - eta_d"),
              "forces.png": lambda p: plot_forces(tr["LRL"], p, cfg.env.sim.plant.tau_max,
                                                  "LRL forces (nominal, compensating, total)"),
@@ -240,6 +273,38 @@ def main_table(res: dict) -> list[str]:
         cells = [fmt(row[m][a], row[m + "_ci95"][a]) for m in ("mse", "mse_steady") for a in AXES]
         lines.append(f"| {res['labels'][name]} | " + " | ".join(cells)
                      + f" | {row['diverged']}/{row['num_rollouts']} |")
+    return lines
+
+
+def _iqr(block: dict, name: str, a: str, digits: int = 2) -> str:
+    med, q25, q75 = (block[f"{name}_{k}"][a] for k in ("median", "q25", "q75"))
+    return "n/a" if med is None else f"{med:.{digits}e} [{q25:.1e}, {q75:.1e}]"
+
+
+def outcome_table(res: dict) -> list[str]:
+    """Outcome counts and the median MSE with quartiles of every row, pooled over seeds (all its rollouts)."""
+    lines = ["| controller | tracked | heading_lost | diverged | median MSE x [q25, q75] | y | psi | "
+             "mean MSE over tracked only x / y / psi |", "|---|---|---|---|---|---|---|---|"]
+    for name, row in res["rows"].items():
+        pooled, counts = row["pooled"], row["outcomes"]
+        tracked = " / ".join(fmt(pooled["tracked"]["mse"][a], digits=2) for a in AXES)
+        lines.append(f"| {res['labels'][name]} | " + " | ".join(str(counts[o]) for o in OUTCOMES) + " | "
+                     + " | ".join(_iqr(pooled, "mse", a) for a in AXES) + f" | {tracked} |")
+    return lines
+
+
+def paired_table(block: dict, labels: dict) -> list[str]:
+    """Per-rollout MSE ratios row / L on the kept scenarios: median [q25, q75], 1 - median, 1 - ratio of means."""
+    lines = ["| row | ratio to L, x: median [q25, q75] | y | psi | reduction (1 - median ratio) x / y / psi | "
+             "reduction of the means x / y / psi | steady: 1 - median ratio x / y / psi |", "|---|---|---|---|---|---|---|"]
+    for name, vs in block["vs_L"].items():
+        r = vs["ratio"]
+        cells = [("n/a" if r["median"][a] is None else f"{r['median'][a]:.3g} [{r['q25'][a]:.2g}, {r['q75'][a]:.2g}]")
+                 for a in AXES]
+        lines.append(f"| {labels[name]} | " + " | ".join(cells) + " | "
+                     + " / ".join(pct(vs["reduction_median"][a]) for a in AXES) + " | "
+                     + " / ".join(pct(vs["reduction_of_means"][a]) for a in AXES) + " | "
+                     + " / ".join(pct(vs["steady"]["reduction_median"][a]) for a in AXES) + " |")
     return lines
 
 
@@ -275,7 +340,8 @@ def td3_alone_verdict(res: dict) -> str:
 def per_seed_table(res: dict) -> list[str]:
     """L and LRL of every seed, and the reduction on that seed's rollouts."""
     lines = ["| seed | L MSE x / y / psi | LRL MSE x / y / psi | reduction x / y / psi | steady reduction "
-             "x / y / psi | diverged L / LRL |", "|---|---|---|---|---|---|"]
+             "x / y / psi | paired: 1 - median ratio x / y / psi (n) | outcomes L | outcomes LRL |",
+             "|---|---|---|---|---|---|---|---|"]
     L, LRL, ps = res["rows"]["L"]["per_seed"], res["rows"]["LRL"]["per_seed"], res["lrl_reduction_per_seed"]
     for i, seed in enumerate(res["seeds"]):
         def three(s):
@@ -284,8 +350,11 @@ def per_seed_table(res: dict) -> list[str]:
         def red(m):
             return " / ".join(pct(ps[m][a]["per_seed"][i]) for a in AXES)
 
+        pair = res["paired_per_seed"][i]
+        counts = lambda s: " / ".join(str(s["outcomes"][o]) for o in OUTCOMES)
         lines.append(f"| {seed} | {three(L[i])} | {three(LRL[i])} | {red('mse')} | {red('mse_steady')} | "
-                     f"{L[i]['diverged']} / {LRL[i]['diverged']} |")
+                     + " / ".join(pct(pair["reduction_median"][a]) for a in AXES) + f" ({pair['n']}) | "
+                     f"{counts(L[i])} | {counts(LRL[i])} |")
     return lines
 
 
@@ -302,10 +371,34 @@ def markdown(res: dict) -> str:
              f"(training {res['wall_s']['train']:.0f} s for {n_seeds} seeds in one vmapped program"
              + (f", TD3 alone {res['wall_s']['td3_alone']:.0f} s" if "td3_alone" in res["wall_s"] else "")
              + f", evaluation and figures {res['wall_s']['eval']:.0f} s), JAX backend `{res['backend']}`.", "",
-             f"MSE per axis over the held-out rollouts of each seed (`evaluation.eval_key(seed)`, {n_roll} rollouts "
-             f"per seed and controller, diverged rollouts excluded from the means), then mean ± 95% CI (Student t) "
-             f"across the {n_seeds} per-seed means. Whole horizon: 0-{st['eval_horizon_s']:g} s; steady state: "
-             f"{st['steady_window_s'][0]:g}-{st['steady_window_s'][1]:g} s. x, y in m², psi in rad².", ""]
+             f"Seeds {', '.join(map(str, res['seeds']))}: fresh, never used while the preset was developed; each "
+             f"trained on its train stream and evaluated on its TEST stream (`streams.stream_key(seed, 'test')`, "
+             f"{n_roll} rollouts per seed, the same scenarios for every row). Nothing here was chosen on these "
+             f"numbers: the retuned gains come from the validation stream. Whole horizon: 0-{st['eval_horizon_s']:g} "
+             f"s; steady state: {st['steady_window_s'][0]:g}-{st['steady_window_s'][1]:g} s. x, y in m², psi in "
+             "rad².", "",
+             "Outcome of every rollout (`auvjax/outcomes.py`): **diverged** (non-finite, |u| or |v| > "
+             f"{st['divergence']['nu_max']:g} m/s, |r| > {st['divergence']['r_max']:g} rad/s or position error > "
+             f"{st['divergence']['err_max']:g} m), **heading_lost** (heading slipped past "
+             f"{st['heading_lost']['heading_slip_max']:.3g} rad, or steady RMS heading error > "
+             f"{st['heading_lost']['heading_rms_max']:g} rad), else **tracked**.", "",
+             "## Headline: paired, on the same scenarios", "",
+             f"A scenario that diverged under any of L, LRL, oracle and retuned L is left out for all of them: "
+             f"**{res['paired']['n']}** of {n_seeds * n_roll} scenarios kept ({res['paired']['excluded']} left out). "
+             "Per-rollout MSE ratio to L over the kept scenarios, pooled over seeds:", ""]
+    lines += paired_table(res["paired"], res["labels"])
+    lines += ["", "Outcomes and robust statistics over all rollouts of every seed (diverged ones excluded from "
+              "the medians):", ""]
+    lines += outcome_table(res)
+    hs = res["heading_stable"]
+    lines += ["", "## The heading-stable regime", "",
+              f"The same paired comparison restricted to the scenarios in which L keeps its heading (outcome tracked "
+              f"under L): **{hs['n']}** scenarios. Here the compensator cannot gain by stabilising the heading loop; "
+              "what it does for x and y is extra tracking.", ""]
+    lines += paired_table(hs, res["labels"])
+    lines += ["", "## Means (unpaired, the paper's statistic)", "",
+              "MSE per axis over each row's own non-diverged rollouts per seed, then mean ± 95% CI (exact Student t) "
+              "across the per-seed means; the diverged column counts rollouts over all seeds.", ""]
     lines += main_table(res)
     lines += ["", "Paper, Table 1 (its MSE definition, horizon and model error are not stated):", "",
               "| controller | MSE x | MSE y | MSE psi |", "|---|---|---|---|"]
@@ -317,7 +410,8 @@ def markdown(res: dict) -> str:
     lines += ["", "LRL reduction computed per seed (1 - LRL/L on that seed's rollouts), mean ± 95% CI across seeds: "
               "whole horizon " + ", ".join(f"{a} {_pm(ps['mse'][a])}" for a in AXES) + "; steady state "
               + ", ".join(f"{a} {_pm(ps['mse_steady'][a])}" for a in AXES) + " (percentage points).", ""]
-    lines += ["Per seed (held-out rollouts of `eval_key(seed)`; a seed's MSE is over its non-diverged rollouts):", ""]
+    lines += ["Per seed (its test stream; a seed's MSE is over its non-diverged rollouts; paired: L and LRL on the "
+              "scenarios where neither diverged; outcomes tracked / heading_lost / diverged):", ""]
     lines += per_seed_table(res)
     defined = {m: {a: [v for v in ps[m][a]["per_seed"] if v is not None] for a in AXES} for m in ps}
     med = {m: {a: float(np.median(defined[m][a])) if defined[m][a] else None for a in AXES} for m in ps}
@@ -341,22 +435,25 @@ def markdown(res: dict) -> str:
               f"- **oracle**: the same backstepping law with the true plant of each rollout and the true disturbance "
               f"fed forward (`controller=oracle`): the floor for any compensator.",
               f"- **L retuned**: the nominal law with uniform gains chosen from k1 x kv in {list(GAIN_GRID)}² on "
-              f"{rt['tune_rollouts']} rollouts of the separate key `{rt['tune_key']}` ({rt['criterion']}); chosen "
-              f"**k1 = {rt['chosen']['k1']:g}, kv = {rt['chosen']['kv']:g}** (k2 unchanged), then evaluated on "
-              "the held-out keys like every other row. Grid (steady MSE sum, diverged):",
+              f"{rt['tune_rollouts']} rollouts of the validation stream `{rt['tune_key']}` ({rt['criterion']}); "
+              f"chosen **k1 = {rt['chosen']['k1']:g}, kv = {rt['chosen']['kv']:g}** (k2 unchanged), then "
+              "evaluated on the test streams like every other row. Grid (sum of median steady MSE; diverged + "
+              "heading-lost):",
               "", "| k1 \\ kv | " + " | ".join(f"{v:g}" for v in GAIN_GRID) + " |",
               "|---|" + "---|" * len(GAIN_GRID)]
     for k1 in GAIN_GRID:
         cells = []
         for kv in GAIN_GRID:
             g = next(g for g in rt["grid"] if g["k1"] == k1 and g["kv"] == kv)
-            cells.append(("n/a" if g["steady_mse_sum"] is None else f"{g['steady_mse_sum']:.3g}")
-                         + (f" ({g['diverged']} div)" if g["diverged"] else ""))
+            lost = g["outcomes"]["diverged"] + g["outcomes"]["heading_lost"]
+            cells.append(("n/a" if g["steady_median_sum"] is None else f"{g['steady_median_sum']:.3g}")
+                         + (f" ({lost} lost)" if lost else ""))
         lines.append(f"| {k1:g} | " + " | ".join(cells) + " |")
     if res.get("td3_alone"):
         ta = res["td3_alone"]
         lines += ["", f"- **TD3 alone**: `controller=none` under the same compensator, observation, action scale "
-                  f"and training budget, seed 0 only. Result: **{td3_alone_verdict(res)}**. Without any control "
+                  f"and training budget, seed {ta['seed']} only. Result: **{td3_alone_verdict(res)}**. Without any "
+                  f"control "
                   f"(tau = 0) {ta['no_control']['diverged']}/{ta['no_control']['num_rollouts']} rollouts diverge. "
                   f"The action scale caps the compensator at ±({', '.join(f'{v:g}' for v in st['action_scale'])}) "
                   "N, N, N m" + (f"; holding the paper's circle with psi_d = omega t needs a steady sway force of "
@@ -368,8 +465,8 @@ def markdown(res: dict) -> str:
             v = ["inf" if x is None else x for x in v]
         for kk, vv in (v.items() if isinstance(v, dict) else [(None, v)]):
             lines.append(f"| {k}{'.' + kk if kk else ''} | {vv} |")
-    lines += ["", "The full configuration is in `paper_table1.json` (`config`); seed 0's trained state (no replay "
-              "buffer) is in `paper_seed0/` (`auvjax.checkpoint.load_policy`).", "",
+    lines += ["", f"The full configuration is in `paper_table1.json` (`config`); seed {res['seeds'][0]}'s trained "
+              f"state (no replay buffer) is in `{res['checkpoint']}/` (`auvjax.checkpoint.load_policy`).", "",
               "## Figures", ""] + [f"- `{f}`" for f in res["figures"]]
     lines += ["", "Notes: the training curves are measured on the training episodes (random start phase and offset, "
               "exploration noise, the first chunk includes the warm-up with the nominal law plus noise), so their "
@@ -393,43 +490,60 @@ def main(argv=None) -> int:
         return 0
     out.mkdir(parents=True, exist_ok=True)
     cfg = experiment_config(args.tiny)
-    seeds = list(range(args.seeds))
+    seeds = args.seeds
     trainer = make_trainer(cfg)
-    print(f"training {len(seeds)} seeds x {cfg.total_steps} vector steps x {cfg.num_envs} envs in one program "
+    print(f"training seeds {seeds} x {cfg.total_steps} vector steps x {cfg.num_envs} envs in one program "
           f"({jax.default_backend()})", file=sys.stderr, flush=True)
     t = time.perf_counter()
-    state, metrics = jax.jit(jax.vmap(trainer.train, in_axes=(0, None)))(stack_keys(jax.random.key(s) for s in seeds),
-                                                                           cfg)
+    train_keys = stack_keys(stream_key(s, "train") for s in seeds)
+    state, metrics = jax.jit(jax.vmap(trainer.train, in_axes=(0, None)))(train_keys, cfg)
     metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
     train_s = time.perf_counter() - t
     print(f"trained in {train_s:.1f} s", file=sys.stderr, flush=True)
-    state0 = jax.tree.map(lambda x: x[0], state)
-    checkpoint.save(out / "paper_seed0", state0, cfg, include_buffer=False)
-    (out / "paper_seed0" / "run.json").write_text('{"seed": 0, "save_buffer": false}\n')
-    actor = [jax.tree.map(lambda x, i=i: x[i], state.agent.actor_params) for i in seeds]
+    ckpt = f"paper_seed{seeds[0]}"
+    checkpoint.save(out / ckpt, jax.tree.map(lambda x: x[0], state), cfg, include_buffer=False)
+    (out / ckpt / "run.json").write_text(f'{{"seed": {seeds[0]}, "save_buffer": false}}\n')
+    actor = [jax.tree.map(lambda x, i=i: x[i], state.agent.actor_params) for i in range(len(seeds))]
     del state
 
     t = time.perf_counter()
-    per_seed = compare_seeds(cfg, actor, seeds, args.eval_rollouts)
+    runs = evaluate_seeds(cfg, actor, seeds, args.eval_rollouts)
     print(f"evaluated L and LRL ({time.perf_counter() - t:.1f} s)", file=sys.stderr, flush=True)
-    rt = retune(cfg, args.tune_rollouts)
-    fixed = fixed_law_rows(cfg, seeds, args.eval_rollouts, rt["chosen"])
+    rt = retune(cfg, args.tune_rollouts, seeds[0])
+    fixed = fixed_law_runs(cfg, seeds, args.eval_rollouts, rt["chosen"])
+    for name, per_seed_runs in fixed.items():
+        for r, run in zip(runs, per_seed_runs):
+            r[name] = run
     eval_s = time.perf_counter() - t
 
-    rows = {"L": across_seeds([r["L"] for r in per_seed]), "LRL": across_seeds([r["LRL"] for r in per_seed]),
-            "oracle": across_seeds(fixed["oracle"]), "retuned": across_seeds(fixed["retuned"])}
+    rows = {}
+    for name in PAIRED:
+        row = across_seeds([summarize(*r[name]) for r in runs])
+        row["pooled"] = summarize(*pool([r[name] for r in runs]))
+        row["outcomes"] = row["pooled"]["outcomes"]
+        rows[name] = row
     labels = {"L": "L (nominal backstepping)", "LRL": "LRL (L + TD3)", "oracle": "oracle (true model + d fed forward)",
               "retuned": f"L retuned (k1={rt['chosen']['k1']:g}, kv={rt['chosen']['kv']:g})",
-              "td3_alone": "TD3 alone (no nominal law, seed 0)"}
+              "td3_alone": f"TD3 alone (no nominal law, seed {seeds[0]})"}
+    pooled = {name: pool([r[name] for r in runs]) for name in PAIRED}
+    pair = paired(pooled, base="L")
+    heading_stable = paired(pooled, base="L", subset=pooled["L"][0]["outcome"] == TRACKED)
+    paired_block = lambda p: {"n": p["n"], "excluded": p["excluded"], "reduction_median": p["vs_base"]["LRL"][
+        "reduction_median"], "vs_L": p["vs_base"], "summaries": p["summaries"]}
+    pair_per_seed = []
+    for r in runs:
+        p = paired({"L": r["L"], "LRL": r["LRL"]}, base="L")
+        pair_per_seed.append({"n": p["n"], "excluded": p["excluded"], **p["vs_base"]["LRL"]})
     wall = {"train": train_s}
     alone = None
     if not args.no_td3_alone:
-        print("training TD3 alone (controller none, seed 0)", file=sys.stderr, flush=True)
-        alone = td3_alone(cfg, args.eval_rollouts)
+        print(f"training TD3 alone (controller none, seed {seeds[0]})", file=sys.stderr, flush=True)
+        alone = td3_alone(cfg, args.eval_rollouts, seeds[0])
         rows["td3_alone"] = across_seeds([alone["summary"]])
-        wall["td3_alone"] = alone["train_seconds"]
+        rows["td3_alone"]["pooled"] = alone["summary"]
+        rows["td3_alone"]["outcomes"] = alone["summary"]["outcomes"]
     t = time.perf_counter()
-    figures = write_figures(cfg, actor[0], out, metrics, alone["training"] if alone else None)
+    figures = write_figures(cfg, actor[0], seeds[0], out, metrics, alone["training"] if alone else None)
     eval_s += time.perf_counter() - t
     wall["eval"] = eval_s
     wall["total"] = time.perf_counter() - t_all
@@ -439,29 +553,32 @@ def main(argv=None) -> int:
     for m in ("mse", "mse_steady"):
         lrl_ps[m] = {}
         for a in AXES:
-            vals = [r["reduction"][m][a] for r in per_seed]  # None where undefined, kept so seeds line up
+            vals = [reduction(rows["L"]["per_seed"][i], rows["LRL"]["per_seed"][i])[m][a] for i in range(len(seeds))]
             mean, ci = mean_ci(np.asarray([v for v in vals if v is not None]))
-            lrl_ps[m][a] = {"mean": mean, "ci95": ci, "per_seed": vals}
+            lrl_ps[m][a] = {"mean": mean, "ci95": ci, "per_seed": vals}  # None where undefined, seeds line up
     beats = {m: {a: red["LRL"][m][a] is not None and red["LRL"][m][a] > PAPER_REDUCTION[a] for a in AXES}
              for m in ("mse", "mse_steady")}
     res = {"preset": "tiny" if args.tiny else "paper", "command": command_line(), "backend": jax.default_backend(),
-           "seeds": seeds, "eval_rollouts": args.eval_rollouts, "settings": open_settings(cfg),
-           "config": checkpoint.config_to_dict(cfg), "rows": rows, "labels": labels, "reduction_vs_L": red,
+           "seeds": seeds, "streams": {"train": "train", "select": "validation", "report": "test"},
+           "eval_rollouts": args.eval_rollouts, "settings": open_settings(cfg),
+           "config": checkpoint.config_to_dict(cfg), "rows": rows, "labels": labels,
+           "outcomes": {name: row["outcomes"] for name, row in rows.items()},
+           "paired": paired_block(pair), "heading_stable": paired_block(heading_stable),
+           "paired_per_seed": pair_per_seed, "reduction_vs_L": red,
            "lrl_reduction_per_seed": lrl_ps, "beats_paper": beats,
            "paper": {"table1": PAPER_TABLE1, "reduction": PAPER_REDUCTION}, "retune": rt,
            "td3_alone": None if alone is None else {k: v for k, v in alone.items() if k != "training"},
            "training": {"chunk_vector_steps": ((np.arange(cfg.num_chunks) + 1) * cfg.chunk_steps).tolist(),
                         "per_seed": {k: metrics[k] for k in TRAIN_METRICS},
                         "td3_alone": None if alone is None else alone["training"]},
-           "figures": figures, "checkpoint": "paper_seed0", "wall_s": wall}
+           "figures": figures, "checkpoint": ckpt, "wall_s": wall}
     write_json(out / "paper_table1.json", res)
-    md = markdown(res)
-    (out / "paper_table1.md").write_text(md)
-    print("\n".join(main_table(res)))
-    print("reduction L -> LRL: " + "  ".join(f"{a} {pct(red['LRL']['mse'][a])}" for a in AXES) + "  steady: "
-          + "  ".join(f"{a} {pct(red['LRL']['mse_steady'][a])}" for a in AXES) + "   (paper: 55 / 71 / 67 %)")
+    (out / "paper_table1.md").write_text(markdown(res))
+    print("\n".join(paired_table(res["paired"], labels)))
+    print("\n".join(outcome_table(res)))
+    print(f"paired over {pair['n']} scenarios; heading-stable regime (L tracked): {heading_stable['n']}")
     print(f"wall time {wall['total']:.1f} s (training {train_s:.1f} s); wrote {out}/paper_table1.md, .json, "
-          f"{len(figures)} figures and {out}/paper_seed0/")
+          f"{len(figures)} figures and {out}/{ckpt}/")
     return 0
 
 

@@ -2,16 +2,20 @@
 
     python experiments/robustness.py [--run DIR] [--tiny] [--out experiments/results] [--eval-rollouts N]
 
---run DIR loads a trained compensator (`auvjax.checkpoint.load_policy`, e.g. the `paper_seed0/` folder that
-paper_table1.py writes); without it one paper-preset seed (tiny preset with --tiny) is trained first with
-`auvjax.train.run`. L and LRL are then evaluated on the same held-out scenarios (`eval_key(seed)`) under
+--run DIR loads a trained compensator (`auvjax.checkpoint.load_policy`, e.g. the `paper_seed<first seed>/` folder
+that paper_table1.py writes); without it one paper-preset seed (tiny preset with --tiny) is trained first with
+`auvjax.train.run`. L and LRL are then evaluated on the same scenarios, drawn from the policy seed's TEST stream
+(`auvjax.streams.stream_key(seed, "test")`: never used to train or to choose anything), under
   * model error eps_mass = eps_damp = eps for eps in EPS (error_mode uniform), and the signed corners
     (error_mode plus / minus) at the training eps;
   * a disturbance amplitude x frequency grid: the paper's d(t) = [200 sin t, 600 cos t, 10 sin t + 10 cos t] with
     its amplitudes scaled by A and its frequency 1 rad/s replaced by f: the deterministic `sinusoid` component
     (sin_random=False, sin_amp = A x PAPER_AMP, sin_phase = PAPER_PHASE, sin_freq_low = sin_freq_high = f);
   * unseen references (tangent-circle, lemniscate, line) besides the training circle,
-and `robustness.md`/`.json` and heat maps are written to --out.
+and `robustness.md`/`.json` and heat maps are written to --out. Each condition is compared paired
+(`auvjax.stats.paired`: a scenario that diverged under L or LRL is left out for both): the median of the
+per-rollout MSE ratios LRL/L with its quartiles, the ratio of the means over the kept scenarios, and the outcome
+counts (`auvjax.outcomes.OUTCOMES`) of each controller over all scenarios.
 """
 from __future__ import annotations
 
@@ -27,12 +31,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import (command_line, common_ratio, grid_rollouts, ratio_str, split_cells, stack_keys,  # noqa: E402
-                    write_json)
+from common import METRICS, command_line, grid_rollouts, ratio_str, split_cells, stack_keys, write_json  # noqa: E402
 
 from auvjax.checkpoint import load_policy  # noqa: E402
-from auvjax.evaluation import compensator, eval_key, eval_sim  # noqa: E402
-from auvjax.metrics import AXES, summarize  # noqa: E402
+from auvjax.evaluation import compensator, eval_sim  # noqa: E402
+from auvjax.metrics import AXES  # noqa: E402
+from auvjax.outcomes import OUTCOMES  # noqa: E402
+from auvjax.stats import paired, summarize  # noqa: E402
+from auvjax.streams import stream_key  # noqa: E402
 
 EPS = (0.0, 0.1, 0.2, 0.3, 0.5)
 AMP_SCALES = (0.0, 0.5, 1.0, 1.5, 2.0)
@@ -44,6 +50,17 @@ PAPER_AMP = (200.0, 600.0, 10.0 * math.sqrt(2.0))
 PAPER_PHASE = (0.0, 0.5 * math.pi, 0.25 * math.pi)
 
 
+def paired_ratios(base: tuple, learned: tuple) -> dict:
+    """Paired LRL/L of one cell (`stats.paired`): `n`, `excluded`, and per metric the ratio quartiles and `of_means`."""
+    pair = paired({"L": base, "LRL": learned}, base="L")
+    vs = pair["vs_base"]["LRL"]
+    out = {"n": pair["n"], "excluded": pair["excluded"]}
+    for name, block in zip(METRICS, (vs, vs["steady"])):
+        out[name] = {**block["ratio"], "of_means": {a: None if r is None else 1.0 - r
+                                                   for a, r in block["reduction_of_means"].items()}}
+    return out
+
+
 def parse(argv) -> argparse.Namespace:
     """Command-line options."""
     p = argparse.ArgumentParser(prog="python experiments/robustness.py", description=__doc__.splitlines()[0])
@@ -52,7 +69,7 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--out", default="experiments/results", help="output folder [experiments/results]")
     p.add_argument("--eval-rollouts", type=int, default=None, help="rollouts per condition [256; --tiny: 4]")
     p.add_argument("--seed", type=int, default=None,
-                   help="seed of the held-out key eval_key(seed) (and of the training without --run) "
+                   help="seed of the test stream stream_key(seed, 'test') (and of the training without --run) "
                         "[the run's seed from run.json, else 0]")
     args = p.parse_args(argv)
     args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
@@ -73,7 +90,7 @@ class Evaluator:
         self.key, self.n = key, num_rollouts
 
     def grid(self, sim_of, cells: dict) -> list[dict]:
-        """Per cell: L and LRL summaries and the LRL/L MSE ratios on the rollouts where neither diverged.
+        """Per cell: L and LRL summaries over all scenarios and their paired ratios (`paired_ratios`).
 
         L and LRL are one program: every cell runs twice, with the compensator's output times gate 0 (L: the
         correction is exactly zero) and gate 1 (LRL), on the same key.
@@ -89,7 +106,7 @@ class Evaluator:
 
         res = split_cells(*grid_rollouts(sim_of, self.n, comp_of)(both, keys))
         base, learned = res[:size], res[size:]
-        return [{"L": summarize(*b), "LRL": summarize(*lr), "ratio": common_ratio(b, lr)}
+        return [{"L": summarize(*b), "LRL": summarize(*lr), "paired": paired_ratios(b, lr)}
                 for b, lr in zip(base, learned)]
 
 
@@ -143,32 +160,48 @@ def reference_rows(ev: Evaluator) -> list[dict]:
 
 
 def worse(groups: dict) -> list[str]:
-    """Plain statements of every condition where LRL is worse than L (ratio > 1 or more divergences)."""
+    """Plain statements of every condition where LRL is worse than L: paired median ratio > 1, or more heading
+    losses or divergences."""
     out = []
     for gname, rows in groups.items():
         for r in rows:
-            bad = [f"{'steady ' if m == 'mse_steady' else ''}{a} x{r['ratio'][m][a]:.3g}"
-                   for m in ("mse", "mse_steady") for a in AXES
-                   if r["ratio"][m][a] is not None and r["ratio"][m][a] > 1.0]
-            if r["LRL"]["diverged"] > r["L"]["diverged"]:
-                bad.append(f"diverged L {r['L']['diverged']} vs LRL {r['LRL']['diverged']}")
-            if r["ratio"]["common_rollouts"] == 0:
-                bad.append("no rollout survived both controllers")
+            med = {m: r["paired"][m]["median"] for m in METRICS}
+            bad = [f"{'steady ' if m == 'mse_steady' else ''}{a} median x{med[m][a]:.3g}"
+                   for m in METRICS for a in AXES if med[m][a] is not None and med[m][a] > 1.0]
+            for name in ("heading_lost", "diverged"):
+                if r["LRL"]["outcomes"][name] > r["L"]["outcomes"][name]:
+                    bad.append(f"{name} L {r['L']['outcomes'][name]} vs LRL {r['LRL']['outcomes'][name]}")
+            if r["paired"]["n"] == 0:
+                bad.append("no scenario survived both controllers")
             if bad:
                 out.append(f"{gname} / {r['label']}: " + "; ".join(bad))
     return out
 
 
+def _ratio_cell(block: dict, a: str) -> str:
+    """'median [q25, q75]' of one axis, the median bold where > 1."""
+    if block["median"][a] is None:
+        return "n/a"
+    return f"{ratio_str(block['median'][a])} [{block['q25'][a]:.2g}, {block['q75'][a]:.2g}]"
+
+
+def _counts(summary: dict) -> str:
+    """Outcome counts 'tracked / heading_lost / diverged'."""
+    return " / ".join(str(summary["outcomes"][name]) for name in OUTCOMES)
+
+
 def table(rows: list[dict]) -> list[str]:
-    """Markdown rows: ratio LRL/L per axis (whole, steady), diverged counts; ratios > 1 in bold."""
-    lines = ["| condition | x | y | psi | steady x | steady y | steady psi | L steady MSE x / y / psi | "
-             "diverged L | diverged LRL |", "|---|---|---|---|---|---|---|---|---|---|"]
+    """Markdown rows: paired median LRL/L [q25, q75] per axis (whole, steady; bold > 1), paired n, ratio of means,
+    outcome counts of L and LRL."""
+    lines = ["| condition | n paired | x | y | psi | steady x | steady y | steady psi | of means x / y / psi | "
+             "steady of means x / y / psi | L tracked / lost / div. | LRL tracked / lost / div. |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        ls = r["L"]["mse_steady"]
-        absl = " / ".join("n/a" if ls[a] is None else f"{ls[a]:.2e}" for a in AXES)
-        lines.append(f"| {r['label']} | " + " | ".join(ratio_str(r["ratio"][m][a]) for m in ("mse", "mse_steady")
-                                                        for a in AXES)
-                     + f" | {absl} | {r['L']['diverged']} | {r['LRL']['diverged']} |")
+        pr = r["paired"]
+        cells = [_ratio_cell(pr[m], a) for m in METRICS for a in AXES]
+        means = [" / ".join(ratio_str(pr[m]["of_means"][a]) for a in AXES) for m in METRICS]
+        lines.append(f"| {r['label']} | {pr['n']} | " + " | ".join(cells + means) + f" | {_counts(r['L'])} | "
+                     f"{_counts(r['LRL'])} |")
     return lines
 
 
@@ -194,39 +227,39 @@ def _heat(ax, mat, rows, cols, title):
 
 
 def plot_disturbance(rows: list[dict], path: Path) -> None:
-    """Heat maps of LRL/L per axis over amplitude scale x frequency (whole horizon and steady state)."""
+    """Heat maps of the paired median LRL/L per axis over amplitude scale x frequency (whole horizon, steady)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 3, figsize=(14, 8), layout="constrained")
-    for i, m in enumerate(("mse", "mse_steady")):
+    for i, m in enumerate(METRICS):
         for j, a in enumerate(AXES):
-            mat = [[next(r for r in rows if r["amp_scale"] == A and r["freq"] == f)["ratio"][m][a] for f in FREQS]
-                   for A in AMP_SCALES]
+            mat = [[next(r for r in rows if r["amp_scale"] == A and r["freq"] == f)["paired"][m]["median"][a]
+                    for f in FREQS] for A in AMP_SCALES]
             im = _heat(axes[i, j], mat, [f"A={A:g}" for A in AMP_SCALES], [f"f={f:g}" for f in FREQS],
-                       f"{'steady ' if i else ''}MSE {a}: LRL / L")
+                       f"{'steady ' if i else ''}MSE {a}: paired median LRL / L")
             axes[i, j].set_xlabel("frequency [rad/s]", fontsize=8)
             axes[i, j].set_ylabel("amplitude scale", fontsize=8)
-    fig.colorbar(im, ax=axes, shrink=0.6, label="log10(LRL / L)  (red: LRL worse)")
+    fig.colorbar(im, ax=axes, shrink=0.6, label="log10(median LRL / L)  (red: LRL worse)")
     fig.suptitle("disturbance A x paper amplitudes (200, 600, 14.1) at frequency f (training: A=1, f=1)")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def plot_rows(rows: list[dict], path: Path, title: str) -> None:
-    """Heat map of LRL/L: conditions x (axis, whole / steady)."""
+    """Heat map of the paired median LRL/L: conditions x (axis, whole / steady)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cols = [f"{'steady ' if m == 'mse_steady' else ''}{a}" for m in ("mse", "mse_steady") for a in AXES]
-    mat = [[r["ratio"][m][a] for m in ("mse", "mse_steady") for a in AXES] for r in rows]
+    cols = [f"{'steady ' if m == 'mse_steady' else ''}{a}" for m in METRICS for a in AXES]
+    mat = [[r["paired"][m]["median"][a] for m in METRICS for a in AXES] for r in rows]
     fig, ax = plt.subplots(figsize=(9, 0.5 * len(rows) + 2))
     im = _heat(ax, mat, [r["label"] for r in rows], cols, title)
-    fig.colorbar(im, ax=ax, label="log10(LRL / L)  (red: LRL worse)")
+    fig.colorbar(im, ax=ax, label="log10(median LRL / L)  (red: LRL worse)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -256,17 +289,23 @@ def markdown(res: dict) -> str:
     tc = res["training_conditions"]
     ck = res["checks"]["fixed_sinusoid_vs_paper"]
     lines = ["# Robustness of the trained compensator (no retraining)", "",
-             f"Command: `{res['command']}`  ", f"Policy: `{res['run']}`; held-out key `eval_key({res['seed']})`, "
+             f"Command: `{res['command']}`  ", f"Policy: `{res['run']}`; scenarios from the test stream "
+             f"`{res['key']}` (never used to train or choose), "
              f"{res['eval_rollouts']} rollouts per condition, the same scenarios for L and LRL; horizon "
              f"{res['horizon_s']:g} s, steady window {res['steady_window_s'][0]:g}-{res['steady_window_s'][1]:g} s; "
              f"wall time {res['wall_s']['total']:.0f} s.", "",
              f"Training conditions: model error eps_mass {tc['eps_mass']:g}, eps_damp {tc['eps_damp']:g} "
              f"({tc['error_mode']}), disturbance `{tc['disturbance']}` (gain {tc['paper_gain']:g}), reference "
              f"`{tc['reference']}`, start `{tc['start']}`.", "",
-             "Entries are MSE ratios **LRL / L** (below 1: the compensator helps; **bold**: it hurts), computed "
-             "from the mean MSE over the rollouts where neither controller diverged; the diverged columns count "
-             "rollouts flagged diverged (non-finite state, |nu| beyond the bound, or position error beyond the "
-             "bound).", "", "## Where the compensator makes things worse", ""]
+             "Paired comparison (`auvjax.stats.paired`): a scenario that diverged under L or LRL is left out for "
+             "both (`n paired` scenarios kept). The axis columns give the **median of the per-rollout MSE ratios "
+             "LRL / L** with its quartiles [q25, q75] (below 1: the compensator helps; **bold**: it hurts); `of "
+             "means` is the ratio of the mean MSEs over the same kept scenarios. The last two columns count each "
+             "controller's outcomes over all scenarios (`auvjax.outcomes`): tracked / heading_lost (the heading "
+             "slipped past pi or its steady RMS exceeded the bound) / diverged (non-finite state, |u|, |v| or |r| "
+             "beyond the bound, or position error beyond the bound).", "",
+             "## Where the compensator makes things worse", "",
+             "Paired median ratio above 1, or more heading losses or divergences under LRL than under L:", ""]
     lines += [f"- {w}" for w in res["worse"]] or ["- nowhere in these conditions."]
     lines += ["", "## Model error (eps_mass = eps_damp = eps; corners at the training eps)", "",
               "With error_mode plus/minus and eps = 0 the true plant is the same in every rollout and the "
@@ -299,10 +338,10 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     run_dir, policy, seed = load_or_train(args)
     cfg = policy.config
-    ev = Evaluator(policy, cfg.eval_horizon, eval_key(seed), args.eval_rollouts)
+    ev = Evaluator(policy, cfg.eval_horizon, stream_key(seed, "test"), args.eval_rollouts)
     sim = ev.sim
-    print(f"evaluating L and LRL of {run_dir} on {args.eval_rollouts} rollouts per condition", file=sys.stderr,
-          flush=True)
+    print(f"evaluating L and LRL of {run_dir} on {args.eval_rollouts} rollouts per condition of the test stream "
+          f"of seed {seed}", file=sys.stderr, flush=True)
     groups = {"reference": reference_rows(ev), "model_error": model_error_rows(ev),
               "disturbance": disturbance_rows(ev)}
     nominal = groups["reference"][REFERENCES.index(sim.reference.reference)] \
@@ -313,9 +352,10 @@ def main(argv=None) -> int:
              if nominal is not None and nominal[c]["mse"][a] and cell[c]["mse"][a] is not None]
     figures = ["robustness_disturbance.png", "robustness_model_error.png", "robustness_references.png"]
     plot_disturbance(groups["disturbance"], out / figures[0])
-    plot_rows(groups["model_error"], out / figures[1], "model error: LRL / L")
-    plot_rows(groups["reference"], out / figures[2], "references: LRL / L")
-    res = {"command": command_line(), "run": str(run_dir), "seed": seed, "eval_rollouts": args.eval_rollouts,
+    plot_rows(groups["model_error"], out / figures[1], "model error: paired median LRL / L")
+    plot_rows(groups["reference"], out / figures[2], "references: paired median LRL / L")
+    res = {"command": command_line(), "run": str(run_dir), "seed": seed, "stream": "test",
+           "key": f"stream_key({seed}, 'test')", "eval_rollouts": args.eval_rollouts,
            "horizon_s": cfg.eval_horizon, "steady_window_s": [sim.steady_t0, cfg.eval_horizon],
            "training_conditions": {"eps_mass": sim.plant.eps_mass, "eps_damp": sim.plant.eps_damp,
                                    "error_mode": sim.plant.error_mode, "disturbance": sim.disturbance.disturbance,

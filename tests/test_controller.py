@@ -8,7 +8,7 @@ from auvjax import closed_loop as cl
 from auvjax import rollout
 from auvjax.controller import ControllerConfig, tracking_error, virtual_control
 from auvjax.dynamics import J, ssa
-from auvjax.metrics import summarize
+from auvjax.stats import summarize
 from auvjax.references import REFERENCES, ReferenceConfig, reference
 
 # non-unit gains, so a dropped gain cannot hide
@@ -113,12 +113,15 @@ def test_exact_model_offset_start_converges():
 
 
 def test_oracle_beats_nominal_by_100x_and_none_drifts():
-    base = cl.SimConfig(start="on-reference", horizon=40.0, steady_t0=20.0)  # eps 0.1 / 0.25, paper d(t)
+    # paper d(t), damping error 0.25, mass error 0.01: below the ~1.2% at which the nominal law's heading loop
+    # bifurcates (README), so the nominal law keeps its heading and the comparison is of tracking
+    base = cl.SimConfig(start="on-reference", horizon=40.0, steady_t0=20.0)
+    base = base.replace(plant=base.plant.replace(eps_mass=0.01))
     runs = [rollout.make_rollout(base.replace(controller=base.controller.replace(controller=c)), 4)
             for c in ("nominal", "oracle", "none")]
     results = jax.device_get(jax.jit(lambda k: [r(k)[:2] for r in runs])(jax.random.key(7)))  # one compile
     nominal, oracle, none = (summarize(per, div) for per, div in results)
-    assert nominal["diverged"] == oracle["diverged"] == 0
+    assert nominal["outcomes"]["tracked"] == oracle["outcomes"]["tracked"] == 4
     for a in ("x", "y", "psi"):
         assert oracle["mse_steady"][a] * 100 < nominal["mse_steady"][a], (a, oracle, nominal)
         assert nominal["mse_steady"][a] < 5.0

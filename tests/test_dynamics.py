@@ -168,7 +168,7 @@ def test_ssa_wraps_and_is_identity_inside(rng):
 def test_float64_end_to_end_and_no_leak():
     from auvjax import closed_loop as cl
     from auvjax import rollout
-    from auvjax.metrics import summarize
+    from auvjax.stats import summarize
 
     with jax.enable_x64(True):
         cfg = cl.SimConfig(dtype="float64", start="on-reference", horizon=3.0, steady_t0=1.0)

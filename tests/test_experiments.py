@@ -1,4 +1,5 @@
-"""The experiment scripts end to end at --tiny size: paper_table1.py, then robustness.py on its seed-0 checkpoint.
+"""The experiment scripts end to end at --tiny size: paper_table1.py, then robustness.py on its checkpoint, and
+heading_bifurcation.py.
 
 Both run as subprocesses into tmp_path. XLA's CPU backend optimisation is turned down for them (the tiny programs
 run in milliseconds; compiling them dominates), and they share the session's persistent compilation cache
@@ -10,11 +11,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from auvjax.evaluation import eval_sim
+from auvjax.rollout import draw_batch
+from auvjax.streams import stream_key
+from auvjax.train import preset_config
 
 ROOT = Path(__file__).resolve().parents[1]
 AXES = ("x", "y", "psi")
-SEEDS = 2
+SEEDS = [100, 101]  # fresh seeds, as the script defaults to
 
 
 def _run(script: str, *args: str) -> str:
@@ -29,9 +36,10 @@ def _run(script: str, *args: str) -> str:
 def results(tmp_path_factory):
     """Run both scripts once; returns the output folder and their stdout."""
     out = tmp_path_factory.mktemp("experiments")
-    table = _run("paper_table1.py", "--seeds", str(SEEDS), "--eval-rollouts", "3", "--tune-rollouts", "2",
+    table = _run("paper_table1.py", "--seeds", ",".join(map(str, SEEDS)), "--eval-rollouts", "3", "--tune-rollouts", "2",
                  "--out", str(out))
-    robust = _run("robustness.py", "--run", str(out / "paper_seed0"), "--eval-rollouts", "3", "--out", str(out))
+    run_dir = min(out.glob("paper_seed*"))  # the first seed's folder that paper_table1.py writes
+    robust = _run("robustness.py", "--run", str(run_dir), "--eval-rollouts", "3", "--out", str(out))
     return out, table, robust
 
 
@@ -64,20 +72,38 @@ def _assert_axis_block(block: dict, allow_none: bool = False):
 def test_paper_table1_files_and_json(results):
     out, stdout, _ = results
     for name in ("paper_table1.md", "paper_table1.json", "fig3_trajectory.png", "fig4_errors.png", "forces.png",
-                 "training_curves.png", "paper_seed0/checkpoint.msgpack", "paper_seed0/config.json"):
+                 "training_curves.png", "paper_seed100/checkpoint.msgpack", "paper_seed100/config.json"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     res = _strict_json(out / "paper_table1.json")
     _assert_finite(res)
     for key in ("settings", "config", "rows", "reduction_vs_L", "lrl_reduction_per_seed", "beats_paper", "paper",
                 "retune", "td3_alone", "training", "wall_s", "seeds"):
         assert key in res, key
-    assert res["seeds"] == list(range(SEEDS))
+    assert res["seeds"] == SEEDS
+    total = len(SEEDS) * res["eval_rollouts"]
+    for name in ("L", "LRL", "oracle", "retuned"):  # the machine-read outcome blocks, pooled over seeds
+        counts = res["outcomes"][name]
+        assert set(counts) == {"tracked", "heading_lost", "diverged"} and sum(counts.values()) == total
+        assert counts == res["rows"][name]["outcomes"]
+        assert counts["diverged"] == res["rows"][name]["diverged"]
+        _assert_axis_block(res["rows"][name]["pooled"]["mse_median"], allow_none=True)
+    pair, stable = res["paired"], res["heading_stable"]
+    assert pair["n"] + pair["excluded"] == total
+    assert pair["n"] <= min(total - res["rows"][c]["diverged"] for c in ("L", "LRL", "oracle", "retuned"))
+    _assert_axis_block(pair["reduction_median"], allow_none=True)
+    assert pair["reduction_median"] == pair["vs_L"]["LRL"]["reduction_median"]
+    assert set(pair["vs_L"]) == {"LRL", "oracle", "retuned"}
+    # the heading-stable regime is the subset of scenarios L tracks
+    assert stable["n"] <= min(pair["n"], res["outcomes"]["L"]["tracked"])
+    assert stable["summaries"]["L"]["outcomes"]["heading_lost"] == 0
+    assert len(res["paired_per_seed"]) == len(SEEDS)
+    assert "validation" in res["retune"]["tune_key"] and res["streams"]["report"] == "test"
     assert set(res["rows"]) == {"L", "LRL", "oracle", "retuned", "td3_alone"}
     for name, row in res["rows"].items():
         for m in ("mse", "mse_steady"):
             _assert_axis_block(row[m], allow_none=name == "td3_alone")
             assert set(row[m + "_ci95"]) == set(AXES)
-        assert len(row["per_seed"]) == (1 if name == "td3_alone" else SEEDS)
+        assert len(row["per_seed"]) == (1 if name == "td3_alone" else len(SEEDS))
         assert 0 <= row["diverged"] <= row["num_rollouts"]
     assert res["rows"]["td3_alone"]["mse_ci95"]["x"] is None  # one seed: no CI, None rather than NaN
     for m in ("mse", "mse_steady"):
@@ -92,12 +118,13 @@ def test_paper_table1_files_and_json(results):
     assert {"k1", "kv"} <= set(res["retune"]["chosen"]) and len(res["retune"]["grid"]) >= 16
     chunks = res["config"]["num_chunks"]
     for k in ("reward", "mse_x", "mse_y", "mse_psi"):
-        assert len(res["training"]["per_seed"][k]) == SEEDS and len(res["training"]["per_seed"][k][0]) == chunks
+        assert len(res["training"]["per_seed"][k]) == len(SEEDS) and len(res["training"]["per_seed"][k][0]) == chunks
     md = (out / "paper_table1.md").read_text()
     for text in ("0.0053", "0.0049", "0.0006", "0.0024", "0.0014", "0.0002", "oracle", "retuned", "TD3 alone",
                  "eps_mass", "gamma", "observation"):
         assert text in md, text
     assert "| L (nominal backstepping) |" in stdout and "wall time" in stdout
+    assert "Headline: paired" in md and "heading-stable regime" in md
 
 
 def test_robustness_files_and_json(results):
@@ -112,13 +139,51 @@ def test_robustness_files_and_json(results):
     assert [r["error_mode"] for r in res["model_error"][-2:]] == ["plus", "minus"]
     assert len(res["disturbance"]) == len(g["amp_scales"]) * len(g["freqs"])
     assert [r["reference"] for r in res["reference"]] == g["references"]
+    assert res["stream"] == "test" and res["key"] == f"stream_key({res['seed']}, 'test')"
+    n = res["eval_rollouts"]
     for group in ("model_error", "disturbance", "reference"):
         for r in res[group]:
+            pr = r["paired"]
+            assert 0 <= pr["n"] <= n and pr["n"] + pr["excluded"] == n
             for m in ("mse", "mse_steady"):
-                _assert_axis_block(r["ratio"][m], allow_none=True)
-            assert isinstance(r["L"]["diverged"], int) and isinstance(r["LRL"]["diverged"], int)
+                for k in ("q25", "median", "q75", "of_means"):
+                    _assert_axis_block(pr[m][k], allow_none=True)
+            for c in ("L", "LRL"):
+                counts = r[c]["outcomes"]
+                assert set(counts) == {"tracked", "heading_lost", "diverged"} and sum(counts.values()) == n
+                assert counts["diverged"] == r[c]["diverged"]
+            assert pr["n"] <= min(r[c]["num_rollouts"] - r[c]["diverged"] for c in ("L", "LRL"))
     assert isinstance(res["worse"], list)
     # the fixed-amplitude sinusoid at A = 1, f = 1 rad/s is the paper's d(t)
     assert res["checks"]["fixed_sinusoid_vs_paper"]["max_rel_diff"] < 1e-3
     md = (out / "robustness.md").read_text()
     assert "Where the compensator makes things worse" in md and "LRL worse than L" in stdout
+    assert "stream_key(" in md and "n paired" in md
+
+
+def test_heading_bifurcation(tmp_path):
+    stdout = _run("heading_bifurcation.py", "--out", str(tmp_path))
+    for name in ("heading_bifurcation.json", "heading_bifurcation.md", "heading_bifurcation.png"):
+        assert (tmp_path / name).is_file() and (tmp_path / name).stat().st_size > 0, name
+    res = _strict_json(tmp_path / "heading_bifurcation.json")
+    _assert_finite(res)
+    n = res["rollouts"]
+    sim = eval_sim(preset_config("paper").env, res["horizon_s"])
+    speed = sim.reference.radius * sim.reference.omega
+    expected = -sim.plant.mass[2] * sim.controller.k1[2] * sim.controller.kv[2] / speed**2
+    assert res["threshold"]["delta_kg"] == pytest.approx(expected, rel=1e-9) and expected == pytest.approx(-7.175)
+    # the plants of the rollouts: draw_batch with the test-stream key the JSON names
+    assert res["key"] == f"stream_key({res['seed']}, 'test')"
+    mass = np.asarray(draw_batch(stream_key(res["seed"], "test"), sim, n)[0].plant.mass, np.float64)
+    delta = (mass[1] - mass[0]) - (sim.plant.mass[1] - sim.plant.mass[0])
+    assert res["per_rollout"]["delta_my_mx"][:4] == pytest.approx(delta[:4].tolist(), rel=1e-6)
+    assert len(res["per_rollout"]["outcome"]) == len(res["per_rollout"]["rmse_steady_psi"]) == n
+    assert sum(res["outcomes"].values()) == n
+    by_side = res["outcomes_by_side"]
+    assert sum(by_side["past"].values()) + sum(by_side["within"].values()) == n
+    assert sum(by_side["past"].values()) == round(res["share_past_threshold"]["empirical"] * n)
+    assert by_side["within"]["diverged"] == 0  # the plants are the rollouts' own: none inside the threshold diverges
+    # |threshold| < (M_y - M_x) eps: inside the flat part of the trapezoidal density of delta
+    eps = sim.plant.eps_mass
+    assert res["share_past_threshold"]["exact_uniform"] == pytest.approx(0.5 + expected / (2 * sim.plant.mass[1] * eps))
+    assert "threshold" in stdout and "stream_key(" in (tmp_path / "heading_bifurcation.md").read_text()

@@ -14,7 +14,7 @@ import pytest
 
 from auvjax import closed_loop as cl
 from auvjax import rollout
-from auvjax.metrics import summarize
+from auvjax.stats import summarize
 from auvjax.plant import true_params
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -163,7 +163,7 @@ def test_summarize_ci_matches_hand_computation():
     rng = np.random.default_rng(0)
     n = 9
     per = {k: rng.lognormal(size=(3, n)) for k in ("mse", "mse_steady", "rmse", "rmse_steady", "iae", "max_err")}
-    per.update(energy=rng.lognormal(size=n), sat_frac=rng.uniform(size=n))
+    per.update(energy=rng.lognormal(size=n), sat_frac=rng.uniform(size=n), outcome=np.zeros(n, np.int32))
     per["mse"][:, 2] = np.nan  # a diverged rollout's values never enter a mean, whatever they are
     diverged = np.zeros(n, bool)
     diverged[[2, 5]] = True
@@ -171,14 +171,14 @@ def test_summarize_ci_matches_hand_computation():
     ok = ~diverged
     k = int(ok.sum())
     assert k == 7
-    tq = 2.4469118511449786  # scipy.stats.t.ppf(0.975, 6)
+    tq = 2.4469118511449786  # scipy.stats.t.ppf(0.975, 6); summarize's quantile is exact
     for i, a in enumerate(("x", "y", "psi")):
         v = per["mse"][i, ok]
         assert s["mse"][a] == pytest.approx(v.mean(), rel=1e-12)
-        assert s["mse_ci95"][a] == pytest.approx(tq * v.std(ddof=1) / math.sqrt(k), rel=2e-3)
+        assert s["mse_ci95"][a] == pytest.approx(tq * v.std(ddof=1) / math.sqrt(k), rel=1e-9)
     v = per["energy"][ok]
     assert s["energy"] == pytest.approx(v.mean(), rel=1e-12)
-    assert s["energy_ci95"] == pytest.approx(tq * v.std(ddof=1) / math.sqrt(k), rel=2e-3)
+    assert s["energy_ci95"] == pytest.approx(tq * v.std(ddof=1) / math.sqrt(k), rel=1e-9)
     assert s["diverged"] == 2 and s["num_rollouts"] == n
     # one survivor: a mean, no CI
     one = summarize(per, np.arange(n) != 0)

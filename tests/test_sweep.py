@@ -1,4 +1,5 @@
-"""Sweeps: a vmapped member equals the member trained alone, sharded == unsharded, expansion, refusals, outputs.
+"""Sweeps: a vmapped member equals the member trained alone, sharded == unsharded, expansion, refusals, outputs,
+selection on the validation stream and the winner reported on the test stream.
 
 Floating point: a member trained inside the vmapped population is not bit-identical to the same config trained
 alone, nor is a 4-device run to a 1-device run. XLA:CPU compiles the batched (or per-device, smaller) program
@@ -19,8 +20,10 @@ import pytest
 from flax import serialization
 
 from auvjax import checkpoint, sweep
-from auvjax.evaluation import compare, eval_key
+from auvjax.evaluation import compare
 from auvjax.metrics import AXES
+from auvjax.outcomes import OUTCOMES
+from auvjax.streams import stream_key
 from auvjax.trainer import TrainConfig, make_trainer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -158,21 +161,33 @@ def test_population_member_equals_member_trained_alone(unsharded, tiny_cfg):
     assert m.values == {"actor_lr": 5e-3} and m.seed == 1 and m.cfg == tiny_cfg.replace(
         td3=tiny_cfg.td3.replace(actor_lr=5e-3))
     tr = make_trainer(m.cfg)
-    state = jax.jit(tr.init)(jax.random.key(m.seed), m.cfg)
+    state = jax.jit(tr.init)(stream_key(m.seed, "train"), m.cfg)
     chunk = jax.jit(tr.chunk)
     for _ in range(m.cfg.num_chunks):
         state, _ = chunk(state, m.cfg)
     for x, y in zip(_leaves(state.agent.actor_params), _leaves(result.actors[3])):
         np.testing.assert_allclose(y, x, rtol=TOL, atol=TOL)
-    # The vmapped held-out evaluation equals evaluation.compare on the member's own config and key.
-    ref = compare(m.cfg.env, m.cfg.td3, state.agent.actor_params, eval_key(m.seed), m.cfg.eval_rollouts,
-                  m.cfg.eval_horizon)
-    got = result.evals[3]
+    # The vmapped member evaluation equals evaluation.compare on the member's own config and validation key,
+    # and its row carries those numbers: outcome counts, paired count and medians, the score of --select mse.
+    ref = compare(m.cfg.env, m.cfg.td3, state.agent.actor_params, stream_key(m.seed, "validation"),
+                  m.cfg.eval_rollouts, m.cfg.eval_horizon)
+    got, row = result.evals[3], result.rows[3]
+    assert got["stream"] == row["eval_stream"] == "validation"
     for ctrl in ("L", "LRL"):
-        assert got[ctrl]["diverged"] == ref[ctrl]["diverged"]
+        assert got[ctrl]["outcomes"] == ref[ctrl]["outcomes"]
+        assert [row[f"{ctrl}_{o}"] for o in OUTCOMES] == [ref[ctrl]["outcomes"][o] for o in OUTCOMES]
         for name in ("mse", "mse_steady"):
             for a in AXES:
                 assert _close(got[ctrl][name][a], ref[ctrl][name][a]), (ctrl, name, a)
+    assert row["paired_n"] == ref["paired"]["n"]
+    for a in AXES:
+        assert _close(row[f"red_median_{a}"], ref["paired"]["reduction_median"][a]), a
+        assert _close(row[f"red_median_steady_{a}"], ref["paired"]["steady"]["reduction_median"][a]), a
+    assert _close(row["score"], float(np.mean([ref["paired"]["reduction_median"][a] for a in AXES])))
+    # Every row: each controller's outcome counts cover all its rollouts, diverged ones included.
+    for r in result.rows:
+        for ctrl in ("L", "LRL"):
+            assert sum(r[f"{ctrl}_{o}"] for o in OUTCOMES) == r["eval_rollouts"] == m.cfg.eval_rollouts, (r, ctrl)
 
 
 def test_sharded_4_devices_equals_unsharded(sharded, unsharded):
@@ -218,3 +233,57 @@ def test_cli_writes_outputs_and_loadable_best_config(sharded, unsharded):
         np.testing.assert_array_equal(x, y)
     a = jax.jit(policy.act)(jnp.zeros((2, 11)))
     assert a.shape == (2, 3)
+
+
+def _result(red, med, med_steady, l_div=0, lrl_div=0):
+    """A minimal evaluation: unpaired reduction `red`, paired medians `med` (whole) and `med_steady` per axis."""
+    per = lambda v: dict(zip(AXES, v))
+    ctrl = lambda d: {"mse": per((1.0,) * 3), "mse_steady": per((1.0,) * 3), "num_rollouts": 4,
+                      "outcomes": {"tracked": 4 - d, "heading_lost": 0, "diverged": d}}
+    return {"L": ctrl(l_div), "LRL": ctrl(lrl_div), "stream": "validation",
+            "reduction": {"mse": per(red), "mse_steady": per(red)},
+            "paired": {"n": 4 - max(l_div, lrl_div), "reduction_median": per(med),
+                       "steady": {"reduction_median": per(med_steady)}}}
+
+
+def test_selection_scores_paired_medians_after_fewest_extra_divergences(tiny_cfg):
+    res = _result(red=(0.9, 0.9, 0.9), med=(0.1, 0.2, 0.3), med_steady=(0.4, 0.5, None))
+    assert sweep.score(res, "mse") == pytest.approx(0.2)  # the paired medians, not the unpaired reduction
+    assert sweep.score(res, "steady") is None  # steady medians; an undefined axis leaves the score undefined
+    train = {"train_reward": 0.0}
+    m = lambda i, setting: sweep.Member(i, setting, 0, i, {}, tiny_cfg)
+    rows = [sweep.member_row(m(0, 0), _result((0.0,) * 3, (0.5,) * 3, (0.5,) * 3, 0, 1), train, "mse"),
+            sweep.member_row(m(1, 1), _result((0.9,) * 3, (0.1,) * 3, (0.1,) * 3), train, "mse"),
+            sweep.member_row(m(2, 2), _result((0.0,) * 3, (0.3,) * 3, (0.3,) * 3), train, "mse")]
+    assert [r["L_diverged"] + r["LRL_diverged"] for r in rows] == [1, 0, 0]
+    best, ranked = sweep.select_best(rows)
+    # member 0 scores highest but its LRL diverged once more than L; member 1 has the best unpaired reduction
+    assert best["member"] == 2 and [s["setting"] for s in ranked] == [2, 1, 0]
+
+
+def test_reported_winner_numbers_come_from_the_test_stream(unsharded):
+    spec, members, result, out = unsharded
+    b = result.best
+    m = members[b["member"]]
+    ref = compare(m.cfg.env, m.cfg.td3, result.actors[b["member"]], stream_key(m.seed, "test"), m.cfg.eval_rollouts,
+                  m.cfg.eval_horizon)
+    saved = json.loads((out / "best" / "eval.json").read_text())
+    assert (saved["stream"], saved["member"], saved["seed"]) == ("test", b["member"], m.seed)
+    assert result.best_test["stream"] == "test"
+    for got in (saved, result.best_test):
+        assert got["paired"]["n"] == ref["paired"]["n"]
+        for ctrl in ("L", "LRL"):
+            assert got[ctrl]["outcomes"] == ref[ctrl]["outcomes"]
+            for a in AXES:
+                assert _close(got[ctrl]["mse"][a], ref[ctrl]["mse"][a]), (ctrl, a)
+        for a in AXES:
+            assert _close(got["paired"]["reduction_median"][a], ref["paired"]["reduction_median"][a]), a
+    # Not the validation numbers the winner was chosen on (other scenarios: even the nominal law L differs).
+    val = json.loads((out / "members.json").read_text())[b["member"]]["eval"]
+    assert val["stream"] == "validation" and val == json.loads(json.dumps(result.evals[b["member"]]))
+    assert not any(_close(saved["L"]["mse"][a], val["L"]["mse"][a]) for a in AXES)
+    sweep_json = json.loads((out / "sweep.json").read_text())
+    assert (sweep_json["select_stream"], sweep_json["report_stream"]) == ("validation", "test")
+    text = sweep.format_summary(result, members)
+    assert "ranked on the validation stream" in text and sweep.format_paired(ref["paired"]) in text
+    assert sweep.format_paired(val["paired"]) not in text

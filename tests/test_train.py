@@ -108,8 +108,29 @@ def test_cli_end_to_end_and_resume(tmp_path):
     out = tmp_path / "run"
     done = _cli("--preset", "tiny", "--out", str(out), "--no-progress", "--save-buffer", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
-    assert "reduction L -> LRL" in done.stdout
+    assert "paired over" in done.stdout and "outcomes of 4" in done.stdout
     first = (out / "eval.json").read_text()
+    result = json.loads(first, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
+    for ctrl in ("L", "LRL"):  # the machine-read names
+        counts = result[ctrl]["outcomes"]
+        assert sorted(counts) == ["diverged", "heading_lost", "tracked"] and sum(counts.values()) == 4
+        assert all(isinstance(v, int) for v in counts.values())
+        assert set(result[ctrl]["mse_median"]) == {"x", "y", "psi"}
+    assert result["paired"]["n"] + result["paired"]["excluded"] == 4
+    assert set(result["paired"]["reduction_median"]) == {"x", "y", "psi"}
+    # reported on the seed's test stream: L's numbers are those of the test key, not the validation key
+    from auvjax.evaluation import eval_sim
+    from auvjax.rollout import evaluate
+    from auvjax.streams import stream_key
+    from auvjax.train import preset_config
+
+    cfg = preset_config("tiny")
+    sim = eval_sim(cfg.env, cfg.eval_horizon)
+    assert result["stream"] == "test"
+    test_l = evaluate(sim, stream_key(0, "test"), cfg.eval_rollouts)
+    assert result["L"]["mse"] == pytest.approx(test_l["mse"], rel=1e-5)
+    assert result["L"]["mse"]["x"] != pytest.approx(evaluate(sim, stream_key(0, "validation"),
+                                                             cfg.eval_rollouts)["mse"]["x"], rel=1e-3)
     again = _cli("--resume", str(out), "--no-progress", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert json.loads((out / "eval.json").read_text())["LRL"] == json.loads(first)["LRL"]
