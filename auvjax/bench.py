@@ -476,14 +476,13 @@ def time_to_quality(cfg, seeds: list[int], n_validation: int, n_test: int) -> di
     evaluation is timed apart and excluded. The evaluation programs take the actor parameters as an argument and
     are compiled once for all chunks and seeds.
     """
-    from auvjax.evaluation import comparison, compensator, eval_sim
+    from auvjax.evaluation import comparison, eval_sim, learned_rollout
     from auvjax.rollout import make_rollout
     from auvjax.streams import stream_key
     from auvjax.trainer import make_trainer
 
     sim = eval_sim(cfg.env, cfg.eval_horizon)
-    comp = compensator(cfg.env, cfg.td3)
-    programs = {stream: (make_rollout(sim, n), make_rollout(sim, n, compensator=comp))
+    programs = {stream: (make_rollout(sim, n), learned_rollout(cfg.env, cfg.td3, sim, n))
                 for stream, n in (("validation", n_validation), ("test", n_test))}
     trainer = make_trainer(cfg)
     start = time.perf_counter()

@@ -45,6 +45,10 @@ class SimConfig:
                                     "full turn: a full-turn slip)", low=0.0)
     heading_rms_max: float = field(0.3, "outcome heading_lost when the RMS heading error over the steady window "
                                    "exceeds this [rad] (a settled offset or a limit cycle; README)", low=0.0)
+    hf_cutoff: float = field(2.0, "control-quality metric: the fraction of tau's power above this frequency [rad/s] "
+                             "(twice the paper's 1 rad/s disturbance)", low=1e-6, high=1e6)
+    comp_lowpass: float = field(0.0, "time constant of a first-order low-pass on the compensator's output [s] "
+                                "(0: none); applied in training and evaluation alike", low=0.0, high=1e3)
     dtype: str = field("float32", "floating-point precision (float64 needs JAX_ENABLE_X64=1)", static=True,
                        choices=DTYPES)
 
@@ -158,6 +162,14 @@ def advance(cfg: SimConfig, scen: Scenario, state: LoopState, meas: Measurement,
     bad = state.diverged | is_bad(cfg, plant, meas.trk.e)
     frozen = jax.tree.map(lambda new, old: jnp.where(bad, old, new), nxt, state)
     return frozen.replace(diverged=bad)
+
+
+def compensation(cfg: SimConfig, state: LoopState, tau_extra):
+    """The compensation the thrusters receive: `tau_extra` through the first-order low-pass of time constant
+    comp_lowpass (exact for a held input: alpha = 1 - exp(-T / tc)); without a low-pass, `tau_extra` itself."""
+    tc = jnp.asarray(cfg.comp_lowpass, tau_extra.dtype)
+    alpha = -jnp.expm1(-cfg.dt / jnp.where(tc > 0, tc, 1.0))
+    return jnp.where(tc > 0, state.tau_extra + alpha * (tau_extra - state.tau_extra), tau_extra)  # exact when off
 
 
 def applied_tau(cfg: SimConfig, meas: Measurement, tau_extra):

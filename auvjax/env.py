@@ -1,6 +1,7 @@
 """The compensator's environment, gymnax-style and functional: `reset(key, cfg)` and `step(key, state, a, cfg)`.
 
-The action a in [-1, 1]^3 adds `delta_tau = a * action_scale` to the nominal backstepping tau. Episodes are
+The action a in [-1, 1]^3 adds `delta_tau = a * action_scale` to the nominal backstepping tau (through the optional
+low-pass `closed_loop.compensation`, as in evaluation). Episodes are
 time-limited: `step` reports `truncated` at the limit and never auto-resets, so the trainer stores the true
 final observation and bootstraps through it. A rollout that diverges is `terminated` once, with a penalty,
 then stays frozen (its later transitions are invalid) until the next reset.
@@ -30,6 +31,9 @@ class EnvConfig:
                              static=True, choices=OBSERVATIONS)
     q_weight: tuple = field((1.0, 1.0, 1.0), "Q: reward weight on the squared errors (x, y, psi)", low=0.0)
     r_weight: tuple = field((0.01, 0.01, 0.01), "R: reward weight on the squared normalised action", low=0.0)
+    rate_weight: float = field(0.0, "reward weight on the squared change of the applied compensation per step, "
+                               "in action units (sum over axes of ((tau_extra_k - tau_extra_{k-1}) / scale)^2)",
+                               low=0.0, high=1e6)
     random_phase: bool = field(True, "start each episode at a random point of the reference (mission time "
                                "t0 ~ U(0, 2 pi / omega))", static=True)
     offset_std: tuple = field((0.5, 0.5, 0.1), "std of the random start offset of eta [m, m, rad]", low=0.0)
@@ -89,7 +93,8 @@ def reset(key, cfg: EnvConfig):
 
 
 def step(key, state: EnvState, action, cfg: EnvConfig):
-    """Apply tau_nominal + a * scale for one sample; returns (obs, state, reward, terminated, truncated, info).
+    """Apply tau_nominal + a * scale (low-passed if configured) for one sample; returns (obs, state, reward,
+    terminated, truncated, info). The cost is e'Qe + a'Ra + rate_weight * |change of the applied compensation|^2.
 
     `info["valid"]` is False for transitions of a rollout that had already diverged (never store those);
     `info["sq_err"]` is the squared tracking error after the step, per axis; the per-step cost is capped at
@@ -97,14 +102,17 @@ def step(key, state: EnvState, action, cfg: EnvConfig):
     """
     sim = cfg.sim
     dtype = action.dtype
-    tau_extra = action * jnp.asarray(cfg.action_scale, dtype)
+    scale = jnp.asarray(cfg.action_scale, dtype)
+    tau_extra = cl.compensation(sim, state.loop, action * scale)
     was_diverged = state.loop.diverged
     loop = cl.advance(sim, state.scen, state.loop, state.meas, tau_extra, key)
     k = state.k + 1
     meas = cl.measure(sim, state.scen, loop, k.astype(dtype) * sim.dt)
     e = meas.trk.e
     terminated = loop.diverged & ~was_diverged
-    cost = jnp.sum(jnp.asarray(cfg.q_weight, dtype) * e * e) + jnp.sum(jnp.asarray(cfg.r_weight, dtype) * action**2)
+    rate = (tau_extra - state.loop.tau_extra) / jnp.where(scale > 0, scale, 1.0)
+    cost = jnp.sum(jnp.asarray(cfg.q_weight, dtype) * e * e) + jnp.sum(jnp.asarray(cfg.r_weight, dtype) * action**2) \
+        + cfg.rate_weight * jnp.sum(rate * rate)
     cost = jnp.minimum(cost, cfg.diverge_penalty) + jnp.where(terminated, cfg.diverge_penalty, 0.0)
     truncated = k >= cfg.episode_steps
     obs = observe(cfg, meas)

@@ -23,6 +23,19 @@ def compensator(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params=None):
     return apply if actor_params is None else (lambda meas: apply(meas, actor_params))
 
 
+def learned_rollout(env_cfg: EnvConfig, td3_cfg: TD3Config, sim: cl.SimConfig, num_rollouts: int,
+                    actor_params=None, **kwargs):
+    """`make_rollout` of LRL: the compensator of (env_cfg, td3_cfg) with its action scale (for the saturation
+    fraction); without `actor_params` the run takes them as its argument."""
+    return make_rollout(sim, num_rollouts, compensator=compensator(env_cfg, td3_cfg, actor_params),
+                        action_scale=env_cfg.action_scale, **kwargs)
+
+
+def oracle_sim(sim: cl.SimConfig) -> cl.SimConfig:
+    """The same simulation under the oracle law (true model, true disturbance fed forward): the floor."""
+    return sim.replace(controller=sim.controller.replace(controller="oracle"))
+
+
 def eval_sim(env_cfg: EnvConfig, horizon: float) -> cl.SimConfig:
     """The evaluation simulation: the training scenario distribution, from mission time 0, over `horizon`."""
     return env_cfg.sim.replace(horizon=horizon)
@@ -38,9 +51,9 @@ def reduction(base: dict, learned: dict) -> dict:
     return out
 
 
-def comparison(base_run: tuple, learned_run: tuple) -> dict:
+def comparison(base_run: tuple, learned_run: tuple, oracle_run: tuple | None = None) -> dict:
     """{"L", "LRL": summaries over each one's non-diverged rollouts, "reduction": unpaired, "paired": ...} from the
-    (per_rollout, diverged) of L and LRL on the same scenarios.
+    (per_rollout, diverged) of L and LRL on the same scenarios (and "oracle", its summary, when given).
 
     `paired` leaves out every scenario that diverged under either: `n`, `excluded`, `reduction_median` (1 - median
     of the per-rollout MSE ratios LRL/L), `reduction_of_means`, `ratio` quartiles, `steady` (the same for the steady
@@ -49,15 +62,21 @@ def comparison(base_run: tuple, learned_run: tuple) -> dict:
     base, learned = summarize(*base_run), summarize(*learned_run)
     pair = paired({"L": base_run, "LRL": learned_run}, base="L")
     block = {"n": pair["n"], "excluded": pair["excluded"], **pair["vs_base"]["LRL"], **pair["summaries"]}
-    return {"L": base, "LRL": learned, "reduction": reduction(base, learned), "paired": block}
+    out = {"L": base, "LRL": learned, "reduction": reduction(base, learned), "paired": block}
+    if oracle_run is not None:
+        out["oracle"] = summarize(*oracle_run)
+    return out
 
 
-def compare(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params, key, num_rollouts: int, horizon: float) -> dict:
-    """`comparison` of L and LRL on `num_rollouts` scenarios drawn from `key` (use a validation or test stream key)."""
+def compare(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params, key, num_rollouts: int, horizon: float,
+            oracle: bool = False) -> dict:
+    """`comparison` of L and LRL (and the oracle, if asked) on `num_rollouts` scenarios drawn from `key` (use a
+    validation or test stream key)."""
     sim = eval_sim(env_cfg, horizon)
     base = make_rollout(sim, num_rollouts)(key)[:2]
-    learned = make_rollout(sim, num_rollouts, compensator=compensator(env_cfg, td3_cfg))(key, actor_params)[:2]
-    return comparison(jax.device_get(base), jax.device_get(learned))
+    learned = learned_rollout(env_cfg, td3_cfg, sim, num_rollouts)(key, actor_params)[:2]
+    floor = jax.device_get(make_rollout(oracle_sim(sim), num_rollouts)(key)[:2]) if oracle else None
+    return comparison(jax.device_get(base), jax.device_get(learned), floor)
 
 
 def traces(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params, key, horizon: float) -> dict:

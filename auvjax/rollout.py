@@ -16,7 +16,8 @@ from flax import struct
 from jax.sharding import Mesh
 
 from auvjax import closed_loop as cl
-from auvjax.metrics import AXES, Accum, accum_init, accumulate, finalize
+from auvjax.dynamics import column
+from auvjax.metrics import AXES, Accum, accum_init, accumulate, finalize, highpass
 from auvjax.outcomes import OUTCOMES, classify
 from auvjax.sharding import constrain_batch
 from auvjax.stats import summarize
@@ -60,7 +61,7 @@ def draw_batch(key, cfg: cl.SimConfig, num_rollouts: int, t0=0.0):
 
 
 def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
-                 compensator: Compensator | None = None, mesh: Mesh | None = None):
+                 compensator: Compensator | None = None, mesh: Mesh | None = None, action_scale=None):
     """A jitted `run(key, *comp_args) -> (per_rollout_metrics, diverged, trace or None)` for N randomised rollouts.
 
     The per-rollout metrics include `outcome`, each rollout's code in `outcomes.OUTCOMES`.
@@ -69,7 +70,9 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
     each sample is a few fused elementwise loops. `compensator(measurement) -> tau_extra` (one rollout's
     measurement in, its correction out) adds a learned or any other correction to the law's tau; it is vmapped.
     Extra arguments of `run` are passed on as `compensator(measurement, *comp_args)`: pass the policy parameters
-    that way to compile once and evaluate many parameter sets.
+    that way to compile once and evaluate many parameter sets. The correction reaches the thrusters through
+    `closed_loop.compensation` (the optional low-pass); `action_scale` (force per unit action) turns it back into the
+    compensator's normalised action for its saturation fraction (0 when not given).
 
     `mesh` (a `sharding.batch_mesh()`) splits the rollouts into one block per device, with the results of one
     device to float rounding; num_rollouts must then be a multiple of the mesh size.
@@ -79,16 +82,20 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
     steps, dt = cfg.num_steps, cfg.dt
     stochastic = is_stochastic(cfg)
 
+    hp = highpass(cfg.hf_cutoff, dt)
+
     def step_all(scen, state: cl.LoopState, acc: Accum, key, t, in_steady, comp_args):
         meas = cl.measure(cfg, scen, state, t)
         if compensator is None:
-            tau_extra = jnp.zeros_like(meas.nu)
+            raw = jnp.zeros_like(meas.nu)
         else:
             axes = jax.tree.map(lambda x: -1 if x.ndim else None, meas)  # the shared time stays unbatched
-            tau_extra = batched(lambda m: compensator(m, *comp_args), (axes,))(meas)
+            raw = batched(lambda m: compensator(m, *comp_args), (axes,))(meas)
+        tau_extra = cl.compensation(cfg, state, raw)
         nxt = cl.advance(cfg, scen, state, meas, tau_extra, key)
         tau, sat = cl.applied_tau(cfg, meas, tau_extra)
-        acc = accumulate(acc, meas.trk.e, tau, sat, in_steady, dt)
+        action = jnp.zeros_like(raw) if action_scale is None else raw / column(action_scale, raw)
+        acc = accumulate(acc, meas.trk.e, tau, sat, action, in_steady, dt, hp)
         rec = Trace(jnp.broadcast_to(meas.t, nxt.diverged.shape), meas.eta, meas.nu, meas.eta_d, meas.trk.e,
                     meas.tau_nominal, tau_extra, tau, nxt.diverged) if trajectory else None
         return nxt, acc, rec
@@ -106,7 +113,7 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
             return constrain_batch((state, acc), mesh), rec
 
         (state, acc), trace = jax.lax.scan(body, (state, acc), jnp.arange(steps))
-        per = finalize(acc)
+        per = finalize(acc, dt)
         per["outcome"] = classify(per, state.diverged, cfg)
         return per, state.diverged, trace
 
@@ -164,6 +171,7 @@ def main(argv=None) -> int:
     summary["devices"] = devices_used  # the rollouts ran split over this many devices
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
     print(format_table({cfg.controller.controller: summary}))
+    print(format_control({cfg.controller.controller: summary}))
     print(f"{args.num_rollouts} rollouts in {elapsed:.1f} s, compile included")
     _, _, trace = make_rollout(cfg, 1, trajectory=True)(key)
     plot_trajectory(jax.device_get(trace), out / "trajectory.png", title=f"{cfg.controller.controller} controller")
@@ -213,6 +221,23 @@ def format_table(rows: dict[str, dict]) -> str:
     for label, s in rows.items():
         lines.append(f"{label:<12}outcomes of {s['num_rollouts']}: "
                      + ", ".join(f"{name} {s['outcomes'][name]}" for name in OUTCOMES))
+    return "\n".join(lines)
+
+
+CONTROL = (("control_rate", "control rate mean |dtau|/T [N/s, N/s, N m/s]", ".4g"),
+           ("hf_fraction", "power fraction above --hf-cutoff", ".3f"),
+           ("peak_tau", "peak |tau| [N, N, N m]", ".4g"),
+           ("saturation_fraction", "compensator saturation fraction (|a| > 0.99)", ".3f"))
+
+
+def format_control(rows: dict[str, dict]) -> str:
+    """Control quality per controller and axis: rate, high-frequency power fraction, peak |tau|, compensator
+    saturation (means over the non-diverged rollouts)."""
+    lines = [f"{'control quality (x / y / psi)':<52}" + "".join(f"{label:>28}" for label in rows)]
+    for name, title, spec in CONTROL:
+        cells = "".join(("n/a" if rows[k][name]["x"] is None else " / ".join(
+            format(rows[k][name][a], spec) for a in AXES)).rjust(28) for k in rows)
+        lines.append(f"{title:<52}{cells}")
     return "\n".join(lines)
 
 

@@ -64,9 +64,10 @@ numbers.
 
 Outputs (`--out DIR`): members.csv and members.json (one row per member, validation numbers, `eval_stream`:
 swept values, seed, score, per-axis MSE and steady MSE of L and LRL, their outcome counts (`L_tracked`,
-`L_heading_lost`, `L_diverged`, `LRL_...`), the unpaired reductions of the means (`red_mse_*`, `red_steady_*`),
-the paired count `paired_n` and median reductions (`red_median_*`, `red_median_steady_*`), last-chunk training
-reward, training divergences, and train_seconds_per_member = its program's wall time, compilation included, over
+`L_heading_lost`, `L_diverged`, `LRL_...`), control rates (`L_control_rate_*`, `LRL_control_rate_*`) and
+the compensator's saturation fraction (`LRL_saturation_*`), the unpaired reductions of the means (`red_mse_*`,
+`red_steady_*`), the paired count `paired_n` and median reductions (`red_median_*`, `red_median_steady_*`),
+last-chunk training reward, training divergences, and train_seconds_per_member = its program's wall time, compilation included, over
 its members; members.json adds the full evaluation under `eval`), curves.jsonl (per chunk, per member),
 actors.msgpack (every member's final actor parameters), best_config.json and an identical config.json (so
 `checkpoint.load_config(DIR, TrainConfig())` rebuilds the best member's config), best/ (config.json, the best
@@ -93,7 +94,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import checkpoint, cli, sharding
-from auvjax.evaluation import compare, comparison, compensator, eval_sim
+from auvjax.evaluation import compare, comparison, eval_sim, learned_rollout
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
 from auvjax.rollout import make_rollout
@@ -451,7 +452,7 @@ class Program:
         def evaluate_one(c: TrainConfig, actor_params, key):
             sim = eval_sim(c.env, horizon)
             base, base_div, _ = make_rollout(sim, n)(key)
-            learned, learned_div, _ = make_rollout(sim, n, compensator=compensator(c.env, c.td3, actor_params))(key)
+            learned, learned_div, _ = learned_rollout(c.env, c.td3, sim, n, actor_params)(key)
             return base, base_div, learned, learned_div
 
         def evaluate(cfgs, actor_params, key_data):
@@ -634,6 +635,8 @@ def member_row(m: Member, result: dict, train: dict, select: str) -> dict:
         for a in AXES:
             row[f"{ctrl}_steady_{a}"] = result[ctrl]["mse_steady"][a]
         row.update({f"{ctrl}_{o}": result[ctrl]["outcomes"][o] for o in OUTCOMES})
+        row.update({f"{ctrl}_control_rate_{a}": result[ctrl]["control_rate"][a] for a in AXES})
+    row.update({f"LRL_saturation_{a}": result["LRL"]["saturation_fraction"][a] for a in AXES})
     pair = result["paired"]
     blocks = {"mse": result["reduction"]["mse"], "steady": result["reduction"]["mse_steady"],
               "median": pair["reduction_median"], "median_steady": pair["steady"]["reduction_median"]}

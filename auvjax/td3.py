@@ -33,6 +33,12 @@ class TD3Config:
     noise_clip: float = field(0.5, "target smoothing noise clip (fraction of action half-range)", low=0.0, high=10.0)
     expl_noise: float = field(0.1, "exploration noise std (fraction of action half-range)", low=0.0, high=10.0)
     max_grad_norm: float = field(0.0, "global-norm gradient clip for both nets; 0 disables", low=0.0, high=1e6)
+    caps_temporal: float = field(0.0, "CAPS temporal smoothness weight: adds lambda_T mean |pi(s) - pi(s')|^2 "
+                                 "(s' the stored next observation) to the actor loss; 0 disables", low=0.0, high=1e6)
+    caps_spatial: float = field(0.0, "CAPS spatial smoothness weight: adds lambda_S mean |pi(s) - pi(s + sigma "
+                                "eps)|^2, eps ~ N(0, I), to the actor loss; 0 disables", low=0.0, high=1e6)
+    caps_sigma: float = field(0.05, "CAPS spatial perturbation std, in (normalised) observation units", low=0.0,
+                              high=1e3)
 
 
 @struct.dataclass
@@ -120,13 +126,24 @@ def clip_grads(grads, max_norm):
     return jax.tree.map(lambda g: (g * scale).astype(g.dtype), grads)
 
 
+def caps_penalty(config: TD3Config, actor_apply, obs, next_obs, key) -> jax.Array:
+    """CAPS (Mysore et al. 2021) smoothness terms of the actor loss: caps_temporal * mean |pi(s) - pi(s')|^2 +
+    caps_spatial * mean |pi(s) - pi(s + caps_sigma * eps)|^2 with eps ~ N(0, I) drawn from `key`."""
+    a = actor_apply(obs)
+    temporal = jnp.mean(jnp.sum((a - actor_apply(next_obs)) ** 2, axis=-1))
+    eps = jax.random.normal(key, obs.shape, obs.dtype)
+    spatial = jnp.mean(jnp.sum((a - actor_apply(obs + config.caps_sigma * eps)) ** 2, axis=-1))
+    return config.caps_temporal * temporal + config.caps_spatial * spatial
+
+
 def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Config) -> tuple[TD3State, dict]:
     """One TD3 step: a twin-critic update, then every `policy_delay`-th step the actor and all target updates.
 
     Critic target y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', smoothed a'); loss = MSE(Q1, y) + MSE(Q2, y).
-    When (step + 1) % policy_delay == 0 (a `lax.cond`), the actor takes a step on -mean Q1(s, pi(s)) using the
-    just-updated critic, and the target actor and target twin critic are soft-updated; otherwise actor params,
-    actor optimiser state and targets are returned unchanged bit for bit.
+    When (step + 1) % policy_delay == 0 (a `lax.cond`), the actor takes a step on -mean Q1(s, pi(s)) (plus the CAPS
+    smoothness terms, `caps_penalty`, with the key folded with 1) using the just-updated critic, and the target
+    actor and target twin critic are soft-updated; otherwise actor params, actor optimiser state and targets are
+    returned unchanged bit for bit.
 
     Metrics (scalars): critic_loss, actor_loss (0.0 on steps without an actor update), q_mean (mean of Q1 and Q2
     on the batch, before the update), target_mean (mean y).
@@ -154,8 +171,14 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
         actor = _actor(config, state.actor_params)
 
         def actor_loss_fn(params):
-            q1, _ = critic.apply(critic_params, batch.obs, actor.apply(params, batch.obs))
-            return -jnp.mean(q1)
+            apply = lambda obs: actor.apply(params, obs)
+            q1, _ = critic.apply(critic_params, batch.obs, apply(batch.obs))
+            # only computed when a CAPS weight is on (a real branch for one config; a select in a vmapped sweep)
+            penalty = jax.lax.cond((config.caps_temporal > 0) | (config.caps_spatial > 0),
+                                   lambda: caps_penalty(config, apply, batch.obs, batch.next_obs,
+                                                        jax.random.fold_in(key, 1)).astype(q1.dtype),
+                                   lambda: jnp.zeros((), q1.dtype))
+            return -jnp.mean(q1) + penalty
 
         actor_loss, a_grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
         a_grads = clip_grads(a_grads, config.max_grad_norm)

@@ -16,7 +16,7 @@ import jax
 from auvjax import checkpoint, cli
 from auvjax.evaluation import compare, traces
 from auvjax.metrics import AXES
-from auvjax.rollout import format_table
+from auvjax.rollout import format_control, format_table
 from auvjax.streams import stream_key
 from auvjax.rollout import validate as validate_sim
 from auvjax.trainer import TrainConfig, make_trainer
@@ -28,11 +28,14 @@ PRESETS: dict[str, dict] = {
     # documented in the README. The observation adds the tracking errors to the paper's state: with the paper's
     # literal state (preset paper-state) the compensator does not beat the nominal law within this budget.
     # Global-norm gradient clipping at 1 keeps the paper's high actor learning rate from wrecking some seeds.
+    # CAPS smoothness terms (temporal and spatial, weight 0.1 each) in the actor loss, chosen on validation by
+    # experiments/smoothness.py (README), keep the compensator from chattering between its limits.
     "paper": {"observation": "extended", "gamma": 0.95, "actor_hidden": (64, 64), "critic_hidden": (64, 64),
-              "updates_per_step": 2, "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0},
+              "updates_per_step": 2, "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0, "caps_temporal": 0.1,
+              "caps_spatial": 0.1},
     # The same with the paper's literal state {x_d, y_d, psi_d, x, y, psi, u, v, r} as the observation.
     "paper-state": {"gamma": 0.95, "actor_hidden": (64, 64), "critic_hidden": (64, 64), "updates_per_step": 2,
-                    "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0},
+                    "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1},
     # Seconds, for smoke tests.
     "tiny": {"num_envs": 4, "episodes": 2, "horizon": 1.0, "actor_hidden": (16, 16), "critic_hidden": (16, 16),
              "batch_size": 16, "warmup_steps": 5, "num_chunks": 2, "buffer_size": 1000, "eval_rollouts": 4,
@@ -138,7 +141,7 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
             bar.update(metrics)
     train_s = time.perf_counter() - t_start
     result = compare(cfg.env, cfg.td3, state.agent.actor_params, stream_key(seed, "test"), cfg.eval_rollouts,
-                     cfg.eval_horizon)
+                     cfg.eval_horizon, oracle=True)
     result.update(train_seconds=train_s, seed=seed, stream="test")
     (out / "eval.json").write_text(json.dumps(result, indent=2, allow_nan=False))
     write_figures(cfg, state.agent.actor_params, seed, out)
@@ -168,7 +171,9 @@ def main(argv=None) -> int:
           file=sys.stderr)
     result = run(cfg, out, seed, resume=bool(args.resume), save_buffer=args.save_buffer,
                  progress=not args.no_progress)
-    print(format_table({"L": result["L"], "LRL": result["LRL"]}))
+    rows = {name: result[name] for name in ("L", "LRL", "oracle")}
+    print(format_table(rows))
+    print(format_control(rows))
     print(format_paired(result["paired"]))
     print(f"test stream of seed {seed}, {cfg.eval_rollouts} rollouts; training {result['train_seconds']:.1f} s; "
           f"wrote {out}/eval.json and figures")

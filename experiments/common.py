@@ -29,7 +29,7 @@ PAPER_REDUCTION = {a: 1.0 - PAPER_TABLE1["LRL"][a] / PAPER_TABLE1["L"][a] for a 
 METRICS = ("mse", "mse_steady")
 
 
-def grid_rollouts(sim_of: Callable, num_rollouts: int, comp_of: Callable | None = None):
+def grid_rollouts(sim_of: Callable, num_rollouts: int, comp_of: Callable | None = None, action_scale=None):
     """`f(cells, keys) -> (per_rollout, diverged)`, jitted and vmapped over the leading axis of `cells` and `keys`.
 
     `sim_of(cell) -> SimConfig` and `comp_of(cell) -> compensator or None` build one cell's simulation; per-rollout
@@ -37,7 +37,7 @@ def grid_rollouts(sim_of: Callable, num_rollouts: int, comp_of: Callable | None 
     """
     def one(cell, key):
         comp = None if comp_of is None else comp_of(cell)
-        per, diverged, _ = make_rollout(sim_of(cell), num_rollouts, compensator=comp)(key)
+        per, diverged, _ = make_rollout(sim_of(cell), num_rollouts, compensator=comp, action_scale=action_scale)(key)
         return per, diverged
 
     return jax.jit(jax.vmap(one))

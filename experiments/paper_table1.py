@@ -32,7 +32,7 @@ from common import (PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, f
 
 from auvjax import checkpoint  # noqa: E402
 from auvjax.env import obs_dim  # noqa: E402
-from auvjax.evaluation import compare, compensator, eval_sim, reduction, traces  # noqa: E402
+from auvjax.evaluation import compare, eval_sim, learned_rollout, oracle_sim, reduction, traces  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
 from auvjax.outcomes import OUTCOMES, TRACKED  # noqa: E402
 from auvjax.rollout import make_rollout  # noqa: E402
@@ -53,7 +53,7 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--seeds", default=None, help="seeds trained in one program: a range A-B or a comma list; "
                    "fresh ones, never used while developing [100-104; --tiny: 100,101]")
     p.add_argument("--eval-rollouts", type=int, default=None,
-                   help="held-out rollouts per seed and controller [256; --tiny: 4]")
+                   help="test-stream rollouts per seed and controller [256; --tiny: 4]")
     p.add_argument("--tune-rollouts", type=int, default=None,
                    help="rollouts per gain pair in the retuning search [128; --tiny: 4]")
     p.add_argument("--tiny", action="store_true", help="smoke-test size: the `tiny` preset, short horizons")
@@ -129,6 +129,9 @@ def open_settings(cfg: TrainConfig) -> dict:
         "tau_max": [v if math.isfinite(v) else "inf" for v in plant.tau_max], "thrust_lag": plant.thrust_lag,
         "divergence": {"nu_max": sim.nu_max, "r_max": sim.r_max, "err_max": sim.err_max},
         "heading_lost": {"heading_slip_max": sim.heading_slip_max, "heading_rms_max": sim.heading_rms_max},
+        "hf_cutoff": sim.hf_cutoff,
+        "smoothing": {"caps_temporal": td3.caps_temporal, "caps_spatial": td3.caps_spatial,
+                      "caps_sigma": td3.caps_sigma, "rate_weight": env.rate_weight, "comp_lowpass": sim.comp_lowpass},
     }
 
 
@@ -137,7 +140,7 @@ def evaluate_seeds(cfg: TrainConfig, actor: list, seeds: list[int], num_rollouts
     policy parameters are an argument of the LRL program)."""
     sim = eval_sim(cfg.env, cfg.eval_horizon)
     run_l = jax.jit(make_rollout(sim, num_rollouts))
-    run_lrl = jax.jit(make_rollout(sim, num_rollouts, compensator=compensator(cfg.env, cfg.td3)))
+    run_lrl = jax.jit(learned_rollout(cfg.env, cfg.td3, sim, num_rollouts))
     out = []
     for params, seed in zip(actor, seeds):
         key = stream_key(seed, "test")
@@ -182,10 +185,9 @@ def fixed_law_runs(cfg: TrainConfig, seeds: list[int], num_rollouts: int, gains:
     each)."""
     sim = eval_sim(cfg.env, cfg.eval_horizon)
     keys = stack_keys([stream_key(s, "test") for s in seeds])
-    oracle_sim = sim.replace(controller=sim.controller.replace(controller="oracle"))
     tuned_sim = sim.replace(controller=sim.controller.replace(k1=(gains["k1"],) * 3, kv=(gains["kv"],) * 3))
     return {name: split_cells(*grid_rollouts(lambda _, s=s: s, num_rollouts)(jnp.zeros(len(seeds)), keys))
-            for name, s in (("oracle", oracle_sim), ("retuned", tuned_sim))}
+            for name, s in (("oracle", oracle_sim(sim)), ("retuned", tuned_sim))}
 
 
 def pool(runs: list[tuple]) -> tuple[dict, np.ndarray]:
@@ -205,8 +207,8 @@ def td3_alone(cfg: TrainConfig, num_rollouts: int, seed: int) -> dict:
                   cfg.eval_horizon)
     div = res["LRL"]["diverged"]
     finite_losses = bool(np.all(np.isfinite(np.asarray(metrics["critic_loss"]))))
-    status = (f"all {div} held-out rollouts diverged" if div == num_rollouts else
-              f"{div} of {num_rollouts} held-out rollouts diverged" if div else "no held-out rollout diverged")
+    status = (f"all {div} test rollouts diverged" if div == num_rollouts else
+              f"{div} of {num_rollouts} test rollouts diverged" if div else "no test rollout diverged")
     sway = None
     ref, plant = cfg.env.sim.reference, cfg.env.sim.plant
     if ref.reference == "circle":  # psi_d = omega t: the circle is flown sideways at U = R omega
@@ -293,10 +295,23 @@ def outcome_table(res: dict) -> list[str]:
     return lines
 
 
+def control_table(res: dict) -> list[str]:
+    """Control quality of every row over its non-diverged rollouts, pooled over seeds."""
+    three = lambda block, spec: "n/a" if block["x"] is None else " / ".join(format(block[a], spec) for a in AXES)
+    lines = ["| row | control rate x / y / psi [N/s, N/s, N m/s] | power above the cutoff x / y / psi | "
+             "peak abs(tau) x / y / psi | compensator saturation x / y / psi |", "|---|---|---|---|---|"]
+    for name, row in res["rows"].items():
+        p = row["pooled"]
+        lines.append(f"| {res['labels'][name]} | {three(p['control_rate'], '.4g')} | {three(p['hf_fraction'], '.3f')} "
+                     f"| {three(p['peak_tau'], '.4g')} | {three(p['saturation_fraction'], '.3f')} |")
+    return lines
+
+
 def paired_table(block: dict, labels: dict) -> list[str]:
     """Per-rollout MSE ratios row / L on the kept scenarios: median [q25, q75], 1 - median, 1 - ratio of means."""
     lines = ["| row | ratio to L, x: median [q25, q75] | y | psi | reduction (1 - median ratio) x / y / psi | "
-             "reduction of the means x / y / psi | steady: 1 - median ratio x / y / psi |", "|---|---|---|---|---|---|---|"]
+             "reduction of the means x / y / psi | steady: 1 - median ratio x / y / psi |",
+             "|---|---|---|---|---|---|---|"]
     for name, vs in block["vs_L"].items():
         r = vs["ratio"]
         cells = [("n/a" if r["median"][a] is None else f"{r['median'][a]:.3g} [{r['q25'][a]:.2g}, {r['q75'][a]:.2g}]")
@@ -319,19 +334,19 @@ def reduction_table(res: dict) -> list[str]:
 
 
 def td3_alone_verdict(res: dict) -> str:
-    """Whether TD3 without the nominal law tracks, from its row against seed 0's L (same held-out rollouts)."""
+    """Whether TD3 without the nominal law tracks, from its row against the first seed's L (same test rollouts)."""
     ta, row, base = res["td3_alone"], res["rows"]["td3_alone"], res["rows"]["L"]["per_seed"][0]
     if row["diverged"] == row["num_rollouts"]:
-        text = f"FAILED: all {row['diverged']} held-out rollouts diverged"
+        text = f"FAILED: all {row['diverged']} test rollouts diverged"
     else:
         ratios = {a: row["mse"][a] / base["mse"][a] for a in AXES if row["mse"][a] is not None and base["mse"][a]}
         worse = any(r > 1 for r in ratios.values())
         text = ("FAILED to track" if worse else "tracks") + ": MSE " + ", ".join(
-            f"{a} {r:.3g}x" for a, r in ratios.items()) + " that of L (seed 0)"
+            f"{a} {r:.3g}x" for a, r in ratios.items()) + f" that of L (seed {res['seeds'][0]})"
         if row["diverged"]:
-            text += f"; {row['diverged']}/{row['num_rollouts']} held-out rollouts diverged"
+            text += f"; {row['diverged']}/{row['num_rollouts']} test rollouts diverged"
         else:
-            text += "; no held-out rollout diverged"
+            text += "; no test rollout diverged"
     if not ta.get("finite_losses", True):
         text += "; training losses became non-finite"
     return text
@@ -390,6 +405,10 @@ def markdown(res: dict) -> str:
     lines += ["", "Outcomes and robust statistics over all rollouts of every seed (diverged ones excluded from "
               "the medians):", ""]
     lines += outcome_table(res)
+    lines += ["", f"Control quality (mean over the non-diverged rollouts of all seeds; power above "
+              f"{st['hf_cutoff']:g} rad/s against the variance of tau; saturation: share of samples with the "
+              "compensator's |a| > 0.99):", ""]
+    lines += control_table(res)
     hs = res["heading_stable"]
     lines += ["", "## The heading-stable regime", "",
               f"The same paired comparison restricted to the scenarios in which L keeps its heading (outcome tracked "
@@ -470,7 +489,7 @@ def markdown(res: dict) -> str:
               "## Figures", ""] + [f"- `{f}`" for f in res["figures"]]
     lines += ["", "Notes: the training curves are measured on the training episodes (random start phase and offset, "
               "exploration noise, the first chunk includes the warm-up with the nominal law plus noise), so their "
-              "MSE is not the held-out MSE of the table. The paper's absolute MSEs are not reachable with its stated "
+              "MSE is not the test MSE of the table. The paper's absolute MSEs are not reachable with its stated "
               "gains and disturbance (see /work/shared/paper/NOTES.md); the comparison is by reduction."]
     return "\n".join(lines) + "\n"
 

@@ -104,7 +104,7 @@ class Evaluator:
         def comp_of(cell):
             return lambda meas: cell["gate"].astype(meas.nu.dtype) * self.comp(meas)
 
-        res = split_cells(*grid_rollouts(sim_of, self.n, comp_of)(both, keys))
+        res = split_cells(*grid_rollouts(sim_of, self.n, comp_of, self.cfg.env.action_scale)(both, keys))
         base, learned = res[:size], res[size:]
         return [{"L": summarize(*b), "LRL": summarize(*lr), "paired": paired_ratios(b, lr)}
                 for b, lr in zip(base, learned)]
@@ -192,16 +192,19 @@ def _counts(summary: dict) -> str:
 
 def table(rows: list[dict]) -> list[str]:
     """Markdown rows: paired median LRL/L [q25, q75] per axis (whole, steady; bold > 1), paired n, ratio of means,
-    outcome counts of L and LRL."""
+    outcome counts of L and LRL, the control rates of L and LRL and the compensator's saturation fraction."""
     lines = ["| condition | n paired | x | y | psi | steady x | steady y | steady psi | of means x / y / psi | "
-             "steady of means x / y / psi | L tracked / lost / div. | LRL tracked / lost / div. |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "steady of means x / y / psi | L tracked / lost / div. | LRL tracked / lost / div. | control rate L "
+             "x / y / psi | control rate LRL x / y / psi | LRL saturation x / y / psi |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    three = lambda block, spec: "n/a" if block["x"] is None else " / ".join(format(block[a], spec) for a in AXES)
     for r in rows:
         pr = r["paired"]
         cells = [_ratio_cell(pr[m], a) for m in METRICS for a in AXES]
         means = [" / ".join(ratio_str(pr[m]["of_means"][a]) for a in AXES) for m in METRICS]
         lines.append(f"| {r['label']} | {pr['n']} | " + " | ".join(cells + means) + f" | {_counts(r['L'])} | "
-                     f"{_counts(r['LRL'])} |")
+                     f"{_counts(r['LRL'])} | {three(r['L']['control_rate'], '.3g')} | "
+                     f"{three(r['LRL']['control_rate'], '.3g')} | {three(r['LRL']['saturation_fraction'], '.2f')} |")
     return lines
 
 

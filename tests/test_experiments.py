@@ -187,3 +187,33 @@ def test_heading_bifurcation(tmp_path):
     eps = sim.plant.eps_mass
     assert res["share_past_threshold"]["exact_uniform"] == pytest.approx(0.5 + expected / (2 * sim.plant.mass[1] * eps))
     assert "threshold" in stdout and "stream_key(" in (tmp_path / "heading_bifurcation.md").read_text()
+
+
+def test_smoothness_study_chooses_on_validation(tmp_path):
+    stdout = _run("smoothness.py", "--out", str(tmp_path), "--devices", "1")
+    for name in ("smoothness.md", "smoothness.json", "smoothness_pareto.png", "smoothness_forces_before.png",
+                 "smoothness_forces_after.png"):
+        assert (tmp_path / name).is_file() and (tmp_path / name).stat().st_size > 0, name
+    res = _strict_json(tmp_path / "smoothness.json")
+    _assert_finite(res)
+    assert res["select_stream"] == "validation" and res["report_stream"] == "test"
+    methods = [s["method"] for s in res["settings"]]
+    assert methods[0] == "none" and {"caps", "rate", "lowpass"} <= set(methods)
+
+    def rank(v):  # the documented order, read off the validation blocks only
+        return (v["feasible"], v["meets_reduction"], -v["lost"],
+                sum(v["reduction_median"].values()) / 2 if v["feasible"] else -max(v["rate_over_oracle"].values()))
+
+    best = max(res["settings"], key=lambda s: rank(s["validation"]))
+    assert (best["method"], best["weight"]) == (res["chosen"]["method"], res["chosen"]["weight"])
+    for s in res["settings"]:
+        v = s["validation"]
+        assert v["feasible"] == (v["meets_bounds"] and v["meets_reduction"])
+        assert v["meets_bounds"] == all(v["rate_over_oracle"][a] <= 2.0 and v["saturation_fraction"][a] <= 0.05
+                                        for a in AXES)
+        lrl = s["test"]["all"]["LRL"]
+        assert set(lrl["control_rate"]) == set(AXES)
+        assert sum(lrl["outcomes"].values()) == len(res["seeds"]) * res["config"]["eval_rollouts"]
+    base = res["settings"][0]["test"]["all"]
+    assert all(base[c]["saturation_fraction"][a] == 0.0 for c in ("L", "oracle", "retuned") for a in AXES)
+    assert "chosen on validation" in stdout

@@ -9,6 +9,7 @@ import pytest
 
 from auvjax import closed_loop as cl
 from auvjax import outcomes, rollout, stats
+from auvjax.metrics import PER_AXIS
 from auvjax.streams import STREAMS, stream_key
 
 EXACT = cl.SimConfig(horizon=40.0, steady_t0=20.0)
@@ -68,7 +69,7 @@ def test_heading_slip_unwraps_a_wrapped_reference(constructed):
 
 def _synthetic(n=8, seed=0):
     rng = np.random.default_rng(seed)
-    per = {k: rng.lognormal(size=(3, n)) for k in ("mse", "mse_steady", "rmse", "rmse_steady", "iae", "max_err")}
+    per = {k: rng.lognormal(size=(3, n)) for k in PER_AXIS}
     per.update(energy=rng.lognormal(size=n), sat_frac=rng.uniform(size=n), heading_slip=rng.uniform(size=n),
                outcome=np.zeros(n, np.int32))
     return per

@@ -14,8 +14,9 @@ import pytest
 
 from auvjax import closed_loop as cl
 from auvjax import rollout
-from auvjax.stats import summarize
+from auvjax.metrics import PER_AXIS
 from auvjax.plant import true_params
+from auvjax.stats import summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 ON_REF = cl.SimConfig(start="on-reference", horizon=3.0, steady_t0=1.0)
@@ -162,7 +163,7 @@ def test_origin_start_at_dt_01_diverges():
 def test_summarize_ci_matches_hand_computation():
     rng = np.random.default_rng(0)
     n = 9
-    per = {k: rng.lognormal(size=(3, n)) for k in ("mse", "mse_steady", "rmse", "rmse_steady", "iae", "max_err")}
+    per = {k: rng.lognormal(size=(3, n)) for k in PER_AXIS}
     per.update(energy=rng.lognormal(size=n), sat_frac=rng.uniform(size=n), outcome=np.zeros(n, np.int32))
     per["mse"][:, 2] = np.nan  # a diverged rollout's values never enter a mean, whatever they are
     diverged = np.zeros(n, bool)

@@ -183,6 +183,8 @@ def test_population_member_equals_member_trained_alone(unsharded, tiny_cfg):
     for a in AXES:
         assert _close(row[f"red_median_{a}"], ref["paired"]["reduction_median"][a]), a
         assert _close(row[f"red_median_steady_{a}"], ref["paired"]["steady"]["reduction_median"][a]), a
+        assert _close(row[f"LRL_control_rate_{a}"], ref["LRL"]["control_rate"][a]), a
+        assert _close(row[f"LRL_saturation_{a}"], ref["LRL"]["saturation_fraction"][a]), a
     assert _close(row["score"], float(np.mean([ref["paired"]["reduction_median"][a] for a in AXES])))
     # Every row: each controller's outcome counts cover all its rollouts, diverged ones included.
     for r in result.rows:
@@ -239,6 +241,7 @@ def _result(red, med, med_steady, l_div=0, lrl_div=0):
     """A minimal evaluation: unpaired reduction `red`, paired medians `med` (whole) and `med_steady` per axis."""
     per = lambda v: dict(zip(AXES, v))
     ctrl = lambda d: {"mse": per((1.0,) * 3), "mse_steady": per((1.0,) * 3), "num_rollouts": 4,
+                      "control_rate": per((100.0,) * 3), "saturation_fraction": per((0.0,) * 3),
                       "outcomes": {"tracked": 4 - d, "heading_lost": 0, "diverged": d}}
     return {"L": ctrl(l_div), "LRL": ctrl(lrl_div), "stream": "validation",
             "reduction": {"mse": per(red), "mse_steady": per(red)},

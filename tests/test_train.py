@@ -116,6 +116,10 @@ def test_cli_end_to_end_and_resume(tmp_path):
         assert sorted(counts) == ["diverged", "heading_lost", "tracked"] and sum(counts.values()) == 4
         assert all(isinstance(v, int) for v in counts.values())
         assert set(result[ctrl]["mse_median"]) == {"x", "y", "psi"}
+    for ctrl in ("L", "LRL", "oracle"):  # control quality beside the floor, machine-read
+        assert set(result[ctrl]["control_rate"]) == set(result[ctrl]["saturation_fraction"]) == {"x", "y", "psi"}
+    assert all(result[c]["saturation_fraction"][a] == 0.0 for c in ("L", "oracle") for a in ("x", "y", "psi"))
+    assert result["oracle"]["control_rate"]["psi"] < result["L"]["control_rate"]["psi"]
     assert result["paired"]["n"] + result["paired"]["excluded"] == 4
     assert set(result["paired"]["reduction_median"]) == {"x", "y", "psi"}
     # reported on the seed's test stream: L's numbers are those of the test key, not the validation key
