@@ -19,9 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax.metrics import AXES
-from auvjax.stats import mean_ci, summarize
 from auvjax.rollout import make_rollout
-from auvjax.stats import mean_ci, summarize
+from auvjax.stats import mean_ci
 
 # The paper's Table 1 (MSE per axis) and the reductions it implies.
 PAPER_TABLE1 = {"L": {"x": 0.0053, "y": 0.0049, "psi": 0.0006}, "LRL": {"x": 0.0024, "y": 0.0014, "psi": 0.0002}}
@@ -49,11 +48,6 @@ def split_cells(per, diverged) -> list[tuple[dict, np.ndarray]]:
     return [({k: np.asarray(v)[i] for k, v in per.items()}, diverged[i]) for i in range(diverged.shape[0])]
 
 
-def summarize_cells(per, diverged) -> list[dict]:
-    """`auvjax.stats.summarize` of every cell of a grid result."""
-    return [summarize(p, d) for p, d in split_cells(per, diverged)]
-
-
 def stack_keys(keys) -> jax.Array:
     """A batch of typed PRNG keys."""
     return jnp.stack(list(keys))
@@ -74,6 +68,17 @@ def across_seeds(per_seed: list[dict]) -> dict:
     out["diverged_per_seed"] = [int(s["diverged"]) for s in per_seed]
     out["seeds"] = len(per_seed)
     return out
+
+
+def pool(runs: list[tuple]) -> tuple[dict, np.ndarray]:
+    """Concatenate (per_rollout, diverged) of several seeds along the rollout axis (scenarios stay paired)."""
+    per = {k: np.concatenate([np.asarray(p[k]) for p, _ in runs], axis=-1) for k in runs[0][0]}
+    return per, np.concatenate([np.asarray(d) for _, d in runs])
+
+
+def per_axis_text(block: dict, spec: str) -> str:
+    """'x / y / psi' of a per-axis block formatted with `spec` ('n/a' where undefined)."""
+    return "n/a" if block["x"] is None else " / ".join(format(block[a], spec) for a in AXES)
 
 
 def clean(obj):

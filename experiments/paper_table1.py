@@ -28,7 +28,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import (PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, fmt, grid_rollouts,  # noqa: E402
-                    pct, split_cells, stack_keys, write_json)
+                    pct, per_axis_text, pool, split_cells, stack_keys, write_json)
 
 from auvjax import checkpoint  # noqa: E402
 from auvjax.env import obs_dim  # noqa: E402
@@ -190,12 +190,6 @@ def fixed_law_runs(cfg: TrainConfig, seeds: list[int], num_rollouts: int, gains:
             for name, s in (("oracle", oracle_sim(sim)), ("retuned", tuned_sim))}
 
 
-def pool(runs: list[tuple]) -> tuple[dict, np.ndarray]:
-    """Concatenate (per_rollout, diverged) of several seeds along the rollout axis (scenarios stay paired)."""
-    per = {k: np.concatenate([np.asarray(p[k]) for p, _ in runs], axis=-1) for k in runs[0][0]}
-    return per, np.concatenate([np.asarray(d) for _, d in runs])
-
-
 def td3_alone(cfg: TrainConfig, num_rollouts: int, seed: int) -> dict:
     """Train TD3 with no nominal law (controller none), same budget, one seed, and evaluate it on its test stream."""
     cfg_none = with_controller(cfg, "none")
@@ -297,13 +291,13 @@ def outcome_table(res: dict) -> list[str]:
 
 def control_table(res: dict) -> list[str]:
     """Control quality of every row over its non-diverged rollouts, pooled over seeds."""
-    three = lambda block, spec: "n/a" if block["x"] is None else " / ".join(format(block[a], spec) for a in AXES)
     lines = ["| row | control rate x / y / psi [N/s, N/s, N m/s] | power above the cutoff x / y / psi | "
              "peak abs(tau) x / y / psi | compensator saturation x / y / psi |", "|---|---|---|---|---|"]
     for name, row in res["rows"].items():
         p = row["pooled"]
-        lines.append(f"| {res['labels'][name]} | {three(p['control_rate'], '.4g')} | {three(p['hf_fraction'], '.3f')} "
-                     f"| {three(p['peak_tau'], '.4g')} | {three(p['saturation_fraction'], '.3f')} |")
+        lines.append(f"| {res['labels'][name]} | {per_axis_text(p['control_rate'], '.4g')} | "
+                     f"{per_axis_text(p['hf_fraction'], '.3f')} | {per_axis_text(p['peak_tau'], '.4g')} | "
+                     f"{per_axis_text(p['saturation_fraction'], '.3f')} |")
     return lines
 
 

@@ -31,7 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import METRICS, command_line, grid_rollouts, ratio_str, split_cells, stack_keys, write_json  # noqa: E402
+from common import (METRICS, command_line, grid_rollouts, per_axis_text, ratio_str, split_cells,  # noqa: E402
+                    stack_keys, write_json)
 
 from auvjax.checkpoint import load_policy  # noqa: E402
 from auvjax.evaluation import compensator, eval_sim  # noqa: E402
@@ -197,14 +198,14 @@ def table(rows: list[dict]) -> list[str]:
              "steady of means x / y / psi | L tracked / lost / div. | LRL tracked / lost / div. | control rate L "
              "x / y / psi | control rate LRL x / y / psi | LRL saturation x / y / psi |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    three = lambda block, spec: "n/a" if block["x"] is None else " / ".join(format(block[a], spec) for a in AXES)
     for r in rows:
         pr = r["paired"]
         cells = [_ratio_cell(pr[m], a) for m in METRICS for a in AXES]
         means = [" / ".join(ratio_str(pr[m]["of_means"][a]) for a in AXES) for m in METRICS]
         lines.append(f"| {r['label']} | {pr['n']} | " + " | ".join(cells + means) + f" | {_counts(r['L'])} | "
-                     f"{_counts(r['LRL'])} | {three(r['L']['control_rate'], '.3g')} | "
-                     f"{three(r['LRL']['control_rate'], '.3g')} | {three(r['LRL']['saturation_fraction'], '.2f')} |")
+                     f"{_counts(r['LRL'])} | {per_axis_text(r['L']['control_rate'], '.3g')} | "
+                     f"{per_axis_text(r['LRL']['control_rate'], '.3g')} | "
+                     f"{per_axis_text(r['LRL']['saturation_fraction'], '.2f')} |")
     return lines
 
 

@@ -74,8 +74,8 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from common import command_line, write_json
-    from paper_table1 import experiment_config, pool, retune
+    from common import command_line, pool, write_json
+    from paper_table1 import experiment_config, retune
 
     from auvjax import checkpoint, sweep
     from auvjax.evaluation import eval_sim, learned_rollout, oracle_sim, traces
