@@ -42,6 +42,7 @@ from auvjax import closed_loop as cl
 from auvjax import rollout
 from auvjax.checkpoint import config_to_dict
 from auvjax.metrics import AXES
+from auvjax.train import percent
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -546,15 +547,11 @@ def _or_nan(value) -> float:
     return math.nan if value is None else float(value)
 
 
-def _pct(value) -> str:
-    return "n/a" if value is None else f"{100 * value:+.1f}%"
-
-
 def format_seed(row: dict, n_test: int) -> str:
     """One line: when the seed reached the stop rule and its test reductions and outcomes."""
     when = (f"reached in {row['reached_s']:.1f} s" if row["reached_s"] is not None
             else f"not reached ({row['train_s']:.1f} s)")
-    red = "  ".join(f"{a} {_pct(row['test_reduction'][a])} / {_pct(row['test_reduction_median'][a])}"
+    red = "  ".join(f"{a} {percent(row['test_reduction'][a])} / {percent(row['test_reduction_median'][a])}"
                     for a in AXES)
     lost = {c: o["diverged"] + o["heading_lost"] for c, o in row["test_outcomes"].items()}
     return (f"  seed {row['seed']}: {when} at chunk {row['chunk']} ({row['vector_steps']} vector steps); test "
@@ -568,7 +565,7 @@ def format_summary(block: dict) -> str:
     median = "not reached" if s["median_reached_s"] is None else f"{s['median_reached_s']:.1f} s"
     return (f"time to the paper's reductions (stop on validation, report on test; train wall incl. compile, eval "
             f"excluded): median {median} over {s['seeds']} seeds, {s['seeds_reached']} of {s['seeds']} reached; "
-            f"median test reduction of means " + "  ".join(f"{a} {_pct(s['median_test_reduction'][a])}"
+            f"median test reduction of means " + "  ".join(f"{a} {percent(s['median_test_reduction'][a])}"
                                                              for a in AXES))
 
 

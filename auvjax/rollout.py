@@ -230,14 +230,17 @@ CONTROL = (("control_rate", "control rate mean |dtau|/T [N/s, N/s, N m/s]", ".4g
            ("saturation_fraction", "compensator saturation fraction (|a| > 0.99)", ".3f"))
 
 
+def per_axis_text(block: dict, spec: str) -> str:
+    """'x / y / psi' of a per-axis block formatted with `spec` ('n/a' where undefined)."""
+    return "n/a" if block["x"] is None else " / ".join(format(block[a], spec) for a in AXES)
+
+
 def format_control(rows: dict[str, dict]) -> str:
     """Control quality per controller and axis: rate, high-frequency power fraction, peak |tau|, compensator
     saturation (means over the non-diverged rollouts)."""
     lines = [f"{'control quality (x / y / psi)':<52}" + "".join(f"{label:>28}" for label in rows)]
     for name, title, spec in CONTROL:
-        cells = "".join(("n/a" if rows[k][name]["x"] is None else " / ".join(
-            format(rows[k][name][a], spec) for a in AXES)).rjust(28) for k in rows)
-        lines.append(f"{title:<52}{cells}")
+        lines.append(f"{title:<52}" + "".join(per_axis_text(rows[k][name], spec).rjust(28) for k in rows))
     return "\n".join(lines)
 
 

@@ -100,6 +100,14 @@ def _per_axis(fn, values) -> list:
     return [fn(values[i]) for i in range(3)]
 
 
+def _means(out: dict, per_rollout: dict, names, keep) -> None:
+    """Add name and name_ci95 per axis (mean and 95% CI half-width) for the per-axis `names` over `keep`."""
+    for name in names:
+        stats = _per_axis(mean_ci, np.asarray(per_rollout[name])[..., keep])
+        out[name] = {a: s[0] for a, s in zip(AXES, stats)}
+        out[name + "_ci95"] = {a: s[1] for a, s in zip(AXES, stats)}
+
+
 def _robust(out: dict, per_rollout: dict, keep) -> None:
     """Add name_median, name_q25, name_q75 per axis for the ROBUST metrics over the rollouts in `keep`."""
     for name in ROBUST:
@@ -120,19 +128,13 @@ def summarize(per_rollout: dict, diverged, subset=None) -> dict:
     outcome = np.asarray(per_rollout["outcome"])
     ok = considered & ~diverged
     out: dict = {}
-    for name in PER_AXIS:
-        stats = _per_axis(mean_ci, np.asarray(per_rollout[name])[..., ok])
-        out[name] = {a: s[0] for a, s in zip(AXES, stats)}
-        out[name + "_ci95"] = {a: s[1] for a, s in zip(AXES, stats)}
+    _means(out, per_rollout, PER_AXIS, ok)
     _robust(out, per_rollout, ok)
     for name in SCALARS:
         out[name], out[name + "_ci95"] = mean_ci(np.asarray(per_rollout[name])[ok])
     tracked_set = considered & (outcome == outcomes.TRACKED)
     tracked: dict = {"n": int(tracked_set.sum())}
-    for name in ROBUST:
-        stats = _per_axis(mean_ci, np.asarray(per_rollout[name])[..., tracked_set])
-        tracked[name] = {a: s[0] for a, s in zip(AXES, stats)}
-        tracked[name + "_ci95"] = {a: s[1] for a, s in zip(AXES, stats)}
+    _means(tracked, per_rollout, ROBUST, tracked_set)
     _robust(tracked, per_rollout, tracked_set)
     out["tracked"] = tracked
     out["outcomes"] = outcomes.count(outcome, considered)

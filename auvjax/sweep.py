@@ -67,8 +67,9 @@ swept values, seed, score, per-axis MSE and steady MSE of L and LRL, their outco
 `L_heading_lost`, `L_diverged`, `LRL_...`), control rates (`L_control_rate_*`, `LRL_control_rate_*`) and
 the compensator's saturation fraction (`LRL_saturation_*`), the unpaired reductions of the means (`red_mse_*`,
 `red_steady_*`), the paired count `paired_n` and median reductions (`red_median_*`, `red_median_steady_*`),
-last-chunk training reward, training divergences, and train_seconds_per_member = its program's wall time, compilation included, over
-its members; members.json adds the full evaluation under `eval`), curves.jsonl (per chunk, per member),
+last-chunk training reward, training divergences, and train_seconds_per_member = its program's wall time,
+compilation included, over its members; members.json adds the full evaluation under `eval`), curves.jsonl (per
+chunk, per member),
 actors.msgpack (every member's final actor parameters), best_config.json and an identical config.json (so
 `checkpoint.load_config(DIR, TrainConfig())` rebuilds the best member's config), best/ (config.json, the best
 member's final state as checkpoint.msgpack without the replay buffer, eval.json: its TEST stream evaluation;

@@ -180,13 +180,14 @@ def main(argv=None) -> int:
     return 0
 
 
-def _pct(x) -> str:
+def percent(x) -> str:
+    """A fraction as a signed percentage with one decimal, 'n/a' for None."""
     return "n/a" if x is None else f"{100 * x:+.1f}%"
 
 
 def format_paired(pair: dict) -> str:
     """The paired L -> LRL reductions (median of per-rollout ratios, and of means) as text."""
-    line = lambda block, key: "  ".join(f"{a} {_pct(block[key][a])}" for a in AXES)
+    line = lambda block, key: "  ".join(f"{a} {percent(block[key][a])}" for a in AXES)
     return (f"paired over {pair['n']} scenarios ({pair['excluded']} left out: diverged under L or LRL)\n"
             f"  reduction, median of per-rollout ratios   mse: {line(pair, 'reduction_median')}   "
             f"steady: {line(pair['steady'], 'reduction_median')}\n"

@@ -76,11 +76,6 @@ def pool(runs: list[tuple]) -> tuple[dict, np.ndarray]:
     return per, np.concatenate([np.asarray(d) for _, d in runs])
 
 
-def per_axis_text(block: dict, spec: str) -> str:
-    """'x / y / psi' of a per-axis block formatted with `spec` ('n/a' where undefined)."""
-    return "n/a" if block["x"] is None else " / ".join(format(block[a], spec) for a in AXES)
-
-
 def clean(obj):
     """A JSON-able copy: NumPy scalars to Python, non-finite floats to None (never NaN in the files)."""
     if isinstance(obj, dict):

@@ -28,14 +28,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import (PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, fmt, grid_rollouts,  # noqa: E402
-                    pct, per_axis_text, pool, split_cells, stack_keys, write_json)
+                    pct, pool, split_cells, stack_keys, write_json)
 
 from auvjax import checkpoint  # noqa: E402
 from auvjax.env import obs_dim  # noqa: E402
 from auvjax.evaluation import compare, eval_sim, learned_rollout, oracle_sim, reduction, traces  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
 from auvjax.outcomes import OUTCOMES, TRACKED  # noqa: E402
-from auvjax.rollout import make_rollout  # noqa: E402
+from auvjax.rollout import make_rollout, per_axis_text  # noqa: E402
 from auvjax.stats import mean_ci, paired, summarize  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402

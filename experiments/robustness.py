@@ -31,13 +31,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import (METRICS, command_line, grid_rollouts, per_axis_text, ratio_str, split_cells,  # noqa: E402
-                    stack_keys, write_json)
+from common import METRICS, command_line, grid_rollouts, ratio_str, split_cells, stack_keys, write_json  # noqa: E402
 
 from auvjax.checkpoint import load_policy  # noqa: E402
 from auvjax.evaluation import compensator, eval_sim  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
 from auvjax.outcomes import OUTCOMES  # noqa: E402
+from auvjax.rollout import per_axis_text  # noqa: E402
 from auvjax.stats import paired, summarize  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 

@@ -25,7 +25,20 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from auvjax import sharding  # noqa: E402
+# Importing these starts no JAX backend, so main() can still split the host into devices first.
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common import command_line, pool, write_json  # noqa: E402
+from paper_table1 import experiment_config, retune  # noqa: E402
+
+from auvjax import checkpoint, sharding, sweep  # noqa: E402
+from auvjax.evaluation import eval_sim, learned_rollout, oracle_sim, traces  # noqa: E402
+from auvjax.metrics import AXES  # noqa: E402
+from auvjax.plots import plot_forces  # noqa: E402
+from auvjax.rollout import make_rollout  # noqa: E402
+from auvjax.stats import paired, summarize  # noqa: E402
+from auvjax.streams import stream_key  # noqa: E402
 
 GOAL_RATE, GOAL_SATURATION, GOAL_REDUCTION = 2.0, 0.05, 0.90
 METHODS = {"none": (), "caps": ("caps_temporal", "caps_spatial"), "rate": ("rate_weight",),
@@ -71,20 +84,6 @@ def main(argv=None) -> int:
     """Run the study and write its report."""
     args = parse(sys.argv[1:] if argv is None else argv)
     sharding.use_cpu_devices(args.devices)
-    import jax
-    import numpy as np
-
-    from common import command_line, pool, write_json
-    from paper_table1 import experiment_config, retune
-
-    from auvjax import checkpoint, sweep
-    from auvjax.evaluation import eval_sim, learned_rollout, oracle_sim, traces
-    from auvjax.metrics import AXES
-    from auvjax.plots import plot_forces
-    from auvjax.rollout import make_rollout
-    from auvjax.stats import paired, summarize
-    from auvjax.streams import stream_key
-
     t_all = time.perf_counter()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -112,12 +111,13 @@ def main(argv=None) -> int:
                                                                 ("retuned", tuned))}
     runs = {(name, seed, stream): jax.device_get(run(stream_key(seed, stream))[:2])
             for name, run in fixed.items() for seed in args.seeds for stream in ("validation", "test")}
+    oracle_rate = {seed: summarize(*runs[("oracle", seed, "validation")])["control_rate"] for seed in args.seeds}
 
     def validation_row(i):
         """Median over seeds of the validation numbers of setting i (LRL from the sweep's own evaluation)."""
         evals = [(m, result.evals[m.index]) for m in members if m.setting == i]
-        ratio = {a: float(np.median([e["LRL"]["control_rate"][a] / summarize(*runs[("oracle", m.seed, "validation")])[
-            "control_rate"][a] for m, e in evals])) for a in AXES}
+        ratio = {a: float(np.median([e["LRL"]["control_rate"][a] / oracle_rate[m.seed][a] for m, e in evals]))
+                 for a in AXES}
         sat = {a: float(np.median([e["LRL"]["saturation_fraction"][a] for _, e in evals])) for a in AXES}
         red = {a: float(np.median([e["paired"]["reduction_median"][a] for _, e in evals])) for a in ("x", "y")}
         bounds = all(ratio[a] <= GOAL_RATE and sat[a] <= GOAL_SATURATION for a in AXES)
@@ -150,8 +150,7 @@ def main(argv=None) -> int:
                           "summaries": pair["summaries"], "vs_L": pair["vs_base"],
                           "reduction_median": pair["vs_base"]["LRL"]["reduction_median"],
                           "all": {k: summarize(*v) for k, v in pooled.items()}})
-    figures = write_figures(out, grid, test_rows, chosen, members, result, base, horizon, traces, plot_forces,
-                            stream_key)
+    figures = write_figures(out, grid, test_rows, chosen, members, result, base, horizon)
     res = {"command": command_line(), "seeds": args.seeds, "devices": len(jax.devices()),
            "select_stream": "validation", "report_stream": "test",
            "goal": {"rate_over_oracle_max": GOAL_RATE, "saturation_fraction_max": GOAL_SATURATION,
@@ -176,14 +175,12 @@ def main(argv=None) -> int:
     return 0
 
 
-def write_figures(out, grid, rows, chosen, members, result, base, horizon, traces, plot_forces, stream_key):
+def write_figures(out, grid, rows, chosen, members, result, base, horizon) -> list[str]:
     """The Pareto plot of median MSE against control rate per axis, and the forces before and after."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from auvjax.metrics import AXES
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
     markers = {"none": "o", "caps": "s", "rate": "^", "lowpass": "D"}
