@@ -37,10 +37,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import cli
+from auvjax import cli, config
 from auvjax import closed_loop as cl
 from auvjax import rollout
-from auvjax.checkpoint import config_to_dict
+from auvjax.config import config_to_dict
 from auvjax.metrics import AXES
 from auvjax.train import percent
 
@@ -462,7 +462,7 @@ def quick_config():
     from auvjax.train import preset_config
 
     cfg = preset_config("tiny").replace(episodes=4, num_chunks=4)
-    return cli.apply_updates(cfg, {("env", "sim", "steady_t0"): 1.0})
+    return config.apply_updates(cfg, {("env", "sim", "steady_t0"): 1.0})
 
 
 def time_to_quality(cfg, seeds: list[int], n_validation: int, n_test: int) -> dict:

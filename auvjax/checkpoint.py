@@ -1,9 +1,7 @@
 """Checkpoints: the full train state (optionally without the replay buffer) and its config, and `load_policy`."""
 from __future__ import annotations
 
-import dataclasses
 import json
-import math
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -11,51 +9,10 @@ import jax
 import jax.numpy as jnp
 from flax import serialization
 
-from auvjax.cli import apply_updates
+from auvjax.config import config_from_dict, config_to_dict
 
 CHECKPOINT = "checkpoint.msgpack"
 CONFIG = "config.json"
-
-
-def _json_value(v):
-    """Strict-JSON form of a config value: tuples as lists, non-finite floats as the strings 'inf', '-inf', 'nan'."""
-    if isinstance(v, tuple):
-        return [_json_value(x) for x in v]
-    return str(v) if isinstance(v, float) and not math.isfinite(v) else v
-
-
-def _from_json_value(v):
-    if isinstance(v, list):
-        return tuple(_from_json_value(x) for x in v)
-    return float(v) if v in ("inf", "-inf", "nan") else v
-
-
-def config_to_dict(cfg) -> dict:
-    """A nested config as a strict-JSON-able dict (`config_from_dict` inverts it)."""
-    out = {}
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        out[f.name] = config_to_dict(v) if dataclasses.is_dataclass(v) else _json_value(v)
-    return out
-
-
-def config_from_dict(template, data: dict):
-    """Rebuild a nested config from `config_to_dict` output (unknown keys are an error)."""
-    updates: dict[tuple, Any] = {}
-
-    def walk(obj, d, prefix):
-        names = {f.name for f in dataclasses.fields(obj)}
-        for k, v in d.items():
-            if k not in names:
-                raise ValueError(f"unknown config field {'.'.join(prefix + (k,))!r}")
-            sub = getattr(obj, k)
-            if dataclasses.is_dataclass(sub):
-                walk(sub, v, prefix + (k,))
-            else:
-                updates[prefix + (k,)] = _from_json_value(v)
-
-    walk(template, data, ())
-    return apply_updates(template, updates)
 
 
 def _is_key(x) -> bool:

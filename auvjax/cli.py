@@ -5,10 +5,11 @@ Bad input ends with one line naming the flag and what is allowed, and exit code 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 from typing import Any
+
+from auvjax.config import apply_updates, config_fields
 
 
 class UsageError(ValueError):
@@ -26,20 +27,6 @@ class ArgumentParser(argparse.ArgumentParser):
 def flag_name(name: str) -> str:
     """Field name -> --flag-name."""
     return "--" + name.replace("_", "-")
-
-
-def _is_config(value) -> bool:
-    return dataclasses.is_dataclass(value) and not isinstance(value, type)
-
-
-def config_fields(cfg, prefix=()):
-    """Yield (path, dataclass field, default) for every leaf field of a nested config."""
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if _is_config(value):
-            yield from config_fields(value, prefix + (f.name,))
-        elif f.metadata.get("flag", True):
-            yield prefix + (f.name,), f, value
 
 
 def _describe_range(meta) -> str:
@@ -128,28 +115,6 @@ def config_from_args(cfg, args: argparse.Namespace):
         if key.startswith("cfg__") and value is not None:
             updates[tuple(key[5:].split("__"))] = value
     return apply_updates(cfg, updates)
-
-
-def apply_updates(cfg, updates: dict[tuple, Any]):
-    """Set nested fields by path, e.g. {('plant', 'eps_mass'): 0.2}."""
-    direct = {p[0]: v for p, v in updates.items() if len(p) == 1}
-    nested: dict[str, dict] = {}
-    for p, v in updates.items():
-        if len(p) > 1:
-            nested.setdefault(p[0], {})[p[1:]] = v
-    for name, sub in nested.items():
-        direct[name] = apply_updates(getattr(cfg, name), sub)
-    return cfg.replace(**direct) if direct else cfg
-
-
-def field_paths(cfg) -> dict[str, tuple]:
-    """Map each leaf field name to its path inside a nested config (names are unique across a config)."""
-    paths: dict[str, tuple] = {}
-    for path, f, _ in config_fields(cfg):
-        if f.name in paths:
-            raise ValueError(f"config field name {f.name!r} is not unique")
-        paths[f.name] = path
-    return paths
 
 
 def fail(prog: str, message: str) -> None:

@@ -1,6 +1,9 @@
-"""Config building blocks: fields that carry help text, a static/traced split and bounds for the CLI."""
+"""Config building blocks: fields that carry help text, a static/traced split and bounds for the CLI; walking
+nested configs, setting fields by path, and converting them to and from strict-JSON dicts."""
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import Any, Sequence
 
 from flax import struct
@@ -24,3 +27,79 @@ def field(
     meta = {"help": help, "choices": tuple(choices) if choices else None, "low": low, "high": high, "flag": flag}
     return struct.field(pytree_node=not static, default=default, metadata=meta)
 
+
+def _is_config(value) -> bool:
+    return dataclasses.is_dataclass(value) and not isinstance(value, type)
+
+
+def config_fields(cfg, prefix=()):
+    """Yield (path, dataclass field, default) for every leaf field of a nested config."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if _is_config(value):
+            yield from config_fields(value, prefix + (f.name,))
+        elif f.metadata.get("flag", True):
+            yield prefix + (f.name,), f, value
+
+
+def apply_updates(cfg, updates: dict[tuple, Any]):
+    """Set nested fields by path, e.g. {('plant', 'eps_mass'): 0.2}."""
+    direct = {p[0]: v for p, v in updates.items() if len(p) == 1}
+    nested: dict[str, dict] = {}
+    for p, v in updates.items():
+        if len(p) > 1:
+            nested.setdefault(p[0], {})[p[1:]] = v
+    for name, sub in nested.items():
+        direct[name] = apply_updates(getattr(cfg, name), sub)
+    return cfg.replace(**direct) if direct else cfg
+
+
+def field_paths(cfg) -> dict[str, tuple]:
+    """Map each leaf field name to its path inside a nested config (names are unique across a config)."""
+    paths: dict[str, tuple] = {}
+    for path, f, _ in config_fields(cfg):
+        if f.name in paths:
+            raise ValueError(f"config field name {f.name!r} is not unique")
+        paths[f.name] = path
+    return paths
+
+
+def _json_value(v):
+    """Strict-JSON form of a config value: tuples as lists, non-finite floats as the strings 'inf', '-inf', 'nan'."""
+    if isinstance(v, tuple):
+        return [_json_value(x) for x in v]
+    return str(v) if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def _from_json_value(v):
+    if isinstance(v, list):
+        return tuple(_from_json_value(x) for x in v)
+    return float(v) if v in ("inf", "-inf", "nan") else v
+
+
+def config_to_dict(cfg) -> dict:
+    """A nested config as a strict-JSON-able dict (`config_from_dict` inverts it)."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = config_to_dict(v) if dataclasses.is_dataclass(v) else _json_value(v)
+    return out
+
+
+def config_from_dict(template, data: dict):
+    """Rebuild a nested config from `config_to_dict` output (unknown keys are an error)."""
+    updates: dict[tuple, Any] = {}
+
+    def walk(obj, d, prefix):
+        names = {f.name for f in dataclasses.fields(obj)}
+        for k, v in d.items():
+            if k not in names:
+                raise ValueError(f"unknown config field {'.'.join(prefix + (k,))!r}")
+            sub = getattr(obj, k)
+            if dataclasses.is_dataclass(sub):
+                walk(sub, v, prefix + (k,))
+            else:
+                updates[prefix + (k,)] = _from_json_value(v)
+
+    walk(template, data, ())
+    return apply_updates(template, updates)

@@ -129,7 +129,7 @@ def evaluate(cfg: cl.SimConfig, key, num_rollouts: int, compensator: Compensator
 def main(argv=None) -> int:
     """CLI entry point."""
     from auvjax import cli
-    from auvjax.checkpoint import config_to_dict
+    from auvjax.config import config_to_dict
     from auvjax.plots import plot_trajectory
     from auvjax.sharding import to_host
 

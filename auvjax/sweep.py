@@ -94,7 +94,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import checkpoint, cli, sharding
+from auvjax import checkpoint, cli, config, sharding
 from auvjax.evaluation import compare, comparison, eval_sim, learned_rollout
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
@@ -189,8 +189,8 @@ class Fields:
 
     def __init__(self, base: TrainConfig):
         self.base = base
-        self.paths = cli.field_paths(base)
-        self.info = {path[-1]: (path, f, default) for path, f, default in cli.config_fields(base)}
+        self.paths = config.field_paths(base)
+        self.info = {path[-1]: (path, f, default) for path, f, default in config.config_fields(base)}
 
     def name(self, raw: str, flag: str) -> str:
         """Validate a field name (hyphens allowed); unknown names raise UsageError with a suggestion."""
@@ -234,7 +234,7 @@ class Fields:
 
     def apply(self, cfg: TrainConfig, values: dict) -> TrainConfig:
         """`cfg` with the named fields set."""
-        return cli.apply_updates(cfg, {self.paths[k]: v for k, v in values.items()}) if values else cfg
+        return config.apply_updates(cfg, {self.paths[k]: v for k, v in values.items()}) if values else cfg
 
 
 def _split_assignment(text: str, flag: str) -> tuple[str, str]:
@@ -822,7 +822,7 @@ def write_outputs(out: Path, spec: SweepSpec, members: list[Member], result: Swe
     (out / "actors.msgpack").write_bytes(serialization.msgpack_serialize(
         {str(k): v for k, v in result.actors.items()}))
     best_member = members[result.best["member"]]
-    cfg_dict = checkpoint.config_to_dict(best_member.cfg)
+    cfg_dict = config.config_to_dict(best_member.cfg)
     for name in ("best_config.json", checkpoint.CONFIG):
         (out / name).write_text(json.dumps(cfg_dict, indent=2))
     best_dir = out / "best"

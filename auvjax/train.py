@@ -13,7 +13,7 @@ from pathlib import Path
 
 import jax
 
-from auvjax import checkpoint, cli
+from auvjax import checkpoint, cli, config
 from auvjax.evaluation import compare, traces
 from auvjax.metrics import AXES
 from auvjax.rollout import format_control, format_table
@@ -47,8 +47,8 @@ DEFAULT_PRESET = "paper"
 def preset_config(name: str) -> TrainConfig:
     """TrainConfig() with a preset's overrides applied."""
     base = TrainConfig()
-    paths = cli.field_paths(base)
-    return cli.apply_updates(base, {paths[k]: v for k, v in PRESETS[name].items()})
+    paths = config.field_paths(base)
+    return config.apply_updates(base, {paths[k]: v for k, v in PRESETS[name].items()})
 
 
 class Progress:

@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 from common import (PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, fmt, grid_rollouts,  # noqa: E402
                     pct, pool, split_cells, stack_keys, write_json)
 
-from auvjax import checkpoint  # noqa: E402
+from auvjax import checkpoint, config  # noqa: E402
 from auvjax.env import obs_dim  # noqa: E402
 from auvjax.evaluation import compare, eval_sim, learned_rollout, oracle_sim, reduction, traces  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
@@ -446,7 +446,7 @@ def markdown(res: dict) -> str:
     rt = res["retune"]
     lines += ["", "## Baselines", "",
               f"- **oracle**: the same backstepping law with the true plant of each rollout and the true disturbance "
-              f"fed forward (`controller=oracle`): the floor for any compensator.",
+              "fed forward (`controller=oracle`): the floor for any compensator.",
               f"- **L retuned**: the nominal law with uniform gains chosen from k1 x kv in {list(GAIN_GRID)}² on "
               f"{rt['tune_rollouts']} rollouts of the validation stream `{rt['tune_key']}` ({rt['criterion']}); "
               f"chosen **k1 = {rt['chosen']['k1']:g}, kv = {rt['chosen']['kv']:g}** (k2 unchanged), then "
@@ -574,7 +574,7 @@ def main(argv=None) -> int:
     res = {"preset": "tiny" if args.tiny else "paper", "command": command_line(), "backend": jax.default_backend(),
            "seeds": seeds, "streams": {"train": "train", "select": "validation", "report": "test"},
            "eval_rollouts": args.eval_rollouts, "settings": open_settings(cfg),
-           "config": checkpoint.config_to_dict(cfg), "rows": rows, "labels": labels,
+           "config": config.config_to_dict(cfg), "rows": rows, "labels": labels,
            "outcomes": {name: row["outcomes"] for name, row in rows.items()},
            "paired": paired_block(pair), "heading_stable": paired_block(heading_stable),
            "paired_per_seed": pair_per_seed, "reduction_vs_L": red,

@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from common import command_line, pool, write_json  # noqa: E402
 from paper_table1 import experiment_config, retune  # noqa: E402
 
-from auvjax import checkpoint, sharding, sweep  # noqa: E402
+from auvjax import config, sharding, sweep  # noqa: E402
 from auvjax.evaluation import eval_sim, learned_rollout, oracle_sim, traces  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
 from auvjax.plots import plot_forces  # noqa: E402
@@ -164,7 +164,7 @@ def main(argv=None) -> int:
                         for i, (m, w, v) in enumerate(grid)],
            "chosen": {"method": grid[chosen][0], "weight": grid[chosen][1], "values": grid[chosen][2],
                       **{k: validation[chosen][k] for k in ("feasible", "meets_bounds", "meets_reduction")}},
-           "members": result.rows, "retuned_gains": gains, "config": checkpoint.config_to_dict(base),
+           "members": result.rows, "retuned_gains": gains, "config": config.config_to_dict(base),
            "figures": figures,
            "wall_s": {"sweep": train_s, "total": time.perf_counter() - t_all}}
     write_json(out / "smoothness.json", res)

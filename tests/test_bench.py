@@ -9,7 +9,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from auvjax import bench, cli
+from auvjax import bench, cli, config
 from auvjax.evaluation import compare
 from auvjax.metrics import AXES
 from auvjax.streams import stream_key
@@ -125,7 +125,7 @@ N_EVAL = 8  # the same count on both streams, so only the key tells validation a
 def ttq():
     """time_to_quality on the tiny preset (3 chunks, a steady window) with a spy for the stop rule: seed 100 stops
     at its first chunk, seeds 101 and 102 never do. Returns (cfg, block, the stop rule's calls)."""
-    cfg = cli.apply_updates(preset_config("tiny").replace(episodes=3, num_chunks=3), {("env", "sim", "steady_t0"): 1.0})
+    cfg = config.apply_updates(preset_config("tiny").replace(episodes=3, num_chunks=3), {("env", "sim", "steady_t0"): 1.0})
     calls = []
 
     def spy(paired, base, learned):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from auvjax import checkpoint, sweep
+from auvjax import checkpoint, config, sweep
 from auvjax.evaluation import compare
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
@@ -118,7 +118,7 @@ def test_stack_and_unstack_configs(tiny_cfg):
     back = sweep.unstack_config(stacked, 1)
     assert type(back.td3.actor_lr) is float and isinstance(back.env.q_weight, tuple)
     assert np.float32(back.td3.actor_lr) == np.float32(2e-3) and back.td3.actor_hidden == (16, 16)
-    json.dumps(checkpoint.config_to_dict(back))
+    json.dumps(config.config_to_dict(back))
 
 
 @pytest.mark.parametrize("argv, words", [
