@@ -68,6 +68,14 @@ def put(tree, mesh: Mesh, specs=None):
     return treedef.unflatten(out)
 
 
+def host_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask), the default CPU device split."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def use_cpu_devices(count: int) -> None:
     """Split the host CPU into `count` JAX devices; call before the first JAX operation (GPUs are unaffected)."""
     try:
