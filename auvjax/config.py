@@ -103,3 +103,37 @@ def config_from_dict(template, data: dict):
 
     walk(template, data, ())
     return apply_updates(template, updates)
+
+
+def _kind_ok(value, default) -> bool:
+    if isinstance(default, bool):
+        return isinstance(value, bool)
+    if isinstance(default, int):
+        return isinstance(value, int) and not isinstance(value, bool)
+    if isinstance(default, float):
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if isinstance(default, tuple):
+        return isinstance(value, tuple) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                for v in value)
+    return isinstance(value, type(default))
+
+
+def check_fields(cfg, template) -> None:
+    """Raise ValueError naming the flag for a field of the wrong type, out of its bounds or not one of its choices
+    (the checks the command line applies, for configs read from a file)."""
+    defaults = {path: default for path, _, default in config_fields(template)}
+    for path, f, value in config_fields(cfg):
+        flag = "--" + f.name.replace("_", "-")
+        meta = f.metadata
+        if not _kind_ok(value, defaults[path]):
+            raise ValueError(f"argument {flag}: expected a value like {defaults[path]!r}, got {value!r}")
+        if meta.get("choices") and value not in meta["choices"]:
+            raise ValueError(f"argument {flag}: must be one of {', '.join(meta['choices'])}, got {value!r}")
+        numbers = value if isinstance(value, tuple) else (value,) if isinstance(value, (int, float)) else ()
+        low, high = meta.get("low"), meta.get("high")
+        for v in numbers:
+            if isinstance(v, float) and math.isnan(v) or (low is not None and v < low) \
+                    or (high is not None and v > high):
+                bounds = " and ".join(x for x in (f">= {low:g}" if low is not None else "",
+                                                  f"<= {high:g}" if high is not None else "") if x)
+                raise ValueError(f"argument {flag}: must be {bounds or 'a number'}, got {v!r}")

@@ -126,6 +126,17 @@ def clip_grads(grads, max_norm):
     return jax.tree.map(lambda g: (g * scale).astype(g.dtype), grads)
 
 
+def all_finite(*trees) -> jax.Array:
+    """True when every leaf of every tree is finite (a scalar bool, traceable)."""
+    leaves = [jnp.all(jnp.isfinite(x)) for t in trees for x in jax.tree.leaves(t)]
+    return jnp.all(jnp.stack(leaves))
+
+
+def keep_if(ok: jax.Array, new, old):
+    """`new` where `ok`, else `old`, leaf by leaf: how a non-finite update is kept from the parameters."""
+    return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
+
+
 def caps_penalty(config: TD3Config, actor_apply, obs, next_obs, key) -> jax.Array:
     """CAPS (Mysore et al. 2021) smoothness terms of the actor loss: caps_temporal * mean |pi(s) - pi(s')|^2 +
     caps_spatial * mean |pi(s) - pi(s + caps_sigma * eps)|^2 with eps ~ N(0, I) drawn from `key`."""
@@ -145,8 +156,11 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     actor and target twin critic are soft-updated; otherwise actor params, actor optimiser state and targets are
     returned unchanged bit for bit.
 
+    A critic or actor step whose loss or gradient is not finite is skipped (`keep_if`): its parameters and
+    optimiser state stay as they were, so one NaN batch cannot poison the networks.
+
     Metrics (scalars): critic_loss, actor_loss (0.0 on steps without an actor update), q_mean (mean of Q1 and Q2
-    on the batch, before the update), target_mean (mean y).
+    on the batch, before the update), target_mean (mean y), skipped (non-finite steps left out: 0, 1 or 2).
 
     For a population vmapped with a shared step, pass `step` unbatched (in_axes/out_axes None on that field) so
     the predicate stays unbatched and `lax.cond` remains a real branch; a batched step still gives the same
@@ -162,9 +176,12 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
         return jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2), 0.5 * (jnp.mean(q1) + jnp.mean(q2))
 
     (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
+    critic_ok = all_finite(critic_loss, grads)
     grads = clip_grads(grads, config.max_grad_norm)
     updates, critic_opt_state = _adam(config.critic_lr).update(grads, state.critic_opt_state, state.critic_params)
-    critic_params = optax.apply_updates(state.critic_params, updates)
+    critic_params, critic_opt_state = keep_if(critic_ok, (optax.apply_updates(state.critic_params, updates),
+                                                          critic_opt_state),
+                                              (state.critic_params, state.critic_opt_state))
     step = state.step + 1
 
     def actor_and_targets(_):
@@ -181,15 +198,19 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
             return -jnp.mean(q1) + penalty
 
         actor_loss, a_grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
+        actor_ok = all_finite(actor_loss, a_grads)
         a_grads = clip_grads(a_grads, config.max_grad_norm)
         a_updates, actor_opt_state = _adam(config.actor_lr).update(a_grads, state.actor_opt_state, state.actor_params)
-        actor_params = optax.apply_updates(state.actor_params, a_updates)
+        actor_params, actor_opt_state = keep_if(actor_ok, (optax.apply_updates(state.actor_params, a_updates),
+                                                           actor_opt_state),
+                                                (state.actor_params, state.actor_opt_state))
         return (
             actor_params,
             actor_opt_state,
             soft_update(state.target_actor_params, actor_params, config.xi),
             soft_update(state.target_critic_params, critic_params, config.xi),
             actor_loss.astype(critic_loss.dtype),
+            (~actor_ok).astype(critic_loss.dtype),
         )
 
     def keep(_):
@@ -199,9 +220,10 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
             state.target_actor_params,
             state.target_critic_params,
             jnp.zeros((), critic_loss.dtype),
+            jnp.zeros((), critic_loss.dtype),
         )
 
-    actor_params, actor_opt_state, target_actor, target_critic, actor_loss = jax.lax.cond(
+    actor_params, actor_opt_state, target_actor, target_critic, actor_loss, actor_skipped = jax.lax.cond(
         step % config.policy_delay == 0, actor_and_targets, keep, None
     )
     new_state = TD3State(
@@ -213,5 +235,6 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
         critic_opt_state=critic_opt_state,
         step=step,
     )
-    metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "q_mean": q_mean, "target_mean": jnp.mean(y)}
+    metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "q_mean": q_mean, "target_mean": jnp.mean(y),
+               "skipped": (~critic_ok).astype(critic_loss.dtype) + actor_skipped}
     return new_state, metrics

@@ -1,19 +1,20 @@
 """Train a TD3 compensator on top of the backstepping law: `python -m auvjax.train [--preset NAME] [flags]`.
 
-Writes config.json, metrics.jsonl (one line per chunk), a checkpoint after every chunk, and at the end
-eval.json (L against LRL on the seed's test stream: outcomes, medians, paired ratios) with figures. Training draws
-come from the seed's train stream (`auvjax.streams`). `--resume DIR` continues a run.
+Writes config.json, run.json (seed), metrics.jsonl (one line per chunk), a checksummed checkpoint after every
+chunk (with the replay buffer unless --no-save-buffer) and at the end eval.json (L against LRL on the seed's test
+stream: outcomes, medians, paired ratios) with figures. Training draws come from the seed's train stream
+(`auvjax.streams`). `--resume DIR` continues a run bit for bit; an existing run is never replaced without
+`--overwrite`; the folder is locked while a run uses it; every file is written atomically (`auvjax.files`).
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 
 import jax
 
-from auvjax import checkpoint, cli, config
+from auvjax import checkpoint, cli, config, files
 from auvjax.evaluation import compare, traces
 from auvjax.metrics import AXES
 from auvjax.rollout import format_control, format_table
@@ -42,6 +43,8 @@ PRESETS: dict[str, dict] = {
              "eval_horizon": 2.0},
 }
 DEFAULT_PRESET = "paper"
+METRICS = "metrics.jsonl"
+EVAL = "eval.json"
 
 
 def preset_config(name: str) -> TrainConfig:
@@ -76,8 +79,17 @@ class Progress:
         print("\r" + text, end=end, file=sys.stderr, flush=True)
 
 
+RUN_FILES = (checkpoint.CONFIG, checkpoint.CHECKPOINT, checkpoint.RUN, METRICS, EVAL)
+
+
+def _directory(text: str, flag: str, prog: str) -> Path:
+    if not text.strip():
+        cli.fail(prog, f"argument {flag}: expected a folder, got an empty string")
+    return Path(text)
+
+
 def parse(argv):
-    """Parse flags into (config, options); bad input exits 2 with one line."""
+    """Parse flags into (config, options); bad input (flags, or a broken run to resume) exits 2 with one line."""
     pre = cli.ArgumentParser(add_help=False)
     pre.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS))
     known, _ = pre.parse_known_args(argv)
@@ -86,65 +98,120 @@ def parse(argv):
     parser.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
                         help=f"starting configuration that the other flags modify [default: {DEFAULT_PRESET}]")
     parser.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1),
-                        default=0, help="PRNG seed (0 to 2147483647) [default: 0]")
-    parser.add_argument("--out", default=None, help="output folder [default: runs/<preset>-<seed>-<time>]")
+                        default=None, help="PRNG seed (0 to 2147483647) [default: 0]")
+    parser.add_argument("--out", default=None, help="output folder, which must not hold a run already (see "
+                        "--overwrite) [default: runs/<preset>-<seed>-<time>]")
+    parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
     parser.add_argument("--resume", default=None, metavar="DIR",
                         help="continue the run in DIR from its last checkpoint (its config and seed are used)")
-    parser.add_argument("--save-buffer", action="store_true", help="include the replay buffer in checkpoints "
-                        "(needed for a bit-exact resume)")
+    parser.add_argument("--no-save-buffer", action="store_true", help="leave the replay buffer out of the "
+                        "checkpoints (smaller files; a resumed run then restarts from an empty buffer and is not "
+                        "bit-exact)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     cli.add_config_flags(parser, base)
     args = parser.parse_args(argv)
-    if args.resume:
+    if args.resume is not None:
         given = [k for k, v in vars(args).items() if k.startswith("cfg__") and v is not None]
+        given = [cli.flag_name(given[0].split("__")[-1])] if given else []
+        given += [flag for flag, on in (("--seed", args.seed is not None), ("--out", args.out is not None),
+                                        ("--overwrite", args.overwrite), ("--no-save-buffer", args.no_save_buffer),
+                                        ("--preset", any(a.startswith("--preset") for a in argv))) if on]
         if given:
-            cli.fail(parser.prog, "argument --resume: config flags cannot be combined with --resume "
-                     f"(got {cli.flag_name(given[0].split('__')[-1])})")
-        if not (Path(args.resume) / checkpoint.CHECKPOINT).exists():
-            cli.fail(parser.prog, f"argument --resume: no {checkpoint.CHECKPOINT} in {args.resume}")
-        return checkpoint.load_config(args.resume, TrainConfig()), args
-    cfg = cli.config_from_args(base, args)
-    try:
+            cli.fail(parser.prog, f"argument --resume: {given[0]} cannot be combined with --resume (the run's own "
+                     "config, seed and folder are used)")
+        out = _directory(args.resume, "--resume", parser.prog)
+        if not (out / checkpoint.CHECKPOINT).exists():
+            cli.fail(parser.prog, f"argument --resume: no {checkpoint.CHECKPOINT} in {out}")
+        try:
+            cfg = checkpoint.load_config(out, TrainConfig())
+            args.seed = checkpoint.load_run(out)["seed"]
+            checkpoint.read_state_dict(out / checkpoint.CHECKPOINT)
+        except files.FileFormatError as err:
+            cli.fail(parser.prog, f"argument --resume: {err}")
+        what = f"argument --resume: {out / checkpoint.CONFIG}: "
+    else:
+        cfg = cli.config_from_args(base, args)
+        args.seed = 0 if args.seed is None else args.seed
+        out = _directory(args.out, "--out", parser.prog) if args.out is not None else \
+            Path(f"runs/{args.preset}-{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+        if not args.overwrite and any((out / name).exists() for name in RUN_FILES):
+            cli.fail(parser.prog, f"argument --out: {out} already holds a run (continue it with --resume {out}, or "
+                     "replace it with --overwrite)")
+        what = ""
+    try:  # a resumed config passes the same checks as a fresh one
+        config.check_fields(cfg, TrainConfig())
         validate_train(cfg)
         validate_sim(cfg.env.sim)
     except (ValueError, cli.UsageError) as err:
-        cli.fail(parser.prog, str(err))
+        cli.fail(parser.prog, what + str(err))
+    if args.resume is not None:  # the checkpoint must fit this config's state (shapes only: nothing compiles)
+        shapes = jax.eval_shape(make_trainer(cfg).init, stream_key(args.seed, "train"), cfg)
+        try:
+            checkpoint.check_restorable(out, shapes)
+        except files.FileFormatError as err:
+            cli.fail(parser.prog, f"argument --resume: {err}")
+    try:
+        files.ensure_dir(out)
+    except files.OutputError as err:
+        cli.fail(parser.prog, f"argument {'--resume' if args.resume is not None else '--out'}: {err}")
+    args.out = out
     return cfg, args
 
 
-def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save_buffer: bool = False,
+def _truncate_log(path: Path, chunks_done: int) -> None:
+    """Keep the log lines of the chunks the checkpoint holds (a killed run may have logged one more)."""
+    rows = [r for r in files.read_jsonl(path) if isinstance(r, dict) and r.get("chunk", chunks_done) < chunks_done]
+    files.write_text(path, "".join(files.dumps(r, indent=None) + "\n" for r in rows))
+
+
+def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save_buffer: bool = True,
         progress: bool = True) -> dict:
-    """Train (or continue) in `out`, evaluate L against LRL, write all outputs; returns the evaluation."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    trainer = make_trainer(cfg)
-    t_start = time.perf_counter()
-    state = jax.jit(trainer.init)(stream_key(seed, "train"), cfg)
-    if resume:
-        state = checkpoint.restore(out, state)
-        meta = json.loads((out / "run.json").read_text())
-        save_buffer = meta["save_buffer"]
-    else:
-        (out / "metrics.jsonl").write_text("")
-    (out / "run.json").write_text(json.dumps({"seed": seed, "save_buffer": save_buffer}))
-    done = int(state.step) // cfg.chunk_steps
-    chunk = jax.jit(trainer.chunk, donate_argnums=0)
-    bar = Progress(cfg.num_chunks, done, progress)
-    with open(out / "metrics.jsonl", "a") as log:
-        for i in range(done, cfg.num_chunks):
-            state, metrics = chunk(state, cfg)
-            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            metrics.update(chunk=i, vector_steps=int(state.step), wall_s=time.perf_counter() - t_start)
-            log.write(json.dumps(metrics) + "\n")
-            log.flush()
-            checkpoint.save(out, state, cfg, include_buffer=save_buffer)
-            bar.update(metrics)
-    train_s = time.perf_counter() - t_start
-    result = compare(cfg.env, cfg.td3, state.agent.actor_params, stream_key(seed, "test"), cfg.eval_rollouts,
-                     cfg.eval_horizon, oracle=True)
-    result.update(train_seconds=train_s, seed=seed, stream="test")
-    (out / "eval.json").write_text(json.dumps(result, indent=2, allow_nan=False))
-    write_figures(cfg, state.agent.actor_params, seed, out)
+    """Train (or continue) in `out`, evaluate L against LRL, write all outputs; returns the evaluation.
+
+    The folder is locked while the run uses it. Each chunk appends its metrics line, then writes the checkpoint
+    (atomically); a resume drops log lines past the checkpoint, so the log always matches the state.
+    """
+    out = files.ensure_dir(out)
+    with files.RunLock(out):
+        print(f"training {cfg.total_steps} vector steps x {cfg.num_envs} envs, {cfg.num_chunks} chunks -> {out}",
+              file=sys.stderr)
+        trainer = make_trainer(cfg)
+        t_start = time.perf_counter()
+        state = jax.jit(trainer.init)(stream_key(seed, "train"), cfg)
+        if resume:
+            save_buffer = checkpoint.load_run(out)["save_buffer"]
+            state = checkpoint.restore(out, state)
+            if not save_buffer:
+                print(f"warning: {out} was saved without its replay buffer (--no-save-buffer): the resumed run "
+                      "restarts from an empty buffer, so it is NOT identical to an uninterrupted run",
+                      file=sys.stderr)
+        else:
+            for name in RUN_FILES:
+                (out / name).unlink(missing_ok=True)
+        done = int(state.step) // cfg.chunk_steps
+        _truncate_log(out / METRICS, done)
+        chunk = jax.jit(trainer.chunk, donate_argnums=0)
+        bar = Progress(cfg.num_chunks, done, progress)
+        warned = False
+        with open(out / METRICS, "a") as log:
+            for i in range(done, cfg.num_chunks):
+                state, metrics = chunk(state, cfg)
+                metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                metrics.update(chunk=i, vector_steps=int(state.step), wall_s=time.perf_counter() - t_start)
+                files.append_jsonl(log, metrics)
+                checkpoint.save(out, state, cfg, include_buffer=save_buffer, seed=seed)
+                if metrics["skipped_updates"] and not warned:
+                    print(f"\nwarning: chunk {i} skipped {int(metrics['skipped_updates'])} TD3 updates with a "
+                          "non-finite loss or gradient (the parameters kept their last finite values; see "
+                          f"skipped_updates in {METRICS})", file=sys.stderr)
+                    warned = True
+                bar.update(metrics)
+        train_s = time.perf_counter() - t_start
+        result = compare(cfg.env, cfg.td3, state.agent.actor_params, stream_key(seed, "test"), cfg.eval_rollouts,
+                         cfg.eval_horizon, oracle=True)
+        result.update(train_seconds=train_s, seed=seed, stream="test")
+        files.write_json(out / EVAL, result)
+        write_figures(cfg, state.agent.actor_params, seed, out)
     return result
 
 
@@ -161,22 +228,24 @@ def write_figures(cfg: TrainConfig, actor_params, seed: int, out: Path) -> None:
 def main(argv=None) -> int:
     """CLI entry point."""
     cfg, args = parse(sys.argv[1:] if argv is None else argv)
-    if args.resume:
-        out = Path(args.resume)
-        seed = json.loads((out / "run.json").read_text())["seed"]
-    else:
-        seed = args.seed
-        out = Path(args.out or f"runs/{args.preset}-{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
-    print(f"training {cfg.total_steps} vector steps x {cfg.num_envs} envs, {cfg.num_chunks} chunks -> {out}",
-          file=sys.stderr)
-    result = run(cfg, out, seed, resume=bool(args.resume), save_buffer=args.save_buffer,
-                 progress=not args.no_progress)
+    out, seed = args.out, args.seed
+    try:
+        result = run(cfg, out, seed, resume=args.resume is not None, save_buffer=not args.no_save_buffer,
+                     progress=not args.no_progress)
+    except files.FileFormatError as err:  # e.g. a checkpoint of another config
+        cli.fail("python -m auvjax.train", f"argument --resume: {err}")
+    except files.OutputError as err:  # e.g. the folder is locked by another run
+        cli.fail("python -m auvjax.train", f"argument {'--resume' if args.resume is not None else '--out'}: {err}")
+    except OSError as err:  # the disk filled or went away mid-run: the last checkpoint is intact
+        print(f"python -m auvjax.train: error: writing {out} failed ({err.strerror or err}); the last complete "
+              f"checkpoint is kept, continue with --resume {out}", file=sys.stderr)
+        return 1
     rows = {name: result[name] for name in ("L", "LRL", "oracle")}
     print(format_table(rows))
     print(format_control(rows))
     print(format_paired(result["paired"]))
     print(f"test stream of seed {seed}, {cfg.eval_rollouts} rollouts; training {result['train_seconds']:.1f} s; "
-          f"wrote {out}/eval.json and figures")
+          f"wrote {out}/{EVAL} and figures")
     return 0
 
 

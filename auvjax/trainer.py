@@ -67,6 +67,7 @@ class Stats:
     q_mean: jax.Array
     updates: jax.Array
     actor_updates: jax.Array
+    skipped: jax.Array
 
 
 @struct.dataclass
@@ -92,18 +93,19 @@ class Trainer(NamedTuple):
 
 def _zero_stats() -> Stats:
     z = jnp.zeros((), jnp.float32)
-    return Stats(z, jnp.zeros(3, jnp.float32), z, z, z, z, z, z, z, z, z)
+    return Stats(z, jnp.zeros(3, jnp.float32), z, z, z, z, z, z, z, z, z, z)
 
 
 def chunk_metrics(stats: Stats) -> dict:
-    """Per-chunk means: reward per step, tracking MSE per axis, return, losses, Q, diverged count."""
+    """Per-chunk means: reward per step, tracking MSE per axis, return, losses, Q; counts of diverged rollouts,
+    updates and non-finite updates skipped."""
     n = jnp.maximum(stats.transitions, 1.0)
     nu = jnp.maximum(stats.updates, 1.0)
     return {"reward": stats.reward / n, "mse_x": stats.sq_err[0] / n, "mse_y": stats.sq_err[1] / n,
             "mse_psi": stats.sq_err[2] / n, "return": stats.ep_return / jnp.maximum(stats.episodes, 1.0),
             "critic_loss": stats.critic_loss / nu, "q_mean": stats.q_mean / nu,
             "actor_loss": stats.actor_loss / jnp.maximum(stats.actor_updates, 1.0), "diverged": stats.diverged,
-            "updates": stats.updates}
+            "updates": stats.updates, "skipped_updates": stats.skipped}
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -113,6 +115,12 @@ def validate(cfg: TrainConfig) -> None:
                          f"(--episodes x episode steps)")
     if cfg.num_envs > cfg.buffer_size:
         raise ValueError("argument --buffer-size: must be at least --num-envs")
+    if cfg.eval_horizon < cfg.env.sim.dt:
+        raise ValueError(f"argument --eval-horizon: must be at least one sample time --dt ({cfg.env.sim.dt:g} s), "
+                         f"got {cfg.eval_horizon:g}")
+    for flag, widths in (("--actor-hidden", cfg.td3.actor_hidden), ("--critic-hidden", cfg.td3.critic_hidden)):
+        if not widths:
+            raise ValueError(f"argument {flag}: expected at least one hidden layer width (1 to 4096), got none")
 
 
 def make_trainer(cfg: TrainConfig) -> Trainer:
@@ -144,11 +152,12 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
 
         agent, m = jax.lax.scan(one, agent, jax.random.split(key, n_upd))
         actor_steps = jnp.sum((agent.step - jnp.arange(n_upd)) % c.policy_delay == 0).astype(jnp.float32)
-        return agent, (jnp.sum(m["critic_loss"]), jnp.sum(m["actor_loss"]), jnp.sum(m["q_mean"]), actor_steps)
+        sums = [jnp.sum(m[k]).astype(jnp.float32) for k in ("critic_loss", "actor_loss", "q_mean", "skipped")]
+        return agent, (*sums, actor_steps)
 
     def no_updates(agent, buf, key, c):
         z = jnp.zeros((), jnp.float32)
-        return agent, (z, z, z, z)
+        return agent, (z, z, z, z, z)
 
     def vector_step(carry, _, c: TrainConfig):
         ts, stats = carry
@@ -158,29 +167,33 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
                                       lambda: (ts.obs, ts.env))
         ep_return = jnp.where(new_episode, 0.0, ts.ep_return)
         policy_action = explore(k_act, c.td3, ts.agent.actor_params, obs)
-        warm_action = jnp.clip(c.td3.expl_noise * jax.random.normal(k_warm, policy_action.shape), -1.0, 1.0)
+        warm_action = jnp.clip(c.td3.expl_noise * jax.random.normal(k_warm, policy_action.shape, policy_action.dtype),
+                               -1.0, 1.0)
         action = jnp.where(ts.step < warmup, warm_action, policy_action)
         next_obs, env_state, reward, terminated, truncated, info = v_step(jax.random.split(k_env, n_envs), env_state,
                                                                           action, c.env)
-        valid = info["valid"] & jnp.all(jnp.isfinite(next_obs), axis=-1) & jnp.isfinite(reward)
+        finite = lambda x: jnp.all(jnp.isfinite(x), axis=-1)
+        valid = info["valid"] & finite(obs) & finite(action) & finite(next_obs) & jnp.isfinite(reward)
         buf = buffer_add(ts.buffer, obs, action, reward, next_obs, terminated.astype(obs.dtype), valid)
-        agent, (c_loss, a_loss, q, a_steps) = jax.lax.cond(ts.step >= warmup, updates, no_updates, ts.agent, buf,
+        agent, (c_loss, a_loss, q, skipped, a_steps) = jax.lax.cond(ts.step >= warmup, updates, no_updates, ts.agent, buf,
                                                            k_upd, c.td3)
         vf = valid.astype(jnp.float32)
+        f32 = lambda x: x.astype(jnp.float32)  # the chunk statistics stay float32 whatever the simulation dtype
         ep_return = ep_return + jnp.where(valid, reward, 0.0)
         done = truncated[0]
         stats = Stats(
-            reward=stats.reward + jnp.sum(jnp.where(valid, reward, 0.0)),
-            sq_err=stats.sq_err + jnp.sum(jnp.where(valid[:, None], info["sq_err"], 0.0), axis=0),
+            reward=stats.reward + f32(jnp.sum(jnp.where(valid, reward, 0.0))),
+            sq_err=stats.sq_err + f32(jnp.sum(jnp.where(valid[:, None], info["sq_err"], 0.0), axis=0)),
             transitions=stats.transitions + jnp.sum(vf),
             diverged=stats.diverged + jnp.sum(info["diverged"].astype(jnp.float32)),
-            ep_return=stats.ep_return + jnp.where(done, jnp.sum(ep_return), 0.0),
+            ep_return=stats.ep_return + f32(jnp.where(done, jnp.sum(ep_return), 0.0)),
             episodes=stats.episodes + jnp.where(done, float(n_envs), 0.0),
             critic_loss=stats.critic_loss + c_loss,
             actor_loss=stats.actor_loss + a_loss,
             q_mean=stats.q_mean + q,
             updates=stats.updates + jnp.where(ts.step >= warmup, float(n_upd), 0.0),
             actor_updates=stats.actor_updates + a_steps,
+            skipped=stats.skipped + skipped,
         )
         ts = TrainState(agent, buf, env_state, next_obs, ep_return, key, ts.step + 1)
         return (ts, stats), None

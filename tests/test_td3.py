@@ -279,3 +279,57 @@ def test_learns_contextual_bandit_optimum():
     assert err.max() < 0.1, err
     assert err.mean() < 0.05, err
     assert loss[-200:].mean() < 0.01
+
+
+@pytest.mark.parametrize("critic_lr", [0.05])
+def test_actor_gradient_is_that_of_q1_of_the_updated_critic(critic_lr):
+    """The actor's gradient is exactly d/dtheta -mean Q1(s, pi(s)) under the critic of this very step.
+
+    Adam's first moment after one step from zero is (1 - b1) * g, so the optimiser state exposes g itself. Catches
+    an actor loss on Q2, on min(Q1, Q2), or on the critic from before this step's update (critic_lr is large so
+    the two critics differ clearly).
+    """
+    cfg = SMALL.replace(policy_delay=1, critic_lr=critic_lr)
+    st = td3_init(jax.random.key(4), cfg, OBS, ACT)
+    batch = _batch(7)
+    new, _ = update(st, batch, jax.random.key(5), cfg)
+
+    def loss(params, critic_params, pick):
+        q1, q2 = DoubleCritic(cfg.critic_hidden).apply(critic_params, batch.obs, policy_apply(cfg, params, batch.obs))
+        return -jnp.mean(pick(q1, q2))
+
+    grad = jax.jit(jax.grad(loss), static_argnums=2)
+    mu = new.actor_opt_state.inner_state[0].mu
+    expected = grad(st.actor_params, new.critic_params, lambda q1, q2: q1)
+    for m, g in zip(_np(mu), _np(expected)):
+        np.testing.assert_allclose(m, 0.1 * g, rtol=2e-4, atol=1e-9)
+    wrong = {"Q2": (new.critic_params, lambda q1, q2: q2), "min": (new.critic_params, jnp.minimum),
+             "pre-update critic": (st.critic_params, lambda q1, q2: q1)}
+    for name, (critic_params, pick) in wrong.items():
+        other = grad(st.actor_params, critic_params, pick)
+        gap = max(np.max(np.abs(0.1 * o - m)) / (np.max(np.abs(m)) + 1e-12) for m, o in zip(_np(mu), _np(other)))
+        assert gap > 1e-2, name
+
+
+def test_non_finite_updates_never_reach_the_parameters():
+    """A batch with a NaN reward skips the critic step; one with a NaN observation skips both steps.
+
+    Catches a clip_grads-only guard (a NaN norm fails its test and passes through) and a dropped skip.
+    """
+    cfg = SMALL.replace(policy_delay=1)
+    st = init(jax.random.key(0), SMALL, OBS, ACT)
+    bad_reward = _batch(1)
+    bad_reward.reward[3] = np.nan
+    new, m = update(st, bad_reward, jax.random.key(1), cfg)
+    assert float(m["skipped"]) == 1.0
+    assert _same(new.critic_params, st.critic_params) and _same(new.critic_opt_state, st.critic_opt_state)
+    assert _differs_everywhere(new.actor_params, st.actor_params)  # the actor's loss is finite: it still learns
+    bad_obs = _batch(2)
+    bad_obs.obs[0, 1] = np.inf
+    new, m = update(st, bad_obs, jax.random.key(1), cfg)
+    assert float(m["skipped"]) == 2.0
+    assert _same(new.critic_params, st.critic_params) and _same(new.actor_params, st.actor_params)
+    assert _same(new.actor_opt_state, st.actor_opt_state)
+    assert all(np.all(np.isfinite(x)) for x in _np((new.target_actor_params, new.target_critic_params)))
+    _, m = update(st, _batch(3), jax.random.key(1), cfg)
+    assert float(m["skipped"]) == 0.0

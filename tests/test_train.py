@@ -11,6 +11,7 @@ import pytest
 from auvjax import checkpoint
 from auvjax.checkpoint import load_policy
 from auvjax.env import observe
+from auvjax.td3 import policy_apply
 from auvjax.trainer import make_trainer
 from auvjax.train import run
 
@@ -84,9 +85,14 @@ def test_run_writes_outputs_and_load_policy_matches(tiny_cfg, tmp_path):
     assert len(lines) == tiny_cfg.num_chunks
     policy = load_policy(tmp_path)
     assert policy.config == tiny_cfg
-    obs = jnp.linspace(-1, 1, 11)[None, :].repeat(2, 0)
-    a = jax.jit(policy.act)(obs)
-    assert a.shape == (2, 3) and bool(jnp.all(jnp.abs(a) <= 1))
+    obs = np.asarray(jax.random.normal(jax.random.key(0), (64, 11)))
+    a = np.asarray(jax.jit(policy.act)(obs))
+    assert a.shape == (64, 3) and np.all(np.abs(a) <= 1)
+    # the online actor, not the target one (they differ after training; catches load_policy loading the target)
+    raw = checkpoint.read_state_dict(tmp_path / checkpoint.CHECKPOINT)["agent"]
+    act = jax.jit(policy_apply, static_argnums=0)
+    np.testing.assert_array_equal(a, np.asarray(act(tiny_cfg.td3, raw["actor_params"], obs)))
+    assert np.max(np.abs(a - np.asarray(act(tiny_cfg.td3, raw["target_actor_params"], obs)))) > 1e-4
     assert result["L"]["num_rollouts"] == tiny_cfg.eval_rollouts
     assert observe(tiny_cfg.env, _measurement()).shape == (11,)
 
@@ -104,9 +110,9 @@ def _cli(*args, cwd):
                           timeout=300)
 
 
-def test_cli_end_to_end_and_resume(tmp_path):
+def test_cli_end_to_end(tmp_path):
     out = tmp_path / "run"
-    done = _cli("--preset", "tiny", "--out", str(out), "--no-progress", "--save-buffer", cwd=tmp_path)
+    done = _cli("--preset", "tiny", "--out", str(out), "--no-progress", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert "paired over" in done.stdout and "outcomes of 4" in done.stdout
     first = (out / "eval.json").read_text()
@@ -135,9 +141,6 @@ def test_cli_end_to_end_and_resume(tmp_path):
     assert result["L"]["mse"] == pytest.approx(test_l["mse"], rel=1e-5)
     assert result["L"]["mse"]["x"] != pytest.approx(evaluate(sim, stream_key(0, "validation"),
                                                              cfg.eval_rollouts)["mse"]["x"], rel=1e-3)
-    again = _cli("--resume", str(out), "--no-progress", cwd=tmp_path)
-    assert again.returncode == 0, again.stderr
-    assert json.loads((out / "eval.json").read_text())["LRL"] == json.loads(first)["LRL"]
 
 
 @pytest.mark.parametrize("args, flag", [
@@ -167,3 +170,61 @@ def test_make_train_is_the_scanned_train(tiny_cfg, jitted):
     for x, y, z in zip(_leaves(a.agent.actor_params), _leaves(b.agent.actor_params), _leaves(c.agent.actor_params)):
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
         assert np.max(np.abs(x - z)) > 1e-4
+
+
+def _stored(state) -> dict:
+    """The filled buffer rows (in insertion order: the tiny runs never wrap the ring)."""
+    n = int(state.buffer.size)
+    return {k: np.asarray(getattr(state.buffer, k))[:n] for k in ("obs", "action", "reward", "next_obs", "terminal")}
+
+
+def test_stored_terminals_rewards_and_validity(tiny_cfg, jitted):
+    """Truncations are stored with terminal 0, divergences with terminal 1 once, frozen transitions never; rewards
+    are minus a cost.
+
+    Catches storing terminal = terminated | truncated (time-outs would stop bootstrapping), storing terminal = 0
+    (divergence would look harmless), dropping the validity mask (a diverged vehicle's frozen transitions,
+    eta and nu unchanged, would enter the buffer) and a flipped reward sign.
+    """
+    train = jitted[2]
+    state, _ = train(jax.random.key(0), tiny_cfg)
+    rows = _stored(state)
+    assert np.all(rows["terminal"] == 0)
+    assert np.all(rows["reward"] <= 0) and np.mean(rows["reward"] < 0) > 0.9
+    diverging = tiny_cfg.replace(env=tiny_cfg.env.replace(sim=tiny_cfg.env.sim.replace(err_max=0.7)))
+    state, metrics = train(jax.random.key(0), diverging)
+    rows = _stored(state)
+    n_diverged = int(np.sum(metrics["diverged"]))
+    assert 0 < n_diverged < tiny_cfg.num_envs * tiny_cfg.episodes  # a mix of diverged and tracked rollouts
+    assert int(np.sum(rows["terminal"])) == n_diverged
+    eta_nu = slice(4, 11)  # eta (x, y, cos psi, sin psi) and nu in the paper observation
+    frozen = np.all(rows["obs"][:, eta_nu] == rows["next_obs"][:, eta_nu], axis=1)
+    assert not np.any(frozen & (rows["terminal"] == 0))  # (the diverging step itself is stored, frozen at its end)
+    assert len(rows["reward"]) < tiny_cfg.total_steps * tiny_cfg.num_envs
+
+
+def test_exploration_noise_on_the_policy_and_in_warmup(tiny_cfg, jitted):
+    """With the actor frozen (actor_lr 0), stored actions are the policy plus N(0, expl_noise^2) after warm-up and
+    the noise alone during it. Catches exploration turned off (the deterministic policy stored)."""
+    cfg = tiny_cfg.replace(td3=tiny_cfg.td3.replace(actor_lr=0.0))
+    state, _ = jitted[2](jax.random.key(2), cfg)
+    rows = _stored(state)
+    policy = np.asarray(jax.jit(policy_apply, static_argnums=0)(cfg.td3, state.agent.actor_params, rows["obs"]))
+    warm = cfg.warmup_steps * cfg.num_envs
+    noise = cfg.td3.expl_noise
+    assert 0.75 * noise < np.std(rows["action"][warm:] - policy[warm:]) < 1.25 * noise
+    assert 0.75 * noise < np.std(rows["action"][:warm]) < 1.25 * noise
+
+
+def test_L_and_LRL_are_evaluated_on_the_same_scenarios(tiny_cfg, jitted):
+    """A compensator that outputs exactly 0 leaves every rollout as it is under L: equal means and a paired median
+    reduction of 0. Catches L and LRL evaluated on different keys (other scenarios, other numbers)."""
+    from auvjax.evaluation import compare
+
+    params = jitted[0](jax.random.key(0), tiny_cfg).agent.actor_params
+    params = jax.tree_util.tree_map_with_path(
+        lambda path, x: jnp.zeros_like(x) if "out" in jax.tree_util.keystr(path) else x, params)
+    result = compare(tiny_cfg.env, tiny_cfg.td3, params, jax.random.key(11), 8, 2.0)
+    for a in ("x", "y", "psi"):
+        assert result["LRL"]["mse"][a] == pytest.approx(result["L"]["mse"][a], rel=1e-6)
+        assert abs(result["paired"]["reduction_median"][a]) < 1e-6

@@ -1,0 +1,107 @@
+"""Mutation check: each one-line mistake a tired person makes, applied to a copy of the tree, must fail its test.
+
+    python tests/mutants.py [INDEX ...]
+
+Copies the repository (without .venv, runs, .git) to a temporary folder, applies one mutation at a time, runs
+the test that exists to catch it (with the copy first on PYTHONPATH) and prints CAUGHT or MISSED. Not collected by
+pytest (it runs the suite 17 times); run it after changing a test or the code a mutation names.
+"""
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+SRC = Path(__file__).resolve().parents[1]
+# (file, original text, mutated text, the mistake, the test that must fail)
+MUT = [
+    ('auvjax/td3.py',
+     'q1, _ = critic.apply(critic_params, batch.obs, apply(batch.obs))',
+     '_, q1 = critic.apply(critic_params, batch.obs, apply(batch.obs))',
+     'actor loss on Q2', 'tests/test_td3.py::test_actor_gradient_is_that_of_q1_of_the_updated_critic'),
+    ('auvjax/td3.py',
+     'q1, _ = critic.apply(critic_params, batch.obs, apply(batch.obs))',
+     'q1 = jnp.minimum(*critic.apply(critic_params, batch.obs, apply(batch.obs)))',
+     'actor loss on min(Q1,Q2)', 'tests/test_td3.py::test_actor_gradient_is_that_of_q1_of_the_updated_critic'),
+    ('auvjax/td3.py',
+     'q1, _ = critic.apply(critic_params, batch.obs, apply(batch.obs))',
+     'q1, _ = critic.apply(state.critic_params, batch.obs, apply(batch.obs))',
+     'actor loss on the pre-update critic', 'tests/test_td3.py::test_actor_gradient_is_that_of_q1_of_the_updated_critic'),
+    ('auvjax/td3.py',
+     'keep_if(critic_ok,',
+     'keep_if(True,',
+     'non-finite critic update applied', 'tests/test_td3.py::test_non_finite_updates_never_reach_the_parameters'),
+    ('auvjax/trainer.py',
+     'next_obs, terminated.astype(obs.dtype), valid)',
+     'next_obs, (terminated | truncated).astype(obs.dtype), valid)',
+     'terminal = terminated | truncated', 'tests/test_train.py::test_stored_terminals_rewards_and_validity'),
+    ('auvjax/trainer.py',
+     'next_obs, terminated.astype(obs.dtype), valid)',
+     'next_obs, jnp.zeros_like(reward), valid)',
+     'terminal = 0', 'tests/test_train.py::test_stored_terminals_rewards_and_validity'),
+    ('auvjax/trainer.py',
+     'next_obs, terminated.astype(obs.dtype), valid)',
+     'next_obs, terminated.astype(obs.dtype))',
+     'validity mask dropped', 'tests/test_train.py::test_stored_terminals_rewards_and_validity'),
+    ('auvjax/trainer.py',
+     'buf = buffer_add(ts.buffer, obs, action, reward,',
+     'buf = buffer_add(ts.buffer, obs, action, -reward,',
+     'reward sign flipped', 'tests/test_train.py::test_stored_terminals_rewards_and_validity'),
+    ('auvjax/trainer.py',
+     'policy_action = explore(k_act, c.td3,',
+     'policy_action = explore(k_act, c.td3.replace(expl_noise=0.0),',
+     'exploration noise off', 'tests/test_train.py::test_exploration_noise_on_the_policy_and_in_warmup'),
+    ('auvjax/checkpoint.py',
+     'raw["agent"]["actor_params"]',
+     'raw["agent"]["target_actor_params"]',
+     'load_policy returns the target actor', 'tests/test_train.py::test_run_writes_outputs_and_load_policy_matches'),
+    ('auvjax/evaluation.py',
+     'learned = learned_rollout(env_cfg, td3_cfg, sim, num_rollouts)(key, actor_params)',
+     'learned = learned_rollout(env_cfg, td3_cfg, sim, num_rollouts)(jax.random.fold_in(key, 1), actor_params)',
+     'L and LRL on different keys', 'tests/test_train.py::test_L_and_LRL_are_evaluated_on_the_same_scenarios'),
+    ('auvjax/train.py',
+     'state = checkpoint.restore(out, state)',
+     'state = state',
+     'resume restores nothing', 'tests/test_resume.py::test_interrupted_after_a_chunk_resumes_bit_for_bit'),
+    ('auvjax/train.py',
+     'save_buffer: bool = True,',
+     'save_buffer: bool = False,',
+     'buffer not saved by default', 'tests/test_resume.py::test_interrupted_after_a_chunk_resumes_bit_for_bit'),
+    ('auvjax/train.py',
+     '        _truncate_log(out / METRICS, done)\n',
+     '',
+     'log not truncated on resume', 'tests/test_resume.py::test_kill_between_log_and_checkpoint_leaves_no_duplicate_line'),
+    ('auvjax/checkpoint.py',
+     'if hashlib.sha256(payload).hexdigest().encode() != digest:',
+     'if False:',
+     'checksum never checked', 'tests/test_resume.py::test_a_broken_run_folder_is_one_line_and_exit_2'),
+    ('auvjax/train.py',
+     '        config.check_fields(cfg, TrainConfig())\n',
+     '',
+     'resumed config not validated', 'tests/test_resume.py::test_a_broken_run_folder_is_one_line_and_exit_2'),
+    ('auvjax/trainer.py',
+     'jax.random.normal(k_warm, policy_action.shape, policy_action.dtype)',
+     'jax.random.normal(k_warm, policy_action.shape)',
+     'untyped warm-up noise', 'tests/test_resume.py::test_training_with_x64_enabled'),
+]
+
+only = sys.argv[1:]
+results = []
+for i, (path, old, new, name, test) in enumerate(MUT):
+    if only and str(i) not in only:
+        continue
+    dst = Path(tempfile.mkdtemp(prefix="auvjax-mutant-")) / "tree"
+    shutil.copytree(SRC, dst, ignore=shutil.ignore_patterns(".venv", "runs", ".git", "*.egg-info", "__pycache__"))
+    text = (dst / path).read_text()
+    if old not in text:
+        raise SystemExit(f"mutation {i} ({name}): {old!r} is no longer in {path}; update MUT")
+    (dst / path).write_text(text.replace(old, new))
+    env = {**os.environ, "PYTHONPATH": str(dst)}
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test],
+                       cwd=dst, env=env, capture_output=True, text=True)
+    caught = r.returncode != 0
+    shutil.rmtree(dst.parent, ignore_errors=True)
+    results.append((name, caught))
+    print(f"{'CAUGHT' if caught else 'MISSED'}  {name}  ({test})", flush=True)
+print(sum(c for _, c in results), "of", len(results), "caught")

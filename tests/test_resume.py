@@ -1,0 +1,201 @@
+"""Run folders survive crashes: interrupted runs resume bit for bit, broken files are one line, folders are locked.
+
+Each test names the one-line mistake it exists to catch.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from auvjax import checkpoint, files, train
+from auvjax.train import run
+
+
+class Interrupted(Exception):
+    """Stands in for a kill between chunks."""
+
+
+def _cli(*args, cwd, env=None):
+    return subprocess.run([sys.executable, "-m", "auvjax.train", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=300, env=env)
+
+
+def _one_line(done, *words):
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2, done.stderr
+    assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+    return lines[0]
+
+
+def _chunks(directory):
+    return [row["chunk"] for row in files.read_jsonl(directory / train.METRICS)]
+
+
+def _strip_times(rows):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tiny_cfg, tmp_path_factory):
+    """A tiny run with the default flags, never interrupted."""
+    out = tmp_path_factory.mktemp("whole")
+    run(tiny_cfg, out, seed=3, progress=False)
+    return out
+
+
+def _same_run(a, b):
+    """The final checkpoints are byte-identical and the logs agree (bar wall times)."""
+    assert (a / checkpoint.CHECKPOINT).read_bytes() == (b / checkpoint.CHECKPOINT).read_bytes()
+    assert _strip_times(files.read_jsonl(a / train.METRICS)) == _strip_times(files.read_jsonl(b / train.METRICS))
+    assert files.read_json(a / train.EVAL)["LRL"] == files.read_json(b / train.EVAL)["LRL"]
+
+
+def test_interrupted_after_a_chunk_resumes_bit_for_bit(tiny_cfg, uninterrupted, tmp_path, monkeypatch):
+    """Kill after chunk 0's checkpoint, resume, compare with the uninterrupted run (default flags).
+
+    Catches a resume that restores nothing (checkpoint.restore skipped), a replay buffer left out of the
+    checkpoints by default, and a resume that re-seeds instead of restoring the RNG key.
+    """
+    def stop(self, metrics):
+        raise Interrupted
+
+    with monkeypatch.context() as m:
+        m.setattr(train.Progress, "update", stop)
+        with pytest.raises(Interrupted):
+            run(tiny_cfg, tmp_path, seed=3, progress=False)
+    assert _chunks(tmp_path) == [0] and not (tmp_path / train.EVAL).exists()
+    assert checkpoint.load_run(tmp_path) == {"seed": 3, "save_buffer": True}
+    first_line = (tmp_path / train.METRICS).read_text()
+    run(tiny_cfg, tmp_path, seed=3, resume=True, progress=False)
+    assert (tmp_path / train.METRICS).read_text().startswith(first_line)  # chunk 0 was continued, not redone
+    _same_run(tmp_path, uninterrupted)
+
+
+def test_kill_between_log_and_checkpoint_leaves_no_duplicate_line(tiny_cfg, uninterrupted, tmp_path, monkeypatch):
+    """Chunk 1 is logged, then the process dies before its checkpoint: the resume drops that line and redoes it.
+
+    Catches a resume that appends to the log without truncating it to the checkpoint (chunk 1 twice).
+    """
+    real_save, calls = checkpoint.save, []
+
+    def save_then_die(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise Interrupted
+        return real_save(*args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(checkpoint, "save", save_then_die)
+        with pytest.raises(Interrupted):
+            run(tiny_cfg, tmp_path, seed=3, progress=False)
+    assert _chunks(tmp_path) == [0, 1]
+    run(tiny_cfg, tmp_path, seed=3, resume=True, progress=False)
+    assert _chunks(tmp_path) == [0, 1]
+    _same_run(tmp_path, uninterrupted)
+
+
+def _copy_run(src, dst):
+    dst.mkdir()
+    for name in (checkpoint.CONFIG, checkpoint.CHECKPOINT, checkpoint.RUN, train.METRICS):
+        (dst / name).write_bytes((src / name).read_bytes())
+    return dst
+
+
+def _flip_byte(path, at):
+    data = bytearray(path.read_bytes())
+    data[at] ^= 0x40
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("damage, words", [
+    (lambda d: _flip_byte(d / checkpoint.CHECKPOINT, -100), ["checksum"]),
+    (lambda d: (d / checkpoint.CHECKPOINT).write_bytes((d / checkpoint.CHECKPOINT).read_bytes()[:5000]),
+     ["checksum"]),
+    (lambda d: (d / checkpoint.CHECKPOINT).write_bytes(b""), ["empty"]),
+    (lambda d: (d / checkpoint.CHECKPOINT).write_bytes(b"\x93junk"), ["not an auvjax checkpoint"]),
+    (lambda d: (d / checkpoint.CONFIG).write_text(""), ["empty"]),
+    (lambda d: (d / checkpoint.CONFIG).write_text('{"td3": {"gamma": NaN}}'), ["strict JSON"]),
+    (lambda d: (d / checkpoint.CONFIG).write_bytes(b"\xff\xfe{"), ["UTF-8"]),
+    (lambda d: (d / checkpoint.CONFIG).write_text('{"nope": 1}'), ["unknown config field"]),
+    (lambda d: (d / checkpoint.CONFIG).write_text(
+        (d / checkpoint.CONFIG).read_text().replace('"gamma": 0.99', '"gamma": 5.0')), ["--gamma", "config.json"]),
+    (lambda d: (d / checkpoint.RUN).write_text('{"seed": "x"}'), ["seed"]),
+])
+def test_a_broken_run_folder_is_one_line_and_exit_2(uninterrupted, tmp_path, damage, words):
+    """A corrupt, truncated, empty or foreign checkpoint or config, or a config with an out-of-range value, is one
+    line and exit 2 before any training. Catches a checksum that is stored but never checked, and a resume that
+    skips the validation a fresh run gets (gamma 5.0 trained with)."""
+    d = _copy_run(uninterrupted, tmp_path / "run")
+    damage(d)
+    _one_line(_cli("--resume", str(d), "--no-progress", cwd=tmp_path), "--resume", *words)
+
+
+def test_a_checkpoint_of_another_config_is_refused(uninterrupted, tmp_path):
+    """A checkpoint whose shapes do not fit the config (here: other hidden widths) is one line, not a traceback
+    or a silent restore into the wrong structure."""
+    d = _copy_run(uninterrupted, tmp_path / "run")
+    cfg = json.loads((d / checkpoint.CONFIG).read_text())
+    cfg["td3"]["actor_hidden"] = [8, 8]
+    (d / checkpoint.CONFIG).write_text(json.dumps(cfg))
+    _one_line(_cli("--resume", str(d), "--no-progress", cwd=tmp_path), "--resume", "does not match")
+
+
+def test_an_existing_run_is_refused_and_a_locked_folder_too(uninterrupted, tmp_path):
+    """--out on a finished run is refused unless --overwrite; a folder in use by another process is refused at once.
+
+    Catches the silent overwrite of a run and two runs interleaving in one folder.
+    """
+    d = _copy_run(uninterrupted, tmp_path / "run")
+    _one_line(_cli("--preset", "tiny", "--out", str(d), cwd=tmp_path), "--out", "already holds a run")
+    with files.RunLock(d):
+        _one_line(_cli("--resume", str(d), "--no-progress", cwd=tmp_path), "--resume", "in use")
+        _one_line(_cli("--preset", "tiny", "--out", str(d), "--overwrite", "--no-progress", cwd=tmp_path),
+                  "--out", "in use")
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--preset", "tiny", "--out", ""], ["--out", "empty"]),
+    (["--resume", ""], ["--resume", "empty"]),
+    (["--preset", "tiny", "--eval-horizon", "0.05"], ["--eval-horizon", "--dt"]),
+    (["--preset", "tiny", "--actor-hidden", ""], ["--actor-hidden"]),
+    (["--preset", "tiny", "--critic-hidden", ","], ["--critic-hidden"]),
+])
+def test_nonsense_is_refused(args, words, tmp_path):
+    """Inputs that used to be accepted silently: empty paths, an evaluation of 0 steps, a linear actor."""
+    _one_line(_cli(*args, cwd=tmp_path), *words)
+
+
+@pytest.mark.parametrize("extra", [["--seed", "4"], ["--out", "elsewhere"], ["--gamma", "0.9"], ["--preset", "paper"]])
+def test_flags_given_with_resume_are_refused(uninterrupted, tmp_path, extra):
+    """--seed, --out, --preset or a config flag given with --resume would be ignored: refuse them by name."""
+    _one_line(_cli("--resume", str(uninterrupted), *extra, cwd=tmp_path), "--resume", extra[0])
+
+
+@pytest.mark.parametrize("where", ["file", "under-file", "read-only"])
+def test_unwritable_out_is_one_line_before_any_work(tmp_path, where):
+    """An --out that is a file, lies under a file, or is read-only fails at once, naming --out."""
+    if where == "read-only" and os.geteuid() == 0:
+        pytest.skip("root ignores folder permissions")
+    target = {"file": tmp_path / "f", "under-file": tmp_path / "f" / "run", "read-only": tmp_path / "ro" / "run"}
+    (tmp_path / "f").write_text("x")
+    (tmp_path / "ro").mkdir(mode=0o500)
+    _one_line(_cli("--preset", "tiny", "--out", str(target[where]), cwd=tmp_path), "--out")
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_training_with_x64_enabled(tmp_path, dtype):
+    """JAX_ENABLE_X64=1 trains and evaluates with either simulation dtype: the scan carry keeps its dtypes (the
+    warm-up noise used to be drawn untyped, float64 under x64) and the buffer holds transitions of that dtype."""
+    env = {**os.environ, "JAX_ENABLE_X64": "1"}
+    done = _cli("--preset", "tiny", "--dtype", dtype, "--out", str(tmp_path / "run"), "--no-progress",
+                cwd=tmp_path, env=env)
+    assert done.returncode == 0, done.stderr
+    raw = checkpoint.read_state_dict(tmp_path / "run" / checkpoint.CHECKPOINT)
+    assert raw["buffer"]["obs"].dtype == np.dtype(dtype)
+    result = files.read_json(tmp_path / "run" / train.EVAL)
+    assert all(v is not None and np.isfinite(v) for v in result["LRL"]["mse"].values())
