@@ -12,9 +12,18 @@ at 256x256 networks and batch 256 against a plain matmul chain of the critic's s
 per seed (`--seeds`, default 100,101,102): training wall seconds (compile included, evaluation excluded) until,
 on the seed's validation stream, the paired steady-window reduction of means beats the paper's on every axis and
 LRL loses no more rollouts (diverged or heading_lost) than L; the seed's test stream, evaluated once at that chunk,
-gives the reported reductions and outcomes (`auvjax.streams`: the stop never sees the test stream). `--ttq-out
-PATH` writes that part alone as strict JSON (seeds, stop_stream, report_stream, criterion, per_seed, summary,
-eval_rollouts, environment, command).
+gives the reported reductions and outcomes (`auvjax.streams`: the stop never sees the test stream). The time to
+quality runs twice, each time in a fresh process (`bench ttq`) sharing one temporary compilation cache: per seed,
+`cold_s` is the training wall time at the stop with the cache empty, `warm_s` with it filled by the first run
+(`reached_s`, None when never reached, is the cold run's). `--ttq-out PATH` writes
+that part alone as strict JSON (seeds, stop_stream, report_stream, criterion, per_seed, summary, eval_rollouts,
+environment, command).
+
+`ttq` is the time to quality alone, in its own process, with the compilation cache `--compile-cache` names.
+
+Every `--out` is checked writable before any work (one line naming the flag and exit 2 otherwise); every report is
+strict JSON written atomically (`auvjax.files`). Every subcommand takes `--compile-cache DIR|off`
+(`cli.use_compile_cache`).
 
 Subcommands are registered in `COMMANDS` (name -> Command(help, add_arguments, run)); add one there.
 """
@@ -22,12 +31,13 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import math
 import os
 import platform
 import shlex
+import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,9 +47,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import cli, config
+from auvjax import cli, config, files
 from auvjax import closed_loop as cl
-from auvjax import rollout
+from auvjax import rollout, sharding
 from auvjax.config import config_to_dict
 from auvjax.metrics import AXES
 from auvjax.train import percent
@@ -97,24 +107,9 @@ def environment(load_at_start: float | None = None) -> dict:
             "load_avg_1min_start": load_at_start, "load_avg_1min_end": load_average()}
 
 
-def json_safe(obj, nonfinite=str):
-    """Replace every non-finite float by `nonfinite(value)` (default its string, e.g. "inf" for an infinite thrust
-    limit) and NumPy floats by Python floats, so the report is strict JSON."""
-    if isinstance(obj, dict):
-        return {k: json_safe(v, nonfinite) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v, nonfinite) for v in obj]
-    if isinstance(obj, float):
-        return float(obj) if math.isfinite(obj) else nonfinite(obj)
-    return obj
-
-
 def write_json(path, obj) -> Path:
-    """Write `obj` (already `json_safe`) as strict, indented JSON to `path`, creating its folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=2, allow_nan=False))
-    return path
+    """Write `obj` as strict JSON (non-finite numbers as null) to `path` atomically, creating its folder."""
+    return files.write_json(files.ensure_file_parent(path), obj)
 
 
 def best_of(fn, repeats: int) -> tuple[float, list[float]]:
@@ -234,7 +229,8 @@ def format_sim_table(report: dict) -> str:
 
 def add_sim_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test, not a measurement")
-    p.add_argument("--out", default="runs/bench/sim.json", help="JSON report [default: runs/bench/sim.json]")
+    p.add_argument("--out", default="runs/bench/sim.json",
+                   help="JSON report, checked writable before any work [default: runs/bench/sim.json]")
     p.add_argument("--jax-n", type=_int_list("jax-n"), default=None, metavar="N,N,...",
                    help=f"JAX batch sizes [default: {','.join(map(str, SIM_FULL['jax_n']))}]")
     p.add_argument("--numpy-n", type=_int_list("numpy-n"), default=None, metavar="N,N,...",
@@ -245,17 +241,22 @@ def add_sim_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"NumPy steps per rollout [default: {SIM_FULL['numpy_steps']}]")
     p.add_argument("--repeats", type=cli.bounded(int, 1), default=None, help="timed runs, best kept [default: 3]")
     p.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1), default=0)
-    cli.add_devices_flag(p, default=os.cpu_count() or 1)
+    cli.add_devices_flag(p, what="every --jax-n above 1 (N = 1 runs on one device only)")
 
 
 def run_sim(args: argparse.Namespace) -> int:
+    prog = "python -m auvjax.bench sim"
     plan = dict(SIM_QUICK if args.quick else SIM_FULL)
     for name, value in (("jax_n", args.jax_n), ("numpy_n", args.numpy_n), ("jax_steps", args.steps),
                         ("numpy_steps", args.numpy_steps), ("repeats", args.repeats)):
         if value is not None:
             plan[name] = value
-    plan["devices"] = args.devices
-    mesh = cli.devices_mesh("python -m auvjax.bench sim", args.devices)  # before the first JAX operation
+    # the same rule as `python -m auvjax.rollout`: an explicit --devices must divide every split batch, the default
+    # is the host's cores reduced to the largest count that divides them all; before the first JAX operation
+    split = [n for n in plan["jax_n"] if n > 1]
+    plan["devices"] = cli.split_devices(prog, args.devices, {"--jax-n above 1": split})
+    mesh = None if plan["devices"] == 1 else sharding.batch_mesh(plan["devices"])
+    out = cli.output_file(prog, "--out", args.out)
     load_at_start = load_average()
     npr = load_numpy_reference()
     key = jax.random.key(args.seed)
@@ -263,7 +264,7 @@ def run_sim(args: argparse.Namespace) -> int:
     print(f"sim benchmark on {jax.default_backend()} ({jax.devices()[0]}); paper case: disturbance "
           f"{cfg.disturbance.disturbance}, start {cfg.start}, dt {cfg.dt}, {cfg.dtype}, eps_mass "
           f"{cfg.plant.eps_mass}, eps_damp {cfg.plant.eps_damp}; best of {plan['repeats']}; "
-          f"{os.cpu_count()} CPUs, split over {args.devices} devices; load average {load_at_start}", flush=True)
+          f"{os.cpu_count()} CPUs, split over {plan['devices']} devices; load average {load_at_start}", flush=True)
 
     agreement = check_agreement(npr, plan["check_steps"], key)
     print(f"NumPy vs JAX, one rollout over {agreement['steps']} steps: max |d eta| = "
@@ -275,7 +276,7 @@ def run_sim(args: argparse.Namespace) -> int:
         row, one = bench_jax(n, plan["jax_steps"], plan["repeats"], key)
         jax_rows.append(row)
         print(f"  jax   N={n:>6}, 1 device: {row['env_steps_per_s']:.4g} env-steps/s", flush=True)
-        if mesh is not None and n % mesh.size == 0:
+        if mesh is not None and n > 1:
             row, split = bench_jax(n, plan["jax_steps"], plan["repeats"], key, mesh)
             pairs = list(zip(jax.tree.leaves(one), jax.tree.leaves(split)))
             row["same_as_one_device"] = all(bool(np.array_equal(a, b, equal_nan=True)) for a, b in pairs)
@@ -297,7 +298,8 @@ def run_sim(args: argparse.Namespace) -> int:
               "jax": jax_rows, "jax_devices": split_rows, "numpy": numpy_rows, "ratio": ratios(jax_rows),
               "ratio_devices": ratios(split_rows), "agreement": agreement}
     report["config"]["horizon"] = "steps x dt (per row)"
-    out = write_json(args.out, json_safe(report))
+    with cli.writing(prog, "--out", out):
+        files.write_json(out, report)
     print(format_sim_table(report))
     print(f"wrote {out}")
     return 0
@@ -379,7 +381,11 @@ def bench_train(args) -> int:
     from auvjax.train import preset_config
     from auvjax.trainer import make_trainer
 
-    report: dict = {"environment": environment(), "command": args.command_line}
+    prog = "python -m auvjax.bench train"
+    out = cli.output_file(prog, "--out", args.out)
+    ttq_out = None if args.ttq_out is None else cli.output_file(prog, "--ttq-out", args.ttq_out)
+    report: dict = {"environment": environment(), "command": args.command_line,
+                    "compile_cache": None if args.compile_cache_dir is None else str(args.compile_cache_dir)}
     cfg = quick_config() if args.quick else preset_config("paper")
     # 1. the default trainer: compile time, env-steps/s and updates/s of a chunk past the warm-up
     trainer = make_trainer(cfg)
@@ -428,17 +434,87 @@ def bench_train(args) -> int:
     print(f"256x256 batch 256: {u['updates_per_s']:.0f} updates/s, {u['update_gflops']:.1f} GFLOP/s in the update vs "
           f"{u['matmul_chain_gflops']:.1f} GFLOP/s in a plain matmul chain "
           f"({u['update_gflops'] / u['matmul_chain_gflops']:.0%})", flush=True)
-    # 3. time to quality per seed: stop on the validation stream, report the test stream
-    n_val = args.validation_rollouts or (16 if args.quick else 64)
-    n_test = args.test_rollouts or (32 if args.quick else 256)
-    print(f"time to quality: {len(args.seeds)} seeds, {n_val} validation and {n_test} test rollouts each", flush=True)
-    q = report["time_to_quality"] = time_to_quality(cfg, args.seeds, n_val, n_test)
-    out = write_json(args.out or "runs/bench/train.json", json_safe(report))
+    # 3. time to quality per seed: stop on the validation stream, report the test stream; cold and warm
+    n_val, n_test = ttq_rollouts(args)
+    print(f"time to quality: {len(args.seeds)} seeds, {n_val} validation and {n_test} test rollouts each, twice in "
+          "a fresh process (`bench ttq`): cold (empty compilation cache), then warm (the same cache)", flush=True)
+    flags = ["--seeds", ",".join(map(str, args.seeds)), "--validation-rollouts", str(n_val),
+             "--test-rollouts", str(n_test)] + (["--quick"] if args.quick else [])
+    q = report["time_to_quality"] = cold_warm_time_to_quality(flags, prog)
+    for row in q["per_seed"]:
+        print(format_seed(row, n_test))
+    with cli.writing(prog, "--out", out):
+        files.write_json(out, report)
     print(format_summary(q))
     print(f"wrote {out}")
-    if args.ttq_out:
-        print(f"wrote {write_json(args.ttq_out, time_to_quality_report(q, report['environment'], args.command_line))}")
+    if ttq_out is not None:
+        with cli.writing(prog, "--ttq-out", ttq_out):
+            files.write_json(ttq_out, time_to_quality_report(q, report["environment"], args.command_line))
+        print(f"wrote {ttq_out}")
     return 0
+
+
+def ttq_rollouts(args) -> tuple[int, int]:
+    """The validation and test rollouts per seed of `--validation-rollouts`/`--test-rollouts` (defaults by --quick)."""
+    return args.validation_rollouts or (16 if args.quick else 64), args.test_rollouts or (32 if args.quick else 256)
+
+
+def run_ttq(args) -> int:
+    """`bench ttq`: the time to quality alone, in this process, with the compilation cache of --compile-cache."""
+    from auvjax.train import preset_config
+
+    prog = "python -m auvjax.bench ttq"
+    out = cli.output_file(prog, "--out", args.out)
+    cfg = quick_config() if args.quick else preset_config("paper")
+    n_val, n_test = ttq_rollouts(args)
+    block = time_to_quality(cfg, args.seeds, n_val, n_test)
+    with cli.writing(prog, "--out", out):
+        files.write_json(out, time_to_quality_report(block, environment(), args.command_line))
+    print(format_summary(block))
+    print(f"wrote {out}")
+    return 0
+
+
+COLD_WARM = ("cold_s: train_s at the stop (reached_s when the seed reached the criterion, else after the last "
+             "chunk) of a fresh process (`python -m auvjax.bench ttq`) whose compilation cache was an empty "
+             "temporary folder (every program compiled); warm_s: the same of a second fresh process on that folder, "
+             "filled by the first (the init and chunk programs loaded from it); the rest of the row is the cold run's")
+
+
+def cold_warm_time_to_quality(flags: list[str], prog: str, run=subprocess.run) -> dict:
+    """The time-to-quality block of `bench ttq <flags>` run twice in fresh processes on one temporary compilation
+    cache: first with the cache empty (cold), then with it filled by the first run (warm). The cold run's block is
+    returned, each `per_seed` row with `cold_s` (its train_s at the stop: reached_s when reached, else after the
+    last chunk), `warm_s` (the same of the warm run, for that seed) and `warm_chunk`, and the block with
+    `warm_compile_s`.
+
+    A fresh process is what measures the cache: within one process JAX's in-memory jit cache would hide it.
+    `run` is `subprocess.run` (a test passes its own).
+    """
+    blocks = {}
+    with tempfile.TemporaryDirectory(prefix="auvjax-ttq-") as tmp:
+        cache = Path(tmp) / "compile-cache"
+        cache.mkdir()
+        for mode in ("cold", "warm"):
+            path = Path(tmp) / f"{mode}.json"
+            cmd = [sys.executable, "-m", "auvjax.bench", "ttq", *flags, "--compile-cache", str(cache),
+                   "--out", str(path)]
+            proc = run(cmd, stdout=subprocess.PIPE, text=True)
+            if proc.returncode != 0:
+                print(f"{prog}: error: the {mode} time-to-quality run (`{shlex.join(cmd[1:])}`) exited with "
+                      f"{proc.returncode}", file=sys.stderr)
+                raise SystemExit(1)
+            blocks[mode] = files.read_json(path)
+    cold, warm = blocks["cold"], blocks["warm"]
+    warm_rows = {r["seed"]: r for r in warm["per_seed"]}
+    for row in cold["per_seed"]:
+        other = warm_rows[row["seed"]]
+        row.update(cold_s=row["train_s"], warm_s=other["train_s"], warm_chunk=other["chunk"])
+    cold.pop("environment", None)
+    cold.pop("command", None)
+    cold["warm_compile_s"] = warm["compile_s"]
+    cold["cold_warm"] = COLD_WARM
+    return cold
 
 
 CRITERION = ("stop after the first chunk at which, on the seed's validation stream, the paired steady-window "
@@ -540,7 +616,7 @@ def time_to_quality(cfg, seeds: list[int], n_validation: int, n_test: int) -> di
                          "note": "median_reached_s is over all seeds, a seed that never reached counting as "
                                  "infinitely late (null when half or more never reached); median_test_reduction "
                                  "is the median over seeds of test_reduction"}}
-    return json_safe(block, nonfinite=lambda v: None)
+    return files.finite_json(block)
 
 
 def _or_nan(value) -> float:
@@ -554,9 +630,10 @@ def format_seed(row: dict, n_test: int) -> str:
     red = "  ".join(f"{a} {percent(row['test_reduction'][a])} / {percent(row['test_reduction_median'][a])}"
                     for a in AXES)
     lost = {c: o["diverged"] + o["heading_lost"] for c, o in row["test_outcomes"].items()}
-    return (f"  seed {row['seed']}: {when} at chunk {row['chunk']} ({row['vector_steps']} vector steps); test "
-            f"({n_test} rollouts) steady reduction of means / median: {red}; diverged + heading_lost L "
-            f"{lost['L']}, LRL {lost['LRL']}")
+    cold_warm = f" (cold {row['cold_s']:.1f} s, warm {row['warm_s']:.1f} s)" if "cold_s" in row else ""
+    return (f"  seed {row['seed']}: {when}{cold_warm} at chunk {row['chunk']} ({row['vector_steps']} vector "
+            f"steps); test ({n_test} rollouts) steady reduction of means / median: {red}; diverged + heading_lost "
+            f"L {lost['L']}, LRL {lost['LRL']}")
 
 
 def format_summary(block: dict) -> str:
@@ -571,7 +648,7 @@ def format_summary(block: dict) -> str:
 
 def time_to_quality_report(block: dict, env: dict, command: str) -> dict:
     """The standalone time-to-quality JSON: the block, the machine and the command line (non-finite -> None)."""
-    return json_safe({**block, "environment": env, "command": command}, nonfinite=lambda v: None)
+    return files.finite_json({**block, "environment": env, "command": command})
 
 
 def _seed_list(text: str) -> list[int]:
@@ -584,8 +661,24 @@ def _seed_list(text: str) -> list[int]:
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of `bench train`."""
+    parser.add_argument("--out", default="runs/bench/train.json",
+                        help="JSON report, checked writable before any work [default: runs/bench/train.json]")
+    _add_ttq_arguments(parser)
+    parser.add_argument("--ttq-out", default=None, metavar="PATH",
+                        help="also write the time-to-quality results alone, as strict JSON, to PATH (checked "
+                             "writable before any work)")
+
+
+def add_ttq_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of `bench ttq`."""
+    parser.add_argument("--out", default="runs/bench/ttq.json",
+                        help="strict-JSON time-to-quality report, checked writable before any work "
+                             "[default: runs/bench/ttq.json]")
+    _add_ttq_arguments(parser)
+
+
+def _add_ttq_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="tiny sizes, for a smoke test")
-    parser.add_argument("--out", default=None, help="JSON report [default: runs/bench/train.json]")
     parser.add_argument("--seeds", type=_seed_list, default=list(TTQ_SEEDS), metavar="S,S,S",
                         help=f"time-to-quality seeds: {MIN_SEEDS} to {MAX_SEEDS} distinct integers 0 to 2147483647, "
                              f"each with its own train, validation and test streams "
@@ -596,8 +689,6 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--test-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None, metavar="N",
                         help="test scenarios per seed, evaluated once at the stop and only reported (1 to 1048576) "
                              "[default: 256; --quick: 32]")
-    parser.add_argument("--ttq-out", default=None, metavar="PATH",
-                        help="also write the time-to-quality results alone, as strict JSON, to PATH")
 
 
 COMMANDS: dict[str, Command] = {
@@ -605,6 +696,9 @@ COMMANDS: dict[str, Command] = {
     "train": Command("trainer env-steps/s and updates/s, TD3 256x256 updates/s and GFLOP/s, and per seed the time "
                      "to the paper's reductions (stop on the validation stream, report the test stream)",
                      add_train_arguments, bench_train),
+    "ttq": Command("the time to the paper's reductions alone, in this process, with the compilation cache of "
+                   "--compile-cache (`train` runs it twice in fresh processes: cold and warm)", add_ttq_arguments,
+                   run_ttq),
 }
 
 
@@ -613,10 +707,13 @@ def main(argv=None) -> int:
     parser = cli.ArgumentParser(prog="python -m auvjax.bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, command in COMMANDS.items():
-        command.add_arguments(sub.add_parser(name, help=command.help, description=command.help))
+        subparser = sub.add_parser(name, help=command.help, description=command.help)
+        command.add_arguments(subparser)
+        cli.add_compile_cache_flag(subparser)
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     args.command_line = shlex.join(["python", "-m", "auvjax.bench", *argv])
+    args.compile_cache_dir = cli.use_compile_cache(args.compile_cache, f"{parser.prog} {args.command}")
     return COMMANDS[args.command].run(args)
 
 

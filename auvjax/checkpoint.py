@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import threading
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -12,7 +13,6 @@ from flax import serialization
 
 from auvjax import files
 from auvjax.config import config_from_dict, config_to_dict
-from auvjax.evaluation import compensator
 from auvjax.td3 import policy_apply
 from auvjax.trainer import TrainConfig
 
@@ -46,14 +46,58 @@ def save(directory: Path, state, cfg, include_buffer: bool = True, seed: int | N
     config_path = directory / CONFIG
     if not config_path.exists() or config_path.read_text(errors="replace") != config_text:
         files.write_text(config_path, config_text)
-    state = jax.device_get(_unkey(state))
     if not include_buffer:
         state = state.replace(buffer=None)
+    state = jax.device_get(_unkey(state))
     payload = serialization.to_bytes(serialization.to_state_dict(state))
     files.write_bytes(directory / CHECKPOINT, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
     if seed is not None:
         files.write_json(directory / RUN, {"seed": int(seed), "save_buffer": bool(include_buffer)})
     return directory / CHECKPOINT
+
+
+def host_copy(state, include_buffer: bool = True):
+    """The train state as host numpy arrays that own their memory (PRNG keys as raw data; the buffer optional):
+    safe to write while the device buffers are donated to the next chunk."""
+    if not include_buffer:
+        state = state.replace(buffer=None)
+    return jax.tree.map(np.array, jax.device_get(_unkey(state)))
+
+
+class BackgroundSaver:
+    """Writes checkpoints (`save`) in a background thread, one at a time, so writing the replay buffer overlaps the
+    next chunk's computation. A write still in progress when the process dies leaves the previous checkpoint."""
+
+    def __init__(self):
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def _write(self, *args, **kwargs) -> None:
+        try:
+            save(*args, **kwargs)
+        except BaseException as err:  # noqa: BLE001 - re-raised in the caller's thread by `wait`
+            self._error = err
+
+    def save(self, directory: Path, state, cfg, include_buffer: bool = True, seed: int | None = None) -> None:
+        """Wait for the previous write, take a host copy of `state`, and write it in the background."""
+        self.wait()
+        host = host_copy(state, include_buffer)
+        self._thread = threading.Thread(target=self._write, args=(directory, host, cfg),
+                                        kwargs={"include_buffer": include_buffer, "seed": seed}, daemon=True)
+        self._thread.start()
+
+    def join(self) -> None:
+        """Block until the last write has finished (or failed), without raising its error."""
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
+    def wait(self) -> None:
+        """Block until the last write is on disk; re-raise its error, if any."""
+        self.join()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
 
 
 def read_state_dict(path: Path) -> dict:
@@ -111,6 +155,10 @@ def _check_like(template, raw, path: str, where=()) -> None:
         for k in template:
             _check_like(template[k], raw[k], path, where + (str(k),))
         return
+    if template is None or raw is None:  # an optional field that is off (None) must be off in both
+        if (template is None) != (raw is None):
+            raise files.FileFormatError(f"{path} does not match this config (at {'/'.join(where)})")
+        return
     r = np.asarray(raw)
     shape, dtype = tuple(np.shape(template)), np.dtype(template.dtype)
     if r.shape != shape or r.dtype != dtype:
@@ -155,6 +203,8 @@ class Policy(NamedTuple):
 
 def load_policy(path) -> Policy:
     """Load a trained compensator from a run folder (or its checkpoint file); `act` and `compensator` are jit-able."""
+    from auvjax.evaluation import compensator  # lazily: `python -m auvjax.rollout` imports this package first
+
     directory = Path(path)
     if directory.is_file():
         directory = directory.parent

@@ -1,14 +1,23 @@
 """Command-line plumbing: every config field becomes a flag with its help, default and allowed range.
 
-Bad input ends with one line naming the flag and what is allowed, and exit code 2.
+Bad input ends with one line naming the flag and what is allowed, and exit code 2. The same holds for outputs:
+`output_dir`/`output_file` check that `--out` can be written before any work, and `writing` turns a write that
+fails at the end into one line (exit 2; exit 1 for a disk that filled up meanwhile). `split_devices` splits the
+host into devices (`--devices`), and `use_compile_cache` turns on the persistent compilation cache
+(`--compile-cache`, `AUVJAX_COMPILE_CACHE`).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import math
+import os
 import sys
-from typing import Any
+from pathlib import Path
+from typing import Any, Iterable
 
+from auvjax import files
 from auvjax.config import apply_updates, config_fields
 
 
@@ -123,22 +132,177 @@ def fail(prog: str, message: str) -> None:
     raise SystemExit(2)
 
 
-def add_devices_flag(parser: argparse.ArgumentParser, default: int = 1) -> None:
-    """Add `--devices K`: split the rollout batch over K devices (on a CPU, K devices of the host, one per core)."""
-    parser.add_argument("--devices", type=bounded(int, 1, 4096), default=default, metavar="K",
-                        help="split the rollouts over K devices (1 to 4096; on a CPU the host is split into K "
-                             "devices, so K = the number of cores uses them all; results equal one device's to "
-                             f"float rounding; the rollout count must be a multiple of K) [default: {default}]")
+# --- outputs ------------------------------------------------------------------------------------------------------
+
+def _checked(prog: str, flag: str, path, check) -> Path:
+    text = "" if path is None else str(path)
+    if not text.strip():
+        fail(prog, f"argument {flag}: expected a path, got {text!r}")
+    path = Path(text).expanduser()
+    try:
+        check(path.absolute())  # absolute: files.ensure_dir takes the current folder, Path("."), for an empty path
+    except files.OutputError as err:
+        fail(prog, f"argument {flag}: {err}")
+    return path
 
 
-def devices_mesh(prog: str, count: int):
-    """The batch mesh for `--devices count` (None for one device); call before any JAX operation."""
+def output_dir(prog: str, flag: str, path) -> Path:
+    """Create the output folder `path` given by `flag` and prove it writable, before any work; otherwise one line
+    naming the flag (an empty path, a file, a path under a file, a read-only or full location) and exit 2."""
+    return _checked(prog, flag, path, files.ensure_dir)
+
+
+def output_file(prog: str, flag: str, path) -> Path:
+    """As `output_dir` for an output file: its folder is created and proven writable; `path` must not be a folder."""
+    return _checked(prog, flag, path, files.ensure_file_parent)
+
+
+@contextlib.contextmanager
+def writing(prog: str, flag: str, where=None):
+    """Run the writes of `flag`'s outputs (in `where`): an OSError becomes one line naming the flag and the file
+    (else `where`), with exit code 1 for a disk that filled up during the run (ENOSPC, EDQUOT) and 2 otherwise;
+    never a traceback."""
+    try:
+        yield
+    except OSError as err:
+        name = err.filename or where
+        print(f"{prog}: error: argument {flag}: cannot write{f' {name}' if name else ''}: {err.strerror or err}",
+              file=sys.stderr)
+        raise SystemExit(1 if err.errno in (errno.ENOSPC, errno.EDQUOT) else 2) from None
+
+
+# --- devices ------------------------------------------------------------------------------------------------------
+
+MAX_DEVICES = 4096
+
+def add_devices_flag(parser: argparse.ArgumentParser, default: int | None = None,
+                     what: str = "the rollout count") -> None:
+    """Add `--devices K`: split the rollout batch over K devices (on a CPU, K devices of the host, one per core).
+
+    `default` None: the host's cores (`sharding.host_cores()`, at most the visible accelerators), reduced to the
+    largest number of devices that divides `what` (see `split_devices`)."""
+    shown = f"the host's {_host_cores()} cores, or the largest divisor of {what} below that" if default is None \
+        else str(default)
+    parser.add_argument("--devices", type=bounded(int, 1, MAX_DEVICES), default=default, metavar="K",
+                        help=f"split the rollouts over K devices (1 to 4096; on a CPU the host is split into K "
+                             f"devices, so K = the number of cores uses them all; results equal one device's to "
+                             f"float rounding; an explicit K must divide {what}) [default: {shown}]")
+
+
+def _host_cores() -> int:
+    from auvjax.sharding import host_cores
+
+    return host_cores()
+
+
+def _allowed(values: list[int]) -> str:
+    return ", ".join(map(str, values)) if len(values) <= 12 else \
+        ", ".join(map(str, values[:10])) + f", ..., {values[-1]}"
+
+
+def split_devices(prog: str, requested: int | None, counts: dict[str, int | Iterable[int]] | None = None,
+                  adapt: bool = True) -> int:
+    """The number of devices K to split rollouts over; call before any JAX operation (on a CPU it splits the host).
+
+    `counts` maps a flag (as the error should name it) to the rollout count(s) that K must divide. An explicit
+    `requested` K that does not divide every count, or exceeds the visible devices, ends in one line naming
+    --devices, the counts and the allowed values, and exit 2. `requested` None (the default): the host's cores,
+    at most the visible devices, and with `adapt` the largest number below that which divides every count (1
+    when nothing larger does). When JAX has already started (a notebook, a test) the devices it has are used.
+    """
+    from auvjax import sharding
+    import jax
+
+    sizes = sorted({int(n) for v in (counts or {}).values() for n in ([v] if isinstance(v, int) else v)})
+    divides = lambda k: all(n % k == 0 for n in sizes)
+    if requested is not None and not divides(requested):  # a usage error: before JAX starts
+        what = "; ".join(f"{flag} ({', '.join(map(str, [v] if isinstance(v, int) else v))})"
+                         for flag, v in counts.items())
+        allowed = [k for k in range(1, MAX_DEVICES + 1) if divides(k)]
+        fail(prog, f"argument --devices: must divide {what}; allowed: {_allowed(allowed)}; got {requested}")
+    want = requested or sharding.host_cores()
+    if want > 1:
+        try:
+            sharding.use_cpu_devices(want)
+        except RuntimeError:
+            pass  # JAX already started: only the devices it has
+    visible = len(jax.devices())
+    if requested is None:
+        return max(k for k in range(1, min(want, visible) + 1) if divides(k) or not adapt)
+    if requested > visible:
+        fail(prog, f"argument --devices: must be between 1 and {visible} (the visible {jax.default_backend()} "
+                   f"devices), got {requested}")
+    return requested
+
+
+def devices_mesh(prog: str, requested: int | None, num_rollouts: int, flag: str = "--num-rollouts"):
+    """The batch mesh for `--devices` and `num_rollouts` rollouts (None for one device); before any JAX operation.
+    See `split_devices`: by default the host's cores, reduced to the largest count that divides `num_rollouts`."""
     from auvjax import sharding
 
-    if count == 1:
+    count = split_devices(prog, requested, {flag: num_rollouts})
+    return None if count == 1 else sharding.batch_mesh(count)
+
+
+# --- the persistent compilation cache -------------------------------------------------------------------------------
+
+COMPILE_CACHE_ENV = "AUVJAX_COMPILE_CACHE"
+COMPILE_CACHE_OFF = ("", "0", "off")  # values of the flag or the variable that turn the cache off (any case)
+
+
+def user_cache_dir() -> Path:
+    """The default compilation cache: $XDG_CACHE_HOME/auvjax/jax (when absolute), else ~/.cache/auvjax/jax."""
+    base = os.environ.get("XDG_CACHE_HOME", "")
+    return (Path(base) if os.path.isabs(base) else Path.home() / ".cache") / "auvjax" / "jax"
+
+
+def compile_cache_dir(value: str | None = None) -> tuple[Path | None, str]:
+    """(the cache folder, None for off; what chose it). First `value` (the --compile-cache flag), then
+    $AUVJAX_COMPILE_CACHE, then JAX's own $JAX_COMPILATION_CACHE_DIR, then `user_cache_dir()`."""
+    for text, source in ((value, "argument --compile-cache"),
+                         (os.environ.get(COMPILE_CACHE_ENV), f"environment variable {COMPILE_CACHE_ENV}"),
+                         (os.environ.get("JAX_COMPILATION_CACHE_DIR"), "environment variable JAX_COMPILATION_CACHE_DIR")):
+        if text is not None:
+            return (None if text.strip().lower() in COMPILE_CACHE_OFF else Path(text).expanduser()), source
+    return user_cache_dir(), "default"
+
+
+def add_compile_cache_flag(parser: argparse.ArgumentParser) -> None:
+    """Add `--compile-cache DIR|off` (read by `use_compile_cache`)."""
+    parser.add_argument("--compile-cache", default=None, metavar="DIR|off",
+                        help="persistent XLA compilation cache: compile each program once per machine; 'off' (or 0, "
+                             f"or empty) disables it [default: ${COMPILE_CACHE_ENV} (the same values), else "
+                             "$JAX_COMPILATION_CACHE_DIR, else $XDG_CACHE_HOME/auvjax/jax or ~/.cache/auvjax/jax]")
+
+
+def use_compile_cache(value: str | None = None, prog: str | None = None) -> Path | None:
+    """Turn JAX's persistent compilation cache on in the folder `compile_cache_dir(value)` (or off); returns it.
+
+    Call it before the first compile (a CLI right after parsing, a notebook in its first cell). Every program is
+    cached, whatever its compile time or size (jax_persistent_cache_min_compile_time_secs = 0,
+    jax_persistent_cache_min_entry_size_bytes = 0), so a training chunk compiled once loads in a later process.
+    A folder that cannot be written is one line naming its source (with `prog`: `fail`, exit 2; else UsageError),
+    except the default folder, which only turns the cache off with a note on stderr.
+    """
+    import jax
+
+    folder, source = compile_cache_dir(value)
+    if folder is not None:
+        try:
+            folder = files.ensure_dir(folder.absolute())
+        except files.OutputError as err:
+            if source != "default":
+                if prog is not None:
+                    fail(prog, f"{source}: {err}")
+                raise UsageError(f"{source}: {err}") from None
+            print(f"{prog or 'auvjax'}: note: compilation cache off: {err}", file=sys.stderr)
+            folder = None
+    if folder is None:
+        jax.config.update("jax_enable_compilation_cache", False)
+        jax.config.update("jax_compilation_cache_dir", None)
         return None
-    sharding.use_cpu_devices(count)
-    try:
-        return sharding.batch_mesh(count)
-    except ValueError as err:
-        fail(prog, f"argument --devices: {err}")
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return folder

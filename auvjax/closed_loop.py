@@ -10,12 +10,14 @@ import jax.numpy as jnp
 from flax import struct
 
 from auvjax import disturbances as dist
+from auvjax import observer, sensors
 from auvjax.config import field
-from auvjax.controller import ControllerConfig, Tracking, backstepping, virtual_control
+from auvjax.controller import ControllerConfig, Tracking, backstepping, sliding_term, tracking_error, virtual_control
 from auvjax.disturbances import DisturbanceConfig, DisturbanceParams, DisturbanceState
 from auvjax.dynamics import AUVParams, column, columns, cos_sin, rotate_T
 from auvjax.plant import PlantConfig, PlantState, nominal_params, plant_step, saturate, true_params
-from auvjax.references import ReferenceConfig, reference
+from auvjax.references import Path, ReferenceConfig, draw_path, drawn, reference
+from auvjax.sensors import SensorConfig
 
 STARTS = ("origin", "on-reference")
 DTYPES = ("float32", "float64")
@@ -29,6 +31,7 @@ class SimConfig:
     disturbance: DisturbanceConfig = DisturbanceConfig()
     reference: ReferenceConfig = ReferenceConfig()
     controller: ControllerConfig = ControllerConfig()
+    sensors: SensorConfig = SensorConfig()
     dt: float = field(0.1, "control sample time T [s]", static=True, low=1e-4, high=10.0)
     substeps: int = field(1, "RK4 physics substeps per sample time", static=True, low=1, high=1000)
     horizon: float = field(100.0, "simulated time [s]", static=True, low=1e-3, high=1e6)
@@ -67,11 +70,13 @@ class SimConfig:
 
 @struct.dataclass
 class Scenario:
-    """One rollout's draw: the true plant, its disturbance and the mission time at which it starts."""
+    """One rollout's draw: the true plant, its disturbance, the mission time at which it starts (and its path)."""
 
     plant: AUVParams
     disturbance: DisturbanceParams
     t0: jax.Array
+    sensor_bias: jax.Array = None  # (2, 3): the constant bias of the measured eta and nu (None: no sensor noise)
+    path: Path = None  # this rollout's own path (None: the configured fixed path, shared by every rollout)
 
 
 @struct.dataclass
@@ -83,6 +88,8 @@ class LoopState:
     dist: DisturbanceState
     tau_extra: jax.Array
     diverged: jax.Array
+    observer: jax.Array = None  # the disturbance observer's state z (controller dob only)
+    sensor_white: jax.Array = None  # (2, 3): the white sensor noise of the next measurement (sensor noise only)
 
 
 @struct.dataclass
@@ -96,14 +103,27 @@ class Measurement:
     trk: Tracking
     tau_nominal: jax.Array
     tau_extra_prev: jax.Array
+    e_true: jax.Array = None  # the true tracking error (trk.e is the measured one), for the metrics and the reward
+    eta_d_dot: jax.Array = None  # the reference's velocity and acceleration (earth frame) and the error integral z
+    eta_d_ddot: jax.Array = None
+    z: jax.Array = None
 
 
 def draw_scenario(key, cfg: SimConfig, t0=0.0) -> tuple[Scenario, DisturbanceState]:
-    """Draw the true plant and disturbance of one rollout, and the disturbance's initial state."""
+    """Draw the true plant and disturbance of one rollout (and its path, when the reference is drawn), and the
+    disturbance's initial state."""
     k_plant, k_dist = jax.random.split(key)
     dtype = cfg.jdtype
     dparams, dstate = dist.sample_disturbance(k_dist, cfg.disturbance, dtype)
-    return Scenario(true_params(k_plant, cfg.plant, dtype), dparams, jnp.asarray(t0, dtype)), dstate
+    bias = sensors.draw_bias(key, cfg.sensors, dtype) if cfg.sensors.sensor_noise else None
+    path = draw_path(jax.random.fold_in(key, 2), cfg.reference, dtype) if drawn(cfg.reference) else None
+    return Scenario(true_params(k_plant, cfg.plant, dtype), dparams, jnp.asarray(t0, dtype), bias, path), dstate
+
+
+def observer_model(cfg: SimConfig, like) -> tuple[AUVParams, jax.Array]:
+    """The disturbance observer's model (the nominal one) and its gain g = 1 - exp(-l T), shaped like `like`."""
+    return (columns(nominal_params(cfg.plant, like.dtype), like),
+            observer.observer_gain(cfg.controller.dob_bandwidth, cfg.dt, like))
 
 
 def initial_state(cfg: SimConfig, scen: Scenario, dstate: DisturbanceState, offset=None) -> LoopState:
@@ -113,22 +133,36 @@ def initial_state(cfg: SimConfig, scen: Scenario, dstate: DisturbanceState, offs
     if cfg.start == "origin":
         eta, nu = zeros, zeros
     else:
-        eta, eta_d_dot, _ = reference(scen.t0, cfg.reference)
+        eta, eta_d_dot, _ = reference(scen.t0, cfg.reference, scen.path)
         nu = rotate_T(*cos_sin(eta[2]), eta_d_dot)
     if offset is not None:
         eta = eta + offset
-    return LoopState(PlantState(eta, nu, zeros), zeros, dstate, zeros, jnp.asarray(False))
+    white = jnp.zeros((2, 3), dtype) if cfg.sensors.sensor_noise else None
+    z_obs = None
+    if cfg.controller.controller == "dob":  # start with a zero estimate at the first measurement
+        nu_m = nu if white is None else sensors.measured(eta, nu, scen.sensor_bias, white)[1]
+        model, gain = observer_model(cfg, nu_m)
+        z_obs = observer.initial(model, nu_m, gain, cfg.dt)
+    return LoopState(PlantState(eta, nu, zeros), zeros, dstate, zeros, jnp.asarray(False), z_obs, white)
 
 
 def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
-    """Reference, tracking error, virtual control and the chosen law's tau at time t (mission time t0 + t)."""
+    """Reference, tracking error, virtual control and the chosen law's tau at time t (mission time t0 + t), from the
+    measured eta and nu (the true ones without sensor noise); `e_true` is the true tracking error."""
     time = scen.t0 + t
     eta, nu = state.plant.eta, state.plant.nu
-    ref = tuple(column(r, eta) for r in reference(time, cfg.reference))
+    if cfg.sensors.sensor_noise:
+        eta, nu = sensors.measured(eta, nu, scen.sensor_bias, state.sensor_white)
+    ref = tuple(column(r, eta) for r in reference(time, cfg.reference, scen.path))
     trk = virtual_control(eta, nu, state.z, ref, cfg.controller)
     kind = cfg.controller.controller
-    if kind == "nominal":
+    if kind in ("nominal", "dob", "smc"):
         tau = backstepping(columns(nominal_params(cfg.plant, eta.dtype), nu), nu, trk, cfg.controller)
+        if kind == "dob":
+            model, gain = observer_model(cfg, nu)
+            tau = tau - observer.estimate(model, state.observer, nu, gain, cfg.dt)
+        elif kind == "smc":
+            tau = tau + sliding_term(nu, trk, cfg.controller)
     elif kind == "oracle":
         comps = cfg.disturbance.components
         c, s = cos_sin(eta[2])
@@ -138,7 +172,10 @@ def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
         tau = backstepping(scen.plant, nu, trk, cfg.controller, nu_r=nu_r) - d_mid
     else:
         tau = jnp.zeros_like(nu)
-    return Measurement(time, eta, nu, jnp.broadcast_to(ref[0], eta.shape), trk, tau, state.tau_extra)
+    e_true = tracking_error(state.plant.eta, ref[0]) if cfg.sensors.sensor_noise else trk.e
+    eta_d, eta_d_dot, eta_d_ddot = (jnp.broadcast_to(r, eta.shape) for r in ref)
+    return Measurement(time, eta, nu, eta_d, trk, tau, state.tau_extra, e_true, eta_d_dot=eta_d_dot,
+                       eta_d_ddot=eta_d_ddot, z=state.z)
 
 
 def is_bad(cfg: SimConfig, plant: PlantState, e) -> jax.Array:
@@ -152,14 +189,22 @@ def is_bad(cfg: SimConfig, plant: PlantState, e) -> jax.Array:
 
 
 def advance(cfg: SimConfig, scen: Scenario, state: LoopState, meas: Measurement, tau_extra, key) -> LoopState:
-    """Apply tau_nominal + tau_extra over one sample; a rollout that goes bad is flagged and frozen from then on."""
+    """Apply tau_nominal + tau_extra over one sample (the observer sees the saturated command, the next measurement
+    fresh white noise); a rollout that goes bad is flagged and frozen from then on."""
     comps = cfg.disturbance.components
     tau_cmd = meas.tau_nominal + tau_extra
     plant = plant_step(cfg.plant, comps, scen.plant, scen.disturbance, state.dist, state.plant, tau_cmd, meas.t,
                        cfg.dt, cfg.substeps)
+    z_obs, white = state.observer, state.sensor_white
+    if cfg.controller.controller == "dob":
+        model, gain = observer_model(cfg, meas.nu)
+        z_obs = observer.update(model, z_obs, meas.nu, saturate(tau_cmd, column(cfg.plant.tau_max, tau_cmd)), gain,
+                                cfg.dt)
+    if cfg.sensors.sensor_noise:
+        white = sensors.draw_white(key, cfg.sensors, white)
     nxt = LoopState(plant, state.z + cfg.dt * meas.trk.e, dist.advance(key, comps, scen.disturbance, state.dist, cfg.dt),
-                    tau_extra, state.diverged)
-    bad = state.diverged | is_bad(cfg, plant, meas.trk.e)
+                    tau_extra, state.diverged, z_obs, white)
+    bad = state.diverged | is_bad(cfg, plant, meas.e_true)
     frozen = jax.tree.map(lambda new, old: jnp.where(bad, old, new), nxt, state)
     return frozen.replace(diverged=bad)
 

@@ -64,10 +64,10 @@ def field_paths(cfg) -> dict[str, tuple]:
     return paths
 
 
-def _json_value(v):
+def json_value(v):
     """Strict-JSON form of a config value: tuples as lists, non-finite floats as the strings 'inf', '-inf', 'nan'."""
     if isinstance(v, tuple):
-        return [_json_value(x) for x in v]
+        return [json_value(x) for x in v]
     return str(v) if isinstance(v, float) and not math.isfinite(v) else v
 
 
@@ -82,7 +82,7 @@ def config_to_dict(cfg) -> dict:
     out = {}
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
-        out[f.name] = config_to_dict(v) if dataclasses.is_dataclass(v) else _json_value(v)
+        out[f.name] = config_to_dict(v) if dataclasses.is_dataclass(v) else json_value(v)
     return out
 
 

@@ -1,4 +1,13 @@
-"""Backstepping tracking law (paper eqs. 7-10) with the stable sign convention, plus `oracle` and `none`."""
+"""Backstepping tracking law (paper eqs. 7-10) with the stable sign convention, its disturbance-observer (`dob`) and
+sliding-mode (`smc`) variants, plus `oracle` and `none`.
+
+All laws share the virtual control nu_c = J(psi)^T (eta_d_dot - k1 e - k2 int e) and the velocity error
+s = nu - nu_c (the sliding variable: J(psi) s = e_dot + k1 e + k2 int e):
+- nominal: tau = M_hat (nu_c_dot - kv s) + C_hat(nu) nu + D_hat(nu) nu (eq. 10);
+- dob: the same minus d_hat, the lumped disturbance (model error + d) estimated by `auvjax.observer`;
+- smc: the same minus K sat(s / phi), a switching term of gain K with a boundary layer of width phi
+  (sat(x) = clip(x, -1, 1): linear inside the layer, so the law does not chatter).
+"""
 from __future__ import annotations
 
 import jax
@@ -8,19 +17,27 @@ from flax import struct
 from auvjax.config import field
 from auvjax.dynamics import AUVParams, column, cos_sin, hydro, rotate, rotate_T, ssa
 
-CONTROLLERS = ("nominal", "oracle", "none")
+CONTROLLERS = ("nominal", "dob", "smc", "oracle", "none")
 
 
 @struct.dataclass
 class ControllerConfig:
     """Which law drives the vehicle and its gains."""
 
-    controller: str = field("nominal", "nominal: backstepping on the nominal model; oracle: the same law with the true "
-                            "model and the true disturbance fed forward (the floor); none: tau = 0",
+    controller: str = field("nominal", "nominal: backstepping on the nominal model; dob: the same with the lumped "
+                            "disturbance estimated by a nonlinear disturbance observer fed forward; smc: the same "
+                            "with a sliding-mode term K sat(s / phi) on s = nu - nu_c; oracle: the same law with the "
+                            "true model and the true disturbance fed forward (the floor); none: tau = 0",
                             static=True, choices=CONTROLLERS)
     k1: tuple = field((1.0, 1.0, 1.0), "position gain k1 (diagonal) [1/s]", low=0.0, high=1e3)
     k2: tuple = field((0.01, 0.01, 0.01), "integral gain k2 (diagonal) [1/s^2]", low=0.0, high=1e3)
     kv: tuple = field((1.0, 1.0, 1.0), "velocity-loop gain (implicitly 1 in eq. 10) [1/s]", low=0.0, high=1e3)
+    dob_bandwidth: tuple = field((2.0, 2.0, 2.0), "dob: bandwidth l of the disturbance observer per axis (its "
+                                 "estimate converges to a constant disturbance as exp(-l t)) [rad/s]",
+                                 low=0.0, high=1e3)
+    smc_gain: tuple = field((300.0, 800.0, 40.0), "smc: switching gain K per axis [N, N, N m]", low=0.0, high=1e6)
+    smc_width: tuple = field((0.5, 0.5, 0.5), "smc: boundary-layer width phi on s = nu - nu_c [m/s, m/s, rad/s] "
+                             "(inside it the term is the linear gain K / phi)", low=1e-6, high=1e3)
 
 
 @struct.dataclass
@@ -55,3 +72,9 @@ def backstepping(model: AUVParams, nu, trk: Tracking, cfg: ControllerConfig, nu_
     """tau = M (nu_c_dot - kv (nu - nu_c)) + C(nu_r) nu_r + D(nu_r) nu_r (eq. 10; nu_r = nu without a known current)."""
     kv = column(cfg.kv, nu)
     return model.mass * (trk.nu_c_dot - kv * (nu - trk.nu_c)) + hydro(model, nu if nu_r is None else nu_r)
+
+
+def sliding_term(nu, trk: Tracking, cfg: ControllerConfig):
+    """The sliding-mode correction -K sat(s / phi) on s = nu - nu_c, sat = clip to [-1, 1] (the boundary layer)."""
+    s = nu - trk.nu_c
+    return -column(cfg.smc_gain, nu) * jnp.clip(s / column(cfg.smc_width, nu), -1.0, 1.0)

@@ -14,9 +14,9 @@ from flax import struct
 
 from auvjax import closed_loop as cl
 from auvjax.config import field
-from auvjax.dynamics import cos_sin
+from auvjax.dynamics import cos_sin, rotate_T
 
-OBSERVATIONS = ("paper", "extended")
+OBSERVATIONS = ("paper", "extended", "relative")
 
 
 @struct.dataclass
@@ -27,8 +27,10 @@ class EnvConfig:
     action_scale: tuple = field((300.0, 800.0, 40.0), "force of a = +-1 per axis [N, N, N m]: sized to the paper's "
                                 "d(t) amplitude (200, 600, 14) plus the model-error forces", low=0.0, high=1e6)
     observation: str = field("paper", "paper: {x_d, y_d, psi_d, x, y, psi, u, v, r} (angles as sin/cos); extended: "
-                             "adds wrapped errors, nu - nu_c, the nominal tau and the previous action",
-                             static=True, choices=OBSERVATIONS)
+                             "adds wrapped errors, nu - nu_c, the nominal tau and the previous action; relative: no "
+                             "absolute position, heading or time: the errors and their integral in the body frame, "
+                             "nu, nu - nu_c, the reference's velocity and acceleration in the body frame, the nominal "
+                             "tau and the previous action", static=True, choices=OBSERVATIONS)
     q_weight: tuple = field((1.0, 1.0, 1.0), "Q: reward weight on the squared errors (x, y, psi)", low=0.0)
     r_weight: tuple = field((0.01, 0.01, 0.01), "R: reward weight on the squared normalised action", low=0.0)
     rate_weight: float = field(0.0, "reward weight on the squared change of the applied compensation per step, "
@@ -41,6 +43,10 @@ class EnvConfig:
     pos_scale: float = field(20.0, "observation scale of positions [m]", low=1e-6)
     vel_scale: float = field(2.0, "observation scale of velocities [m/s, m/s, rad/s x 10]", low=1e-6)
     err_scale: float = field(1.0, "observation scale of position errors [m] (psi: err_scale / 5 rad)", low=1e-6)
+    int_scale: float = field(10.0, "relative observation: scale of the error integral, err_scale x int_scale [m s]",
+                             low=1e-6)
+    acc_scale: float = field(0.5, "relative observation: scale of the reference's acceleration [m/s^2, m/s^2, "
+                             "rad/s^2 x 10]", low=1e-6)
 
     @property
     def episode_steps(self) -> int:
@@ -60,18 +66,26 @@ class EnvState:
 
 def obs_dim(cfg: EnvConfig) -> int:
     """Length of the observation vector."""
-    return 11 if cfg.observation == "paper" else 23
+    return {"paper": 11, "extended": 23, "relative": 24}[cfg.observation]
 
 
 def observe(cfg: EnvConfig, meas: cl.Measurement) -> jax.Array:
-    """Normalised observation; angles enter as sin/cos, never as the raw growing psi_d."""
+    """Normalised observation; angles enter as sin/cos, never as the raw growing psi_d. `relative` is the same for
+    any translation and rotation of the whole mission (every vector in the body frame)."""
     vel = jnp.asarray([cfg.vel_scale, cfg.vel_scale, cfg.vel_scale / 10], meas.nu.dtype)
+    err = jnp.asarray([cfg.err_scale, cfg.err_scale, cfg.err_scale / 5], meas.nu.dtype)
+    scale = jnp.asarray(cfg.action_scale, meas.nu.dtype)
+    if cfg.observation == "relative":
+        acc = jnp.asarray([cfg.acc_scale, cfg.acc_scale, cfg.acc_scale / 10], meas.nu.dtype)
+        c, s = cos_sin(meas.eta[2])
+        body = lambda v: rotate_T(c, s, v)
+        return jnp.concatenate([body(meas.trk.e) / err, body(meas.z) / (cfg.int_scale * err), meas.nu / vel,
+                                (meas.nu - meas.trk.nu_c) / vel, body(meas.eta_d_dot) / vel,
+                                body(meas.eta_d_ddot) / acc, meas.tau_nominal / scale, meas.tau_extra_prev / scale])
     angle = lambda a: jnp.stack(cos_sin(a)[::-1])
     parts = [meas.eta_d[:2] / cfg.pos_scale, angle(meas.eta_d[2]), meas.eta[:2] / cfg.pos_scale, angle(meas.eta[2]),
              meas.nu / vel]
     if cfg.observation == "extended":
-        err = jnp.asarray([cfg.err_scale, cfg.err_scale, cfg.err_scale / 5], meas.nu.dtype)
-        scale = jnp.asarray(cfg.action_scale, meas.nu.dtype)
         parts += [meas.trk.e / err, (meas.nu - meas.trk.nu_c) / vel, meas.tau_nominal / scale,
                   meas.tau_extra_prev / scale]
     return jnp.concatenate(parts)
@@ -108,7 +122,7 @@ def step(key, state: EnvState, action, cfg: EnvConfig):
     loop = cl.advance(sim, state.scen, state.loop, state.meas, tau_extra, key)
     k = state.k + 1
     meas = cl.measure(sim, state.scen, loop, k.astype(dtype) * sim.dt)
-    e = meas.trk.e
+    e = meas.e_true  # the true error: with sensor noise the agent observes only the measured one
     terminated = loop.diverged & ~was_diverged
     rate = (tau_extra - state.loop.tau_extra) / jnp.where(scale > 0, scale, 1.0)
     cost = jnp.sum(jnp.asarray(cfg.q_weight, dtype) * e * e) + jnp.sum(jnp.asarray(cfg.r_weight, dtype) * action**2) \

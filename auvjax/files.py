@@ -165,9 +165,9 @@ def _probe(directory: Path) -> None:
 
 def ensure_dir(path: Path | str) -> Path:
     """Create folder `path` (and parents) and prove it is writable; `OutputError` naming the reason otherwise."""
-    path = Path(path)
-    if str(path).strip() == "" or path == Path(""):
+    if not str(path).strip():
         raise OutputError("empty path")
+    path = Path(path)
     for parent in (path, *path.parents):
         if parent.exists() and not parent.is_dir():
             raise OutputError(f"{path}: {parent} is a file, not a folder")
@@ -181,9 +181,9 @@ def ensure_dir(path: Path | str) -> Path:
 
 def ensure_file_parent(path: Path | str) -> Path:
     """Check that file `path` can be written (its folder is created); `OutputError` naming the reason otherwise."""
-    path = Path(path)
-    if str(path).strip() == "":
+    if not str(path).strip():
         raise OutputError("empty path")
+    path = Path(path)
     if path.is_dir():
         raise OutputError(f"{path} is a folder, not a file")
     ensure_dir(path.parent)

@@ -1,13 +1,13 @@
 """Vectorised closed-loop rollouts: `lax.scan` over time, `vmap` over N randomised rollouts (batch last).
 
 `python -m auvjax.rollout` simulates a controller on randomised rollouts, prints a per-axis table and writes
-`metrics.json` and `trajectory.png`; `--devices K` splits the rollouts over K devices (on a CPU, one per core).
+`metrics.json` and `trajectory.png`; `--devices K` splits the rollouts over K devices (on a CPU, one per core; by
+default the host's cores, or the largest number below them that divides `--num-rollouts`). `--out` is checked
+before any work; `--compile-cache` (or AUVJAX_COMPILE_CACHE) moves or disables the persistent compilation cache.
 """
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 from typing import Callable
 
 import jax
@@ -46,8 +46,8 @@ def batched(fn, in_axes):
 
 
 def is_stochastic(cfg: cl.SimConfig) -> bool:
-    """Whether the disturbance draws fresh random numbers every step."""
-    return any(c in cfg.disturbance.components for c in ("noise", "current"))
+    """Whether the disturbance or the sensors draw fresh random numbers every step."""
+    return cfg.sensors.sensor_noise or any(c in cfg.disturbance.components for c in ("noise", "current"))
 
 
 def draw_batch(key, cfg: cl.SimConfig, num_rollouts: int, t0=0.0):
@@ -95,9 +95,9 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
         nxt = cl.advance(cfg, scen, state, meas, tau_extra, key)
         tau, sat = cl.applied_tau(cfg, meas, tau_extra)
         action = jnp.zeros_like(raw) if action_scale is None else raw / column(action_scale, raw)
-        acc = accumulate(acc, meas.trk.e, tau, sat, action, in_steady, dt, hp)
-        rec = Trace(jnp.broadcast_to(meas.t, nxt.diverged.shape), meas.eta, meas.nu, meas.eta_d, meas.trk.e,
-                    meas.tau_nominal, tau_extra, tau, nxt.diverged) if trajectory else None
+        acc = accumulate(acc, meas.e_true, tau, sat, action, in_steady, dt, hp)
+        rec = Trace(jnp.broadcast_to(meas.t, nxt.diverged.shape), state.plant.eta, state.plant.nu, meas.eta_d,
+                    meas.e_true, meas.tau_nominal, tau_extra, tau, nxt.diverged) if trajectory else None
         return nxt, acc, rec
 
     def run(key, *comp_args):
@@ -128,9 +128,10 @@ def evaluate(cfg: cl.SimConfig, key, num_rollouts: int, compensator: Compensator
 
 def main(argv=None) -> int:
     """CLI entry point."""
-    from auvjax import cli
+    from auvjax import cli, files
     from auvjax.config import config_to_dict
     from auvjax.plots import plot_trajectory
+    from auvjax.scenarios import SCENARIOS, with_scenario
     from auvjax.sharding import to_host
 
     parser = cli.ArgumentParser(prog="python -m auvjax.rollout", description=__doc__.splitlines()[0])
@@ -138,25 +139,29 @@ def main(argv=None) -> int:
     cli.add_config_flags(parser, base)
     parser.add_argument("--model-error", type=cli.bounded(float, 0.0, 0.9),
                         default=None, metavar="EPS", help="set both --eps-mass and --eps-damp to EPS (0 <= EPS <= 0.9)")
+    parser.add_argument("--scenario", default="paper", choices=sorted(SCENARIOS),
+                        help="scenario preset the other flags modify (auvjax/scenarios.py: realistic adds sensor "
+                        "noise, thrust limits and lag, a current) [default: paper]")
     parser.add_argument("--num-rollouts", type=cli.bounded(int, 1, 1 << 22),
                         default=256, metavar="N", help="randomised rollouts (1 to 4194304) [default: 256]")
     parser.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1),
                         default=0, help="PRNG seed [default: 0]")
-    parser.add_argument("--out", default="runs/rollout", help="output folder [default: runs/rollout]")
-    cli.add_devices_flag(parser)
+    parser.add_argument("--out", default="runs/rollout",
+                        help="output folder, checked writable before any work [default: runs/rollout]")
+    cli.add_devices_flag(parser, what="--num-rollouts")
+    cli.add_compile_cache_flag(parser)
     args = parser.parse_args(argv)
     try:
-        cfg = cli.config_from_args(base, args)
+        cfg = cli.config_from_args(with_scenario(base, args.scenario), args)
         if args.model_error is not None:
             cfg = cfg.replace(plant=cfg.plant.replace(eps_mass=args.model_error, eps_damp=args.model_error))
         validate(cfg)
     except cli.UsageError as err:
         cli.fail(parser.prog, str(err))
-    mesh = cli.devices_mesh(parser.prog, args.devices)
-    try:
-        run = make_rollout(cfg, args.num_rollouts, mesh=mesh)
-    except ValueError as err:  # num_rollouts not a multiple of --devices
-        cli.fail(parser.prog, f"argument --num-rollouts: {err}")
+    cli.use_compile_cache(args.compile_cache, parser.prog)
+    mesh = cli.devices_mesh(parser.prog, args.devices, args.num_rollouts)  # before the first JAX operation
+    out = cli.output_dir(parser.prog, "--out", args.out)
+    run = make_rollout(cfg, args.num_rollouts, mesh=mesh)
 
     start = time.perf_counter()
     key = jax.random.key(args.seed)
@@ -164,17 +169,16 @@ def main(argv=None) -> int:
     devices_used = len(diverged.sharding.device_set)
     summary = summarize(*to_host((per, diverged)))
     elapsed = time.perf_counter() - start
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     summary["config"] = config_to_dict(cfg)
     summary["seed"] = args.seed
     summary["devices"] = devices_used  # the rollouts ran split over this many devices
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
+    _, _, trace = make_rollout(cfg, 1, trajectory=True)(key)
+    with cli.writing(parser.prog, "--out", out):
+        files.write_json(out / "metrics.json", summary)
+        plot_trajectory(jax.device_get(trace), out / "trajectory.png", title=f"{cfg.controller.controller} controller")
     print(format_table({cfg.controller.controller: summary}))
     print(format_control({cfg.controller.controller: summary}))
-    print(f"{args.num_rollouts} rollouts in {elapsed:.1f} s, compile included")
-    _, _, trace = make_rollout(cfg, 1, trajectory=True)(key)
-    plot_trajectory(jax.device_get(trace), out / "trajectory.png", title=f"{cfg.controller.controller} controller")
+    print(f"{args.num_rollouts} rollouts on {devices_used} device(s) in {elapsed:.1f} s, compile included")
     print(f"wrote {out / 'metrics.json'} and {out / 'trajectory.png'}")
     return 0
 
@@ -183,11 +187,19 @@ def validate(cfg: cl.SimConfig) -> None:
     """Cross-field checks the per-flag bounds cannot express; raises UsageError naming the flag."""
     from auvjax.cli import UsageError
     from auvjax.disturbances import parse_components
+    from auvjax.references import parse_families
 
     try:
         parse_components(cfg.disturbance.disturbance)
     except ValueError as err:
         raise UsageError(f"argument --disturbance: expected {err}, got {cfg.disturbance.disturbance!r}") from None
+    try:
+        parse_families(cfg.reference.families)
+    except ValueError as err:
+        raise UsageError(f"argument --families: expected {err}, got {cfg.reference.families!r}") from None
+    for flag, (low, high) in (("--size-range", cfg.reference.size_range), ("--speed-range", cfg.reference.speed_range)):
+        if low > high:
+            raise UsageError(f"argument {flag}: expected LOW,HIGH with LOW <= HIGH, got {low:g},{high:g}")
     if cfg.disturbance.sin_freq_low > cfg.disturbance.sin_freq_high:
         raise UsageError("argument --sin-freq-low: must be <= --sin-freq-high")
     if cfg.num_steps < 1:

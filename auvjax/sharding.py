@@ -96,6 +96,18 @@ def batch_mesh(num_devices: int | None = None) -> Mesh:
     return Mesh(np.asarray(devices), (BATCH,))
 
 
+def largest_divisor(n: int, cap: int) -> int:
+    """The largest divisor of n that is at most cap (at least 1)."""
+    return max(k for k in range(1, max(1, min(n, cap)) + 1) if n % k == 0)
+
+
+def rollout_mesh(num_rollouts: int, devices: int) -> Mesh | None:
+    """A batch mesh for `num_rollouts` rollouts over the largest number of the first `devices` devices that divides
+    it (`rollout.make_rollout` needs a multiple of the mesh size); None when that is one device."""
+    count = largest_divisor(num_rollouts, devices)
+    return None if count == 1 else batch_mesh(count)
+
+
 def constrain_batch(tree, mesh: Mesh | None):
     """Lay every leaf of rank >= 1 out split along its last (batch) axis over `mesh`; scalars stay replicated."""
     if mesh is None:

@@ -88,6 +88,20 @@ def mean_ci(values) -> tuple[float | None, float | None]:
     return mean, float(student_t_quantile(0.975, n - 1) * values.std(ddof=1) / math.sqrt(n))
 
 
+def welch_ci(a, b) -> tuple[float, float | None]:
+    """mean(a) - mean(b) and the half-width of its 95% Welch (unpaired, unequal variances) Student-t CI; None
+    where a side has fewer than two values."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    diff = float(a.mean() - b.mean())
+    if a.size < 2 or b.size < 2:
+        return diff, None
+    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+    if va + vb == 0.0:
+        return diff, 0.0
+    dof = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
+    return diff, float(student_t_quantile(0.975, dof) * math.sqrt(va + vb))
+
+
 def quartiles(values) -> tuple[float | None, float | None, float | None]:
     """(25%, 50%, 75%) quantiles of a 1-D sample (NaN dropped; None where empty)."""
     values = _finite(values)

@@ -18,6 +18,7 @@ from auvjax import checkpoint, cli, config, files
 from auvjax.evaluation import compare, traces
 from auvjax.metrics import AXES
 from auvjax.rollout import format_control, format_table
+from auvjax.scenarios import SCENARIOS
 from auvjax.streams import stream_key
 from auvjax.rollout import validate as validate_sim
 from auvjax.trainer import TrainConfig, make_trainer
@@ -37,11 +38,18 @@ PRESETS: dict[str, dict] = {
     # The same with the paper's literal state {x_d, y_d, psi_d, x, y, psi, u, v, r} as the observation.
     "paper-state": {"gamma": 0.95, "actor_hidden": (64, 64), "critic_hidden": (64, 64), "updates_per_step": 2,
                     "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1},
+    # One compensator for many paths: the paper preset with the relative observation (no absolute position, heading
+    # or time) and a path drawn per episode from the training families (random size, speed, direction, rotation).
+    "paths": {"observation": "relative", "reference": "mix", "random_path": True, "gamma": 0.95,
+              "actor_hidden": (64, 64), "critic_hidden": (64, 64), "updates_per_step": 2, "episodes": 100,
+              "num_chunks": 20, "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1},
     # Seconds, for smoke tests.
     "tiny": {"num_envs": 4, "episodes": 2, "horizon": 1.0, "actor_hidden": (16, 16), "critic_hidden": (16, 16),
              "batch_size": 16, "warmup_steps": 5, "num_chunks": 2, "buffer_size": 1000, "eval_rollouts": 4,
              "eval_horizon": 2.0},
 }
+# The paper preset in the realistic scenario: sensor noise, thrust limits and lag, a current (auvjax/scenarios.py).
+PRESETS["realistic"] = {**PRESETS["paper"], **SCENARIOS["realistic"]}
 DEFAULT_PRESET = "paper"
 METRICS = "metrics.jsonl"
 EVAL = "eval.json"
@@ -108,6 +116,7 @@ def parse(argv):
                         "checkpoints (smaller files; a resumed run then restarts from an empty buffer and is not "
                         "bit-exact)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cli.add_compile_cache_flag(parser)
     cli.add_config_flags(parser, base)
     args = parser.parse_args(argv)
     if args.resume is not None:
@@ -193,19 +202,24 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
         chunk = jax.jit(trainer.chunk, donate_argnums=0)
         bar = Progress(cfg.num_chunks, done, progress)
         warned = False
-        with open(out / METRICS, "a") as log:
-            for i in range(done, cfg.num_chunks):
-                state, metrics = chunk(state, cfg)
-                metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                metrics.update(chunk=i, vector_steps=int(state.step), wall_s=time.perf_counter() - t_start)
-                files.append_jsonl(log, metrics)
-                checkpoint.save(out, state, cfg, include_buffer=save_buffer, seed=seed)
-                if metrics["skipped_updates"] and not warned:
-                    print(f"\nwarning: chunk {i} skipped {int(metrics['skipped_updates'])} TD3 updates with a "
-                          "non-finite loss or gradient (the parameters kept their last finite values; see "
-                          f"skipped_updates in {METRICS})", file=sys.stderr)
-                    warned = True
-                bar.update(metrics)
+        saver = checkpoint.BackgroundSaver()
+        try:
+            with open(out / METRICS, "a") as log:
+                for i in range(done, cfg.num_chunks):
+                    state, metrics = chunk(state, cfg)
+                    metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                    metrics.update(chunk=i, vector_steps=int(state.step), wall_s=time.perf_counter() - t_start)
+                    files.append_jsonl(log, metrics)
+                    saver.save(out, state, cfg, include_buffer=save_buffer, seed=seed)
+                    if metrics["skipped_updates"] and not warned:
+                        print(f"\nwarning: chunk {i} skipped {int(metrics['skipped_updates'])} TD3 updates with a "
+                              "non-finite loss or gradient (the parameters kept their last finite values; see "
+                              f"skipped_updates in {METRICS})", file=sys.stderr)
+                        warned = True
+                    bar.update(metrics)
+        finally:  # a write in flight ends before the folder is unlocked, even when the loop was interrupted
+            saver.join()
+        saver.wait()
         train_s = time.perf_counter() - t_start
         result = compare(cfg.env, cfg.td3, state.agent.actor_params, stream_key(seed, "test"), cfg.eval_rollouts,
                          cfg.eval_horizon, oracle=True)
@@ -228,6 +242,7 @@ def write_figures(cfg: TrainConfig, actor_params, seed: int, out: Path) -> None:
 def main(argv=None) -> int:
     """CLI entry point."""
     cfg, args = parse(sys.argv[1:] if argv is None else argv)
+    cli.use_compile_cache(args.compile_cache, "python -m auvjax.train")
     out, seed = args.out, args.seed
     try:
         result = run(cfg, out, seed, resume=args.resume is not None, save_buffer=not args.no_save_buffer,

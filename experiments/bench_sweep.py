@@ -166,9 +166,9 @@ def main(argv=None) -> int:
                  "(tracing + XLA) and one run (sequential: compiled once, at the first size); "
                  "per_member_s = run_s / members.",
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
+    from auvjax import files
+
+    out = files.write_json(files.ensure_file_parent(args.out), report)
     print(format_table(report))
     print(f"wrote {out}")
     return 0

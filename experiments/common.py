@@ -1,14 +1,13 @@
 """Helpers shared by the experiment scripts: batched evaluation over a grid of cells, aggregation, JSON, tables.
 
 Every grid evaluation is ONE jitted program: `jax.vmap` over cells (a pytree of arrays with a leading axis:
-gains, model-error sizes, disturbance amplitudes, actor parameters, keys) of `auvjax.rollout.make_rollout`.
-Only traced config fields may vary between cells; static ones (controller kind, error mode, reference) need
-one grid each.
+gains, model-error sizes, disturbance amplitudes, actor parameters, keys) of `auvjax.rollout.make_rollout`, its
+rollouts split over the devices of a `sharding.batch_mesh` when given one. Only traced config fields may vary
+between cells; static ones (controller kind, error mode, reference) need one grid each. JSON goes through
+`auvjax.files` (atomic, strict: non-finite numbers as null).
 """
 from __future__ import annotations
 
-import json
-import math
 import os
 import sys
 from pathlib import Path
@@ -18,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from auvjax import files
 from auvjax.metrics import AXES
 from auvjax.rollout import make_rollout
 from auvjax.stats import mean_ci
@@ -28,15 +28,19 @@ PAPER_REDUCTION = {a: 1.0 - PAPER_TABLE1["LRL"][a] / PAPER_TABLE1["L"][a] for a 
 METRICS = ("mse", "mse_steady")
 
 
-def grid_rollouts(sim_of: Callable, num_rollouts: int, comp_of: Callable | None = None, action_scale=None):
+def grid_rollouts(sim_of: Callable, num_rollouts: int, comp_of: Callable | None = None, action_scale=None,
+                  mesh=None):
     """`f(cells, keys) -> (per_rollout, diverged)`, jitted and vmapped over the leading axis of `cells` and `keys`.
 
     `sim_of(cell) -> SimConfig` and `comp_of(cell) -> compensator or None` build one cell's simulation; per-rollout
-    metrics come back with shape (cells, 3, N) per axis field and (cells, N) for scalars.
+    metrics come back with shape (cells, 3, N) per axis field and (cells, N) for scalars. `mesh` (a
+    `sharding.batch_mesh` whose size divides N, e.g. `sharding.rollout_mesh`) splits every cell's rollouts over
+    its devices, with the results of one device to float rounding.
     """
     def one(cell, key):
         comp = None if comp_of is None else comp_of(cell)
-        per, diverged, _ = make_rollout(sim_of(cell), num_rollouts, compensator=comp, action_scale=action_scale)(key)
+        per, diverged, _ = make_rollout(sim_of(cell), num_rollouts, compensator=comp, action_scale=action_scale,
+                                        mesh=mesh)(key)
         return per, diverged
 
     return jax.jit(jax.vmap(one))
@@ -76,26 +80,21 @@ def pool(runs: list[tuple]) -> tuple[dict, np.ndarray]:
     return per, np.concatenate([np.asarray(d) for _, d in runs])
 
 
-def clean(obj):
-    """A JSON-able copy: NumPy scalars to Python, non-finite floats to None (never NaN in the files)."""
+def _lists(obj):
+    """`obj` with every array of rank >= 1 as nested lists (`auvjax.files.finite_json` does the rest)."""
     if isinstance(obj, dict):
-        return {str(k): clean(v) for k, v in obj.items()}
+        return {k: _lists(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return clean(obj.tolist())
-    if isinstance(obj, (np.bool_, bool)):
-        return bool(obj)
-    if isinstance(obj, (np.integer, int)):
-        return int(obj)
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(float(obj)) else None
+        return [_lists(v) for v in obj]
+    if getattr(obj, "ndim", 0) and hasattr(obj, "tolist"):
+        return np.asarray(obj).tolist()
     return obj
 
 
-def write_json(path: Path, obj) -> None:
-    """Write `clean(obj)` (strict JSON: a NaN left anywhere is an error)."""
-    Path(path).write_text(json.dumps(clean(obj), indent=2, allow_nan=False) + "\n")
+def write_json(path: Path, obj) -> Path:
+    """Write `obj` as strict JSON through `auvjax.files.write_json` (atomic; NumPy values to Python, non-finite
+    numbers to null, so NaN and Infinity never reach a file)."""
+    return files.write_json(path, _lists(obj))
 
 
 def fmt(m, c=None, digits: int = 3) -> str:

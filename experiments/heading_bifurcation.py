@@ -1,6 +1,7 @@
 """The heading bifurcation of the nominal law L: which drawn plants lose the heading on the paper circle, and why.
 
     python experiments/heading_bifurcation.py [--out experiments/results] [--rollouts 1024] [--seed 0] [--tiny]
+                                              [--devices K] [--compile-cache DIR|off]
 
 L alone on the `paper` preset's evaluation scenarios (`auvjax.train.preset_config("paper")`,
 `auvjax.evaluation.eval_sim(cfg.env, cfg.eval_horizon)`), N rollouts drawn from the test stream
@@ -26,7 +27,9 @@ and past it the heading runs off (a slip to the next turn, a held offset, or a d
 errors delta = M_y b - M_x a, a, b ~ U(-eps_mass, eps_mass): its exact CDF gives the share of draws past the
 threshold (`exact_share`), reported beside the empirical share.
 
-Writes heading_bifurcation.png (steady RMS heading error against delta, by outcome), .json and .md to --out.
+Writes heading_bifurcation.png (steady RMS heading error against delta, by outcome), .json and .md to --out
+(checked writable before any work). The rollouts are split over `--devices` (by default the host's cores, or the
+largest number below them that divides --rollouts; results equal one device's to float rounding).
 --tiny: 16 rollouts over 10 s with the steady window from 5 s (a smoke test).
 """
 from __future__ import annotations
@@ -43,6 +46,8 @@ import numpy as np  # noqa: E402
 
 from common import command_line, write_json  # noqa: E402
 
+from auvjax import cli, files, sharding  # noqa: E402
+
 from auvjax.evaluation import eval_sim  # noqa: E402
 from auvjax.outcomes import OUTCOMES, count  # noqa: E402
 from auvjax.rollout import draw_batch, make_rollout  # noqa: E402
@@ -51,21 +56,25 @@ from auvjax.streams import stream_key  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
 
 TINY_HORIZON, TINY_STEADY_T0, TINY_ROLLOUTS = 10.0, 5.0, 16
+PROG = "python experiments/heading_bifurcation.py"
 COLORS = {"tracked": "tab:blue", "heading_lost": "tab:orange", "diverged": "tab:red"}
 
 
 def parse(argv) -> argparse.Namespace:
     """Command-line options."""
-    p = argparse.ArgumentParser(prog="python experiments/heading_bifurcation.py", description=__doc__.splitlines()[0])
-    p.add_argument("--out", default="experiments/results", help="output folder [experiments/results]")
-    p.add_argument("--rollouts", type=int, default=None, help=f"rollouts [1024; --tiny: {TINY_ROLLOUTS}]")
-    p.add_argument("--seed", type=int, default=0, help="seed of the test stream stream_key(seed, 'test') [0]")
+    p = cli.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="experiments/results",
+                   help="output folder, checked writable before any work [experiments/results]")
+    p.add_argument("--rollouts", type=cli.bounded(int, 1, 1 << 22), default=None,
+                   help=f"rollouts (1 to 4194304) [1024; --tiny: {TINY_ROLLOUTS}]")
+    p.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1), default=0,
+                   help="seed of the test stream stream_key(seed, 'test') [0]")
     p.add_argument("--tiny", action="store_true", help=f"smoke-test size ({TINY_ROLLOUTS} rollouts, "
                    f"{TINY_HORIZON:g} s, steady window from {TINY_STEADY_T0:g} s)")
+    cli.add_devices_flag(p, what="--rollouts")
+    cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
     args.rollouts = args.rollouts or (TINY_ROLLOUTS if args.tiny else 1024)
-    if args.rollouts < 1:
-        p.error("argument --rollouts: must be >= 1")
     return args
 
 
@@ -183,14 +192,15 @@ def main(argv=None) -> int:
     """Simulate, write heading_bifurcation.png/.json/.md, print the summary."""
     args = parse(sys.argv[1:] if argv is None else argv)
     t_all = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    cli.use_compile_cache(args.compile_cache, PROG)
+    devices = cli.split_devices(PROG, args.devices, {"--rollouts": args.rollouts})  # before any JAX operation
+    out = cli.output_dir(PROG, "--out", args.out)
     cfg = preset_config("paper")
     sim = eval_sim(cfg.env, TINY_HORIZON if args.tiny else cfg.eval_horizon)
     if args.tiny:
         sim = sim.replace(steady_t0=TINY_STEADY_T0)
     key = stream_key(args.seed, "test")
-    per, diverged, _ = make_rollout(sim, args.rollouts)(key)
+    per, diverged, _ = make_rollout(sim, args.rollouts, mesh=sharding.rollout_mesh(args.rollouts, devices))(key)
     per, diverged = jax.device_get((per, diverged))
     delta = munk_error(key, sim, args.rollouts)
     outcome = np.asarray(per["outcome"])
@@ -198,7 +208,8 @@ def main(argv=None) -> int:
     past = delta < th["delta_kg"]
     counts = count(outcome)
     res = {"command": command_line(), "preset": "paper", "seed": args.seed, "stream": "test",
-           "key": f"stream_key({args.seed}, 'test')", "rollouts": args.rollouts, "horizon_s": sim.horizon,
+           "key": f"stream_key({args.seed}, 'test')", "rollouts": args.rollouts, "devices": devices,
+           "horizon_s": sim.horizon,
            "steady_window_s": [sim.steady_t0, sim.horizon], "heading_rms_max": sim.heading_rms_max,
            "eps_mass": sim.plant.eps_mass, "error_mode": sim.plant.error_mode, "threshold": th,
            "share_past_threshold": {"empirical": float(past.mean()), "exact_uniform": exact_share(th["delta_kg"], sim)},
@@ -208,10 +219,11 @@ def main(argv=None) -> int:
            "per_rollout": {"delta_my_mx": delta, "rmse_steady_psi": np.asarray(per["rmse_steady"][2], np.float64),
                            "outcome": outcome},
            "figure": "heading_bifurcation.png"}
-    plot(res, out / res["figure"])
-    res["wall_s"] = time.perf_counter() - t_all
-    write_json(out / "heading_bifurcation.json", res)
-    (out / "heading_bifurcation.md").write_text(markdown(res))
+    with cli.writing(PROG, "--out", out):
+        plot(res, out / res["figure"])
+        res["wall_s"] = time.perf_counter() - t_all
+        write_json(out / "heading_bifurcation.json", res)
+        files.write_text(out / "heading_bifurcation.md", markdown(res))
     sides = "; ".join(f"{side}: " + ", ".join(f"{n} {c}" for n, c in res["outcomes_by_side"][side].items())
                       for side in ("past", "within"))
     print(f"threshold delta(M_y - M_x) < {th['delta_kg']:.3f} kg; past it {100 * past.mean():.1f} % of "

@@ -1,6 +1,7 @@
 """Reproduce the paper's Table 1 (per-axis tracking MSE of L and LRL) across seeds, with stronger baselines.
 
     python experiments/paper_table1.py [--seeds 100-104] [--eval-rollouts 256] [--tiny] [--out experiments/results]
+                                       [--devices K] [--compile-cache DIR|off]
 
 Trains the `paper` preset for the given seeds in ONE program (`jit(vmap(trainer.train))`, each on its seed's train
 stream), evaluates every seed on its TEST stream (`streams.stream_key(seed, "test")`, see `evaluate_seeds`) and
@@ -10,7 +11,13 @@ first seed, and TD3 alone (no nominal law, same budget, first seed). Every row i
 medians and quartiles, and paired: a scenario that diverged under any of L, LRL, oracle and retuned L is left out
 for all of them; the heading-stable regime repeats the paired comparison on the scenarios L tracks. The default
 seeds 100-104 were never used while the preset was developed. The first seed's train state (no buffer) is saved to
---out/paper_seed<seed>/ for robustness.py.
+--out/paper_seed<seed>/ for robustness.py. --out is checked writable before any work.
+
+Devices (`--devices K`, by default the host's cores): the seeds are split over K devices (`jax.shard_map`, padded
+to a multiple of K with copies of the last seed that are dropped), and every evaluation batch over the largest
+number of them that divides its rollout count; an explicit K must divide --eval-rollouts and --tune-rollouts.
+Results equal one device's to float rounding per step (XLA compiles a device's block with its own kernels), which
+a long training run may amplify.
 """
 from __future__ import annotations
 
@@ -30,7 +37,7 @@ import numpy as np  # noqa: E402
 from common import (PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, fmt, grid_rollouts,  # noqa: E402
                     pct, pool, split_cells, stack_keys, write_json)
 
-from auvjax import checkpoint, config  # noqa: E402
+from auvjax import checkpoint, cli, config, files, sharding  # noqa: E402
 from auvjax.env import obs_dim  # noqa: E402
 from auvjax.evaluation import compare, eval_sim, learned_rollout, oracle_sim, reduction, traces  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
@@ -45,29 +52,30 @@ GAIN_GRID = (0.5, 1.0, 2.0, 4.0, 8.0)  # k1 and kv candidates (the same value on
 PAIRED = ("L", "LRL", "oracle", "retuned")  # the rows evaluated on the same test scenarios of every seed
 TRAIN_METRICS = ("reward", "mse_x", "mse_y", "mse_psi", "critic_loss", "q_mean", "actor_loss", "return",
                  "diverged", "updates")
+PROG = "python experiments/paper_table1.py"
 
 
 def parse(argv) -> argparse.Namespace:
     """Command-line options."""
-    p = argparse.ArgumentParser(prog="python experiments/paper_table1.py", description=__doc__.splitlines()[0])
+    p = cli.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--seeds", default=None, help="seeds trained in one program: a range A-B or a comma list; "
                    "fresh ones, never used while developing [100-104; --tiny: 100,101]")
-    p.add_argument("--eval-rollouts", type=int, default=None,
-                   help="test-stream rollouts per seed and controller [256; --tiny: 4]")
-    p.add_argument("--tune-rollouts", type=int, default=None,
-                   help="rollouts per gain pair in the retuning search [128; --tiny: 4]")
+    p.add_argument("--eval-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None,
+                   help="test-stream rollouts per seed and controller (1 to 1048576) [256; --tiny: 4]")
+    p.add_argument("--tune-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None,
+                   help="rollouts per gain pair in the retuning search (1 to 1048576) [128; --tiny: 4]")
     p.add_argument("--tiny", action="store_true", help="smoke-test size: the `tiny` preset, short horizons")
-    p.add_argument("--out", default="experiments/results", help="output folder [experiments/results]")
+    p.add_argument("--out", default="experiments/results",
+                   help="output folder, checked writable before any work [experiments/results]")
     p.add_argument("--no-td3-alone", action="store_true", help="skip the TD3-alone (controller none) row")
     p.add_argument("--render-only", action="store_true",
                    help="only rewrite paper_table1.md (and print the table) from the paper_table1.json in --out")
+    cli.add_devices_flag(p, what="--eval-rollouts and --tune-rollouts (the seeds are padded)")
+    cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
     args.seeds = parse_seeds(p, args.seeds or ("100,101" if args.tiny else "100-104"))
     args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
     args.tune_rollouts = args.tune_rollouts or (4 if args.tiny else 128)
-    for name in ("eval_rollouts", "tune_rollouts"):
-        if getattr(args, name) < 1:
-            p.error(f"argument --{name.replace('_', '-')}: must be >= 1")
     return args
 
 
@@ -135,12 +143,31 @@ def open_settings(cfg: TrainConfig) -> dict:
     }
 
 
-def evaluate_seeds(cfg: TrainConfig, actor: list, seeds: list[int], num_rollouts: int) -> list[dict]:
+def train_seeds(cfg: TrainConfig, seeds: list[int], devices: int = 1):
+    """(state, metrics) of `trainer.train` for every seed (on its train stream), in ONE program: vmapped over the
+    seeds and, on `devices` > 1, split over that many devices with `jax.shard_map` (the seeds padded to a multiple
+    of the devices with copies of the last one, dropped from the outputs). Leading axis: the seed."""
+    from jax.sharding import PartitionSpec
+
+    train = jax.vmap(make_trainer(cfg).train, in_axes=(0, None))
+    padded = list(seeds)
+    if devices > 1:
+        mesh = sharding.population_mesh(jax.devices()[:devices])
+        padded = sharding.pad_list(padded, sharding.padded_size(len(seeds), mesh))
+        train = jax.shard_map(train, mesh=mesh, in_specs=(sharding.spec(True), PartitionSpec()),
+                              out_specs=sharding.spec(True), check_vma=False)
+    state, metrics = jax.jit(train)(stack_keys(stream_key(s, "train") for s in padded), cfg)
+    return jax.tree.map(lambda x: x[:len(seeds)], (state, metrics))
+
+
+def evaluate_seeds(cfg: TrainConfig, actor: list, seeds: list[int], num_rollouts: int,
+                   devices: int = 1) -> list[dict]:
     """Per seed, (per_rollout, diverged) of L and LRL on the seed's test stream (each program compiled once; the
-    policy parameters are an argument of the LRL program)."""
+    policy parameters are an argument of the LRL program), the rollouts split over up to `devices` devices."""
     sim = eval_sim(cfg.env, cfg.eval_horizon)
-    run_l = jax.jit(make_rollout(sim, num_rollouts))
-    run_lrl = jax.jit(learned_rollout(cfg.env, cfg.td3, sim, num_rollouts))
+    mesh = sharding.rollout_mesh(num_rollouts, devices)
+    run_l = jax.jit(make_rollout(sim, num_rollouts, mesh=mesh))
+    run_lrl = jax.jit(learned_rollout(cfg.env, cfg.td3, sim, num_rollouts, mesh=mesh))
     out = []
     for params, seed in zip(actor, seeds):
         key = stream_key(seed, "test")
@@ -148,9 +175,10 @@ def evaluate_seeds(cfg: TrainConfig, actor: list, seeds: list[int], num_rollouts
     return out
 
 
-def retune(cfg: TrainConfig, num_rollouts: int, seed: int) -> dict:
+def retune(cfg: TrainConfig, num_rollouts: int, seed: int, devices: int = 1) -> dict:
     """Grid search over uniform (k1, kv) for the nominal law on the seed's VALIDATION stream; fewest diverged plus
-    heading-lost rollouts first, then the lowest sum over axes of the median steady MSE.
+    heading-lost rollouts first, then the lowest sum over axes of the median steady MSE (the rollouts of every
+    cell split over up to `devices` devices).
 
     Returns the grid results and the chosen gains.
     """
@@ -163,7 +191,8 @@ def retune(cfg: TrainConfig, num_rollouts: int, seed: int) -> dict:
         return sim.replace(controller=sim.controller.replace(k1=cell["k1"], kv=cell["kv"]))
 
     key = stream_key(seed, "validation")
-    runs = split_cells(*grid_rollouts(sim_of, num_rollouts)(cells, stack_keys([key] * len(pairs))))
+    grid_run = grid_rollouts(sim_of, num_rollouts, mesh=sharding.rollout_mesh(num_rollouts, devices))
+    runs = split_cells(*grid_run(cells, stack_keys([key] * len(pairs))))
     grid = []
     for (k1, kv), run in zip(pairs, runs):
         s = summarize(*run)
@@ -180,13 +209,14 @@ def retune(cfg: TrainConfig, num_rollouts: int, seed: int) -> dict:
                          "steady MSE"}
 
 
-def fixed_law_runs(cfg: TrainConfig, seeds: list[int], num_rollouts: int, gains: dict) -> dict:
+def fixed_law_runs(cfg: TrainConfig, seeds: list[int], num_rollouts: int, gains: dict, devices: int = 1) -> dict:
     """Per seed, (per_rollout, diverged) of the oracle and the retuned L on the seed's test stream (one program
-    each)."""
+    each, the rollouts split over up to `devices` devices)."""
+    mesh = sharding.rollout_mesh(num_rollouts, devices)
     sim = eval_sim(cfg.env, cfg.eval_horizon)
     keys = stack_keys([stream_key(s, "test") for s in seeds])
     tuned_sim = sim.replace(controller=sim.controller.replace(k1=(gains["k1"],) * 3, kv=(gains["kv"],) * 3))
-    return {name: split_cells(*grid_rollouts(lambda _, s=s: s, num_rollouts)(jnp.zeros(len(seeds)), keys))
+    return {name: split_cells(*grid_rollouts(lambda _, s=s: s, num_rollouts, mesh=mesh)(jnp.zeros(len(seeds)), keys))
             for name, s in (("oracle", oracle_sim(sim)), ("retuned", tuned_sim))}
 
 
@@ -445,7 +475,7 @@ def markdown(res: dict) -> str:
                                                   for a in AXES) + " (whole).")
     rt = res["retune"]
     lines += ["", "## Baselines", "",
-              f"- **oracle**: the same backstepping law with the true plant of each rollout and the true disturbance "
+              "- **oracle**: the same backstepping law with the true plant of each rollout and the true disturbance "
               "fed forward (`controller=oracle`): the floor for any compensator.",
               f"- **L retuned**: the nominal law with uniform gains chosen from k1 x kv in {list(GAIN_GRID)}² on "
               f"{rt['tune_rollouts']} rollouts of the validation stream `{rt['tune_key']}` ({rt['criterion']}); "
@@ -492,38 +522,42 @@ def main(argv=None) -> int:
     """Train, evaluate, write the table, figures and checkpoint; print the table and the wall time."""
     args = parse(sys.argv[1:] if argv is None else argv)
     t_all = time.perf_counter()
-    out = Path(args.out)
     if args.render_only:
-        import json
-
-        res = json.loads((out / "paper_table1.json").read_text())
-        (out / "paper_table1.md").write_text(markdown(res))
+        out = cli.output_dir(PROG, "--out", args.out)
+        try:
+            res = files.read_json(out / "paper_table1.json")
+        except files.FileFormatError as err:
+            cli.fail(PROG, f"argument --render-only: {err}")
+        with cli.writing(PROG, "--out", out):
+            files.write_text(out / "paper_table1.md", markdown(res))
         print("\n".join(main_table(res)))
         print(f"rewrote {out}/paper_table1.md from {out}/paper_table1.json")
         return 0
-    out.mkdir(parents=True, exist_ok=True)
+    cli.use_compile_cache(args.compile_cache, PROG)
+    devices = cli.split_devices(PROG, args.devices, {"--eval-rollouts": args.eval_rollouts,
+                                                     "--tune-rollouts": args.tune_rollouts}, adapt=False)
+    out = cli.output_dir(PROG, "--out", args.out)
     cfg = experiment_config(args.tiny)
     seeds = args.seeds
-    trainer = make_trainer(cfg)
     print(f"training seeds {seeds} x {cfg.total_steps} vector steps x {cfg.num_envs} envs in one program "
-          f"({jax.default_backend()})", file=sys.stderr, flush=True)
+          f"({jax.default_backend()}, {devices} device(s))", file=sys.stderr, flush=True)
     t = time.perf_counter()
-    train_keys = stack_keys(stream_key(s, "train") for s in seeds)
-    state, metrics = jax.jit(jax.vmap(trainer.train, in_axes=(0, None)))(train_keys, cfg)
+    state, metrics = train_seeds(cfg, seeds, devices)
     metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
     train_s = time.perf_counter() - t
     print(f"trained in {train_s:.1f} s", file=sys.stderr, flush=True)
     ckpt = f"paper_seed{seeds[0]}"
-    checkpoint.save(out / ckpt, jax.tree.map(lambda x: x[0], state), cfg, include_buffer=False)
-    (out / ckpt / "run.json").write_text(f'{{"seed": {seeds[0]}, "save_buffer": false}}\n')
+    with cli.writing(PROG, "--out", out):
+        checkpoint.save(out / ckpt, jax.tree.map(lambda x: x[0], state), cfg, include_buffer=False)
+        files.write_json(out / ckpt / "run.json", {"seed": seeds[0], "save_buffer": False})
     actor = [jax.tree.map(lambda x, i=i: x[i], state.agent.actor_params) for i in range(len(seeds))]
     del state
 
     t = time.perf_counter()
-    runs = evaluate_seeds(cfg, actor, seeds, args.eval_rollouts)
+    runs = evaluate_seeds(cfg, actor, seeds, args.eval_rollouts, devices)
     print(f"evaluated L and LRL ({time.perf_counter() - t:.1f} s)", file=sys.stderr, flush=True)
-    rt = retune(cfg, args.tune_rollouts, seeds[0])
-    fixed = fixed_law_runs(cfg, seeds, args.eval_rollouts, rt["chosen"])
+    rt = retune(cfg, args.tune_rollouts, seeds[0], devices)
+    fixed = fixed_law_runs(cfg, seeds, args.eval_rollouts, rt["chosen"], devices)
     for name, per_seed_runs in fixed.items():
         for r, run in zip(runs, per_seed_runs):
             r[name] = run
@@ -556,7 +590,8 @@ def main(argv=None) -> int:
         rows["td3_alone"]["pooled"] = alone["summary"]
         rows["td3_alone"]["outcomes"] = alone["summary"]["outcomes"]
     t = time.perf_counter()
-    figures = write_figures(cfg, actor[0], seeds[0], out, metrics, alone["training"] if alone else None)
+    with cli.writing(PROG, "--out", out):
+        figures = write_figures(cfg, actor[0], seeds[0], out, metrics, alone["training"] if alone else None)
     eval_s += time.perf_counter() - t
     wall["eval"] = eval_s
     wall["total"] = time.perf_counter() - t_all
@@ -584,9 +619,10 @@ def main(argv=None) -> int:
            "training": {"chunk_vector_steps": ((np.arange(cfg.num_chunks) + 1) * cfg.chunk_steps).tolist(),
                         "per_seed": {k: metrics[k] for k in TRAIN_METRICS},
                         "td3_alone": None if alone is None else alone["training"]},
-           "figures": figures, "checkpoint": ckpt, "wall_s": wall}
-    write_json(out / "paper_table1.json", res)
-    (out / "paper_table1.md").write_text(markdown(res))
+           "figures": figures, "checkpoint": ckpt, "wall_s": wall, "devices": devices}
+    with cli.writing(PROG, "--out", out):
+        write_json(out / "paper_table1.json", res)
+        files.write_text(out / "paper_table1.md", markdown(res))
     print("\n".join(paired_table(res["paired"], labels)))
     print("\n".join(outcome_table(res)))
     print(f"paired over {pair['n']} scenarios; heading-stable regime (L tracked): {heading_stable['n']}")

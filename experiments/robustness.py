@@ -1,6 +1,7 @@
 """Robustness of a trained compensator, without retraining: L against LRL off the training conditions.
 
     python experiments/robustness.py [--run DIR] [--tiny] [--out experiments/results] [--eval-rollouts N]
+                                     [--devices K] [--compile-cache DIR|off]
 
 --run DIR loads a trained compensator (`auvjax.checkpoint.load_policy`, e.g. the `paper_seed<first seed>/` folder
 that paper_table1.py writes); without it one paper-preset seed (tiny preset with --tiny) is trained first with
@@ -15,12 +16,14 @@ that paper_table1.py writes); without it one paper-preset seed (tiny preset with
 and `robustness.md`/`.json` and heat maps are written to --out. Each condition is compared paired
 (`auvjax.stats.paired`: a scenario that diverged under L or LRL is left out for both): the median of the
 per-rollout MSE ratios LRL/L with its quartiles, the ratio of the means over the kept scenarios, and the outcome
-counts (`auvjax.outcomes.OUTCOMES`) of each controller over all scenarios.
+counts (`auvjax.outcomes.OUTCOMES`) of each controller over all scenarios. --out is checked writable before any
+work. Every condition's rollouts are split over `--devices` (by default the host's cores, or the largest number
+below them that divides --eval-rollouts; an explicit K must divide it; results equal one device's to float
+rounding).
 """
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -32,6 +35,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import METRICS, command_line, grid_rollouts, ratio_str, split_cells, stack_keys, write_json  # noqa: E402
+
+from auvjax import cli, files, sharding  # noqa: E402
 
 from auvjax.checkpoint import load_policy  # noqa: E402
 from auvjax.evaluation import compensator, eval_sim  # noqa: E402
@@ -49,6 +54,7 @@ REFERENCES = ("circle", "tangent-circle", "lemniscate", "line")
 # 10 sin t + 10 cos t = 10 sqrt(2) sin(t + pi/4).
 PAPER_AMP = (200.0, 600.0, 10.0 * math.sqrt(2.0))
 PAPER_PHASE = (0.0, 0.5 * math.pi, 0.25 * math.pi)
+PROG = "python experiments/robustness.py"
 
 
 def paired_ratios(base: tuple, learned: tuple) -> dict:
@@ -64,18 +70,20 @@ def paired_ratios(base: tuple, learned: tuple) -> dict:
 
 def parse(argv) -> argparse.Namespace:
     """Command-line options."""
-    p = argparse.ArgumentParser(prog="python experiments/robustness.py", description=__doc__.splitlines()[0])
+    p = cli.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--run", default=None, metavar="DIR", help="trained run folder (load_policy); default: train one")
     p.add_argument("--tiny", action="store_true", help="smoke-test size (tiny preset when training, few rollouts)")
-    p.add_argument("--out", default="experiments/results", help="output folder [experiments/results]")
-    p.add_argument("--eval-rollouts", type=int, default=None, help="rollouts per condition [256; --tiny: 4]")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--out", default="experiments/results",
+                   help="output folder, checked writable before any work [experiments/results]")
+    p.add_argument("--eval-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None,
+                   help="rollouts per condition (1 to 1048576) [256; --tiny: 4]")
+    p.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1), default=None,
                    help="seed of the test stream stream_key(seed, 'test') (and of the training without --run) "
                         "[the run's seed from run.json, else 0]")
+    cli.add_devices_flag(p, what="--eval-rollouts")
+    cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
     args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
-    if args.eval_rollouts < 1:
-        p.error("argument --eval-rollouts: must be >= 1")
     if args.run and not (Path(args.run) / "checkpoint.msgpack").exists():
         p.error(f"argument --run: no checkpoint.msgpack in {args.run}")
     return args
@@ -84,11 +92,11 @@ def parse(argv) -> argparse.Namespace:
 class Evaluator:
     """L and LRL on the same scenarios, one jitted grid program per controller and static configuration."""
 
-    def __init__(self, policy, horizon: float, key, num_rollouts: int):
+    def __init__(self, policy, horizon: float, key, num_rollouts: int, mesh=None):
         self.cfg = policy.config
         self.sim = eval_sim(self.cfg.env, horizon)
         self.comp = compensator(self.cfg.env, self.cfg.td3, policy.actor_params)
-        self.key, self.n = key, num_rollouts
+        self.key, self.n, self.mesh = key, num_rollouts, mesh
 
     def grid(self, sim_of, cells: dict) -> list[dict]:
         """Per cell: L and LRL summaries over all scenarios and their paired ratios (`paired_ratios`).
@@ -105,7 +113,7 @@ class Evaluator:
         def comp_of(cell):
             return lambda meas: cell["gate"].astype(meas.nu.dtype) * self.comp(meas)
 
-        res = split_cells(*grid_rollouts(sim_of, self.n, comp_of, self.cfg.env.action_scale)(both, keys))
+        res = split_cells(*grid_rollouts(sim_of, self.n, comp_of, self.cfg.env.action_scale, self.mesh)(both, keys))
         base, learned = res[:size], res[size:]
         return [{"L": summarize(*b), "LRL": summarize(*lr), "paired": paired_ratios(b, lr)}
                 for b, lr in zip(base, learned)]
@@ -274,8 +282,13 @@ def load_or_train(args) -> tuple[Path, object, int]:
     if args.run:
         run_dir = Path(args.run)
         meta = run_dir / "run.json"
-        seed = args.seed if args.seed is not None else (json.loads(meta.read_text())["seed"] if meta.exists() else 0)
-        return run_dir, load_policy(run_dir), seed
+        seed = args.seed
+        if seed is None and meta.exists():
+            try:
+                seed = files.read_json(meta)["seed"]
+            except (files.FileFormatError, KeyError, TypeError) as err:
+                cli.fail(PROG, f"argument --run: {meta} has no seed ({err}); pass --seed")
+        return run_dir, load_policy(run_dir), 0 if seed is None else seed
     from auvjax.train import preset_config, run
 
     cfg = preset_config("tiny" if args.tiny else "paper")
@@ -338,11 +351,13 @@ def main(argv=None) -> int:
     """Evaluate, write robustness.md/.json and the heat maps, print the summary."""
     args = parse(sys.argv[1:] if argv is None else argv)
     t_all = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    cli.use_compile_cache(args.compile_cache, PROG)
+    devices = cli.split_devices(PROG, args.devices, {"--eval-rollouts": args.eval_rollouts})  # before any JAX op
+    out = cli.output_dir(PROG, "--out", args.out)
     run_dir, policy, seed = load_or_train(args)
     cfg = policy.config
-    ev = Evaluator(policy, cfg.eval_horizon, stream_key(seed, "test"), args.eval_rollouts)
+    ev = Evaluator(policy, cfg.eval_horizon, stream_key(seed, "test"), args.eval_rollouts,
+                   sharding.rollout_mesh(args.eval_rollouts, devices))
     sim = ev.sim
     print(f"evaluating L and LRL of {run_dir} on {args.eval_rollouts} rollouts per condition of the test stream "
           f"of seed {seed}", file=sys.stderr, flush=True)
@@ -355,11 +370,9 @@ def main(argv=None) -> int:
              for c in ("L", "LRL") for a in AXES
              if nominal is not None and nominal[c]["mse"][a] and cell[c]["mse"][a] is not None]
     figures = ["robustness_disturbance.png", "robustness_model_error.png", "robustness_references.png"]
-    plot_disturbance(groups["disturbance"], out / figures[0])
-    plot_rows(groups["model_error"], out / figures[1], "model error: paired median LRL / L")
-    plot_rows(groups["reference"], out / figures[2], "references: paired median LRL / L")
     res = {"command": command_line(), "run": str(run_dir), "seed": seed, "stream": "test",
            "key": f"stream_key({seed}, 'test')", "eval_rollouts": args.eval_rollouts,
+           "devices": 1 if ev.mesh is None else ev.mesh.size,
            "horizon_s": cfg.eval_horizon, "steady_window_s": [sim.steady_t0, cfg.eval_horizon],
            "training_conditions": {"eps_mass": sim.plant.eps_mass, "eps_damp": sim.plant.eps_damp,
                                    "error_mode": sim.plant.error_mode, "disturbance": sim.disturbance.disturbance,
@@ -370,9 +383,14 @@ def main(argv=None) -> int:
            **groups, "worse": worse(groups),
            "checks": {"fixed_sinusoid_vs_paper": {"max_rel_diff": max(diffs) if diffs else None,
                                                   "cell": "A 1, f 1", "against": "reference circle (training)"}},
-           "figures": figures, "wall_s": {"total": time.perf_counter() - t_all}}
-    write_json(out / "robustness.json", res)
-    (out / "robustness.md").write_text(markdown(res))
+           "figures": figures}
+    with cli.writing(PROG, "--out", out):
+        plot_disturbance(groups["disturbance"], out / figures[0])
+        plot_rows(groups["model_error"], out / figures[1], "model error: paired median LRL / L")
+        plot_rows(groups["reference"], out / figures[2], "references: paired median LRL / L")
+        res["wall_s"] = {"total": time.perf_counter() - t_all}
+        write_json(out / "robustness.json", res)
+        files.write_text(out / "robustness.md", markdown(res))
     print("\n".join(table(groups["model_error"])))
     print("\n".join(table(groups["reference"])))
     print("LRL worse than L in:\n  " + ("\n  ".join(res["worse"]) or "nowhere"))

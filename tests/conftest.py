@@ -23,6 +23,7 @@ def pytest_configure(config):
     if fast not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + fast).strip()
     cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "auvjax-xla-cache"))
+    os.environ.setdefault("AUVJAX_COMPILE_CACHE", cache)  # the CLIs' cache (cli.use_compile_cache): never ~/.cache
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -112,6 +112,9 @@ def test_train_quick_writes_report(tmp_path):
     assert report["default"]["updates_per_s"] > 0 and report["td3_256x256_batch256"]["flops_per_update"] > 0
     standalone = _strict(ttq.read_text())
     assert standalone["seeds"] == report["time_to_quality"]["seeds"] == list(bench.TTQ_SEEDS)
+    for row in standalone["per_seed"]:  # cold and warm time to quality, each from a fresh process
+        assert row["cold_s"] == row["train_s"] > 0 and row["warm_s"] > 0 and row["warm_chunk"] == row["chunk"]
+    assert standalone["warm_compile_s"] > 0 and "warm_s" in standalone["cold_warm"]
     assert standalone["stop_stream"] == "validation" and "--ttq-out" in standalone["command"]
     assert all(f"seed {seed}:" in proc.stdout for seed in bench.TTQ_SEEDS) and "median" in proc.stdout
 

@@ -9,7 +9,7 @@ from auvjax import rollout
 from auvjax.controller import ControllerConfig, tracking_error, virtual_control
 from auvjax.dynamics import J, ssa
 from auvjax.stats import summarize
-from auvjax.references import REFERENCES, ReferenceConfig, reference
+from auvjax.references import FAMILIES, ReferenceConfig, reference
 
 # non-unit gains, so a dropped gain cannot hide
 GAINS = ControllerConfig(k1=(0.8, 1.3, 0.6), k2=(0.05, 0.02, 0.1), kv=(1.0, 1.0, 1.0))
@@ -29,7 +29,7 @@ def _motion(ref_cfg, t0):
     return eta, nu
 
 
-@pytest.mark.parametrize("name", REFERENCES)
+@pytest.mark.parametrize("name", FAMILIES)
 def test_nu_c_dot_equals_jvp_along_motion(name):
     with jax.enable_x64(True):
         ref_cfg = ReferenceConfig(reference=name, radius=12.0, omega=0.17, line_speed=1.3, line_heading=0.4)

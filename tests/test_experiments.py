@@ -1,7 +1,7 @@
 """The experiment scripts end to end at --tiny size: paper_table1.py, then robustness.py on its checkpoint, and
 heading_bifurcation.py.
 
-Both run as subprocesses into tmp_path. XLA's CPU backend optimisation is turned down for them (the tiny programs
+They run as subprocesses into tmp_path, with the default device split (the host's cores). XLA's CPU backend optimisation is turned down for them (the tiny programs
 run in milliseconds; compiling them dominates), and they share the session's persistent compilation cache
 (conftest.py), so a second run of this module takes a fraction of the first.
 """
@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from auvjax import sharding
 from auvjax.evaluation import eval_sim
 from auvjax.rollout import draw_batch
 from auvjax.streams import stream_key
@@ -80,6 +81,7 @@ def test_paper_table1_files_and_json(results):
                 "retune", "td3_alone", "training", "wall_s", "seeds"):
         assert key in res, key
     assert res["seeds"] == SEEDS
+    assert res["devices"] == sharding.host_cores()  # no --devices: the seeds split over all cores (padded)
     total = len(SEEDS) * res["eval_rollouts"]
     for name in ("L", "LRL", "oracle", "retuned"):  # the machine-read outcome blocks, pooled over seeds
         counts = res["outcomes"][name]
@@ -134,6 +136,7 @@ def test_robustness_files_and_json(results):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     res = _strict_json(out / "robustness.json")
     _assert_finite(res)
+    assert res["devices"] == sharding.largest_divisor(res["eval_rollouts"], sharding.host_cores())
     g = res["grids"]
     assert len(res["model_error"]) == len(g["eps"]) + 2
     assert [r["error_mode"] for r in res["model_error"][-2:]] == ["plus", "minus"]
@@ -168,6 +171,7 @@ def test_heading_bifurcation(tmp_path):
     res = _strict_json(tmp_path / "heading_bifurcation.json")
     _assert_finite(res)
     n = res["rollouts"]
+    assert res["devices"] == sharding.largest_divisor(n, sharding.host_cores())  # the default split
     sim = eval_sim(preset_config("paper").env, res["horizon_s"])
     speed = sim.reference.radius * sim.reference.omega
     expected = -sim.plant.mass[2] * sim.controller.k1[2] * sim.controller.kv[2] / speed**2

@@ -4,7 +4,6 @@ Every `notebooks/*.ipynb` is picked up. Execution uses nbclient with the `python
 running the tests (checked by a first injected cell), `AUVJAX_NOTEBOOK_TINY=1` so that each notebook shrinks to
 toy sizes, and a temporary working directory so that nothing is written into the repository.
 """
-import os
 import sys
 from pathlib import Path
 

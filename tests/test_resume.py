@@ -99,6 +99,15 @@ def test_kill_between_log_and_checkpoint_leaves_no_duplicate_line(tiny_cfg, unin
     _same_run(tmp_path, uninterrupted)
 
 
+def test_the_cli_resumes_a_finished_run_to_the_same_result(uninterrupted, tmp_path):
+    """`--resume` through the command line (its checks on the abstract state included) on a finished run evaluates
+    it again, identically. Catches a resume path that only works in-process."""
+    d = _copy_run(uninterrupted, tmp_path / "run")
+    done = _cli("--resume", str(d), "--no-progress", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert files.read_json(d / train.EVAL)["LRL"] == files.read_json(uninterrupted / train.EVAL)["LRL"]
+
+
 def _copy_run(src, dst):
     dst.mkdir()
     for name in (checkpoint.CONFIG, checkpoint.CHECKPOINT, checkpoint.RUN, train.METRICS):

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from auvjax import closed_loop as cl
-from auvjax import rollout
+from auvjax import rollout, sharding
 from auvjax.metrics import PER_AXIS
 from auvjax.plant import true_params
 from auvjax.stats import summarize
@@ -243,6 +243,8 @@ def test_cli_writes_metrics_and_plot(tmp_path):
     assert set(metrics["mse"]) == {"x", "y", "psi"}
     assert metrics["num_rollouts"] == 4 and 0 <= metrics["diverged"] <= 4
     assert metrics["config"]["horizon"] == 2.0
+    # no --devices: the host's cores, reduced to the largest count that divides the 4 rollouts
+    assert metrics["devices"] == sharding.largest_divisor(4, sharding.host_cores())
     png = (tmp_path / "tmp" / "trajectory.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
     # strict JSON: no Infinity/NaN tokens (the config's tau_max = inf is written as the string "inf")
@@ -270,6 +272,7 @@ def test_cli_split_over_two_devices_gives_the_same_results(tmp_path):
         for axis in ("x", "y", "psi"):
             assert results[2][name][axis] == pytest.approx(results[1][name][axis], rel=1e-5), (name, axis)
     assert results[2]["energy"] == pytest.approx(results[1]["energy"], rel=1e-5)
-    _, err = odd.communicate(timeout=120)
-    assert odd.returncode == 2 and len(err.strip().splitlines()) == 1 and "--num-rollouts" in err, err
+    _, err = odd.communicate(timeout=120)  # an explicit --devices that does not divide is refused, not adapted
+    assert odd.returncode == 2 and len(err.strip().splitlines()) == 1, err
+    assert "argument --devices: must divide --num-rollouts (7); allowed: 1, 7; got 2" in err, err
     assert not (tmp_path / "odd").exists()

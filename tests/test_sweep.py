@@ -1,5 +1,5 @@
-"""Sweeps: a vmapped member equals the member trained alone, sharded == unsharded, expansion, refusals, outputs,
-selection on the validation stream and the winner reported on the test stream.
+"""Sweeps: a vmapped member equals the member trained alone, sharded == unsharded, expansion, refusals, outputs
+(strict JSON, loadable best/), selection on the validation stream and the winner reported on the test stream.
 
 Floating point: a member trained inside the vmapped population is not bit-identical to the same config trained
 alone, nor is a 4-device run to a 1-device run. XLA:CPU compiles the batched (or per-device, smaller) program
@@ -19,16 +19,18 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from auvjax import checkpoint, config, sweep
+from auvjax import checkpoint, config, files, sweep
 from auvjax.evaluation import compare
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
 from auvjax.streams import stream_key
+from auvjax.train import format_paired
 from auvjax.trainer import TrainConfig, make_trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 TOL = 1e-5
-SPEC = {"preset": "tiny", "grid": {"actor_lr": [1e-3, 5e-3]}, "seeds": 2}
+# tau_max "inf" (the default: no saturation) puts a non-finite value into the spec that sweep.json echoes.
+SPEC = {"preset": "tiny", "base": {"tau_max": "inf"}, "grid": {"actor_lr": [1e-3, 5e-3]}, "seeds": 2}
 
 
 def _leaves(tree):
@@ -50,12 +52,11 @@ def spec_file(tmp_path_factory):
 
 @pytest.fixture(scope="module", autouse=True)
 def sharded(spec_file, tmp_path_factory):
-    """The CLI on a forced 4-device CPU mesh, started first so it compiles while the other tests run."""
+    """The CLI on the host CPU split into 4 devices, started first so it compiles while the other tests run."""
     out = tmp_path_factory.mktemp("sharded") / "sweep"
-    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()  # keep conftest's
-    env = dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen([sys.executable, "-m", "auvjax.sweep", "--spec", str(spec_file), "--out", str(out),
-                             "--no-progress"], cwd=out.parent, env=env, stdout=subprocess.PIPE,
+                             "--no-progress", "--devices", "4"], cwd=out.parent, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     state = {"proc": proc, "out": out, "result": None}
 
@@ -74,7 +75,7 @@ def sharded(spec_file, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def unsharded(spec_file, tmp_path_factory):
-    """The same sweep in this process (one CPU device), outputs written too."""
+    """The same sweep in this process (one CPU device: conftest splits nothing), outputs written too."""
     spec, members, _, _ = sweep.parse(["--spec", str(spec_file)])
     out = tmp_path_factory.mktemp("unsharded")
     result = sweep.run_sweep(spec, members, out, progress=False, plot=False)
@@ -82,6 +83,8 @@ def unsharded(spec_file, tmp_path_factory):
 
 
 def test_grid_and_random_expansion_is_reproducible(tiny_cfg):
+    """Mistakes: itertools.product over the wrong order, a random draw from an unseeded generator, a sampled value
+    not applied to the member config."""
     spec = sweep.SweepSpec(preset="tiny", grid={"gamma": [0.9, 0.95], "q_weight": [(1.0, 1.0, 1.0), (2.0, 2.0, 1.0)]},
                            random={"critic_lr": sweep.Distribution("loguniform", 1e-4, 1e-2),
                                    "sin_amp": sweep.Distribution("uniform", (50.0, 150.0, 5.0), (200.0, 600.0, 20.0))},
@@ -112,6 +115,7 @@ def test_grid_and_random_expansion_is_reproducible(tiny_cfg):
 
 
 def test_stack_and_unstack_configs(tiny_cfg):
+    """Mistake: stacking the static fields too (num_envs would become an array), or unstacking to numpy scalars."""
     cfgs = [tiny_cfg.replace(td3=tiny_cfg.td3.replace(actor_lr=lr)) for lr in (1e-3, 2e-3)]
     stacked = sweep.stack_configs(cfgs)
     assert stacked.td3.actor_lr.shape == (2,) and stacked.num_envs == tiny_cfg.num_envs
@@ -129,6 +133,8 @@ def test_stack_and_unstack_configs(tiny_cfg):
     (["--static-grid", "gamma=0.9"], ["--static-grid", "traced"]),
 ])
 def test_bad_sweeps_exit_2_with_one_line(argv, words, capsys):
+    """Mistake: a static field accepted by --grid (it would silently compile one program per value), or a
+    traceback instead of the one-line error."""
     with pytest.raises(SystemExit) as exc:
         sweep.main(["--preset", "tiny", "--dry-run", *argv])
     assert exc.value.code == 2
@@ -139,22 +145,26 @@ def test_bad_sweeps_exit_2_with_one_line(argv, words, capsys):
 
 
 def test_memory_estimate_and_refusal(tiny_cfg, capsys):
+    """Mistakes: the buffer formula missing the second observation, or the refusal suggesting a program size
+    that still does not fit."""
     mem = sweep.member_memory(tiny_cfg)
     assert mem["buffer"] == tiny_cfg.buffer_size * (2 * 11 + 3 + 2) * 4
     assert 0 < mem["state"] < mem["buffer"]
     with pytest.raises(SystemExit) as exc:
-        sweep.main(["--preset", "tiny", "--seeds", "4", "--max-memory-gb", "0.0001", "--dry-run"])
+        sweep.main(["--preset", "tiny", "--seeds", "4", "--max-memory-gb", "0.0001", "--dry-run", "--devices", "1"])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--buffer-size" in err and "0.0001 GB" in err, err
     with pytest.raises(SystemExit) as exc:  # two members would not fit, one would: suggest fewer per program
         sweep.main(["--preset", "tiny", "--seeds", "8", "--max-memory-gb", str(1.5 * mem["total"] / 1e9),
-                    "--dry-run"])
+                    "--dry-run", "--devices", "1"])
     err = capsys.readouterr().err.strip()
     assert exc.value.code == 2 and "--members-per-program 1 " in err, err
 
 
 def test_population_member_equals_member_trained_alone(unsharded, tiny_cfg):
+    """Mistakes: member i trained with another member's config or seed (a wrong vmap axis), or evaluated on the
+    train stream instead of its validation stream."""
     spec, members, result, _ = unsharded
     assert len(result.rows) == 4 and [r["member"] for r in result.rows] == [0, 1, 2, 3]
     m = members[3]
@@ -193,6 +203,8 @@ def test_population_member_equals_member_trained_alone(unsharded, tiny_cfg):
 
 
 def test_sharded_4_devices_equals_unsharded(sharded, unsharded):
+    """Mistakes: --devices ignored (the run on 1 device), padding members leaking into the outputs, or the shards
+    put in the wrong order (members swapped)."""
     code, stdout, stderr = sharded["wait"]()
     assert code == 0, stderr
     assert "on 4 device(s)" in stderr
@@ -211,11 +223,12 @@ def test_sharded_4_devices_equals_unsharded(sharded, unsharded):
 
 
 def test_cli_writes_outputs_and_loadable_best_config(sharded, unsharded):
+    """Mistakes: best/ saved from another member than the best, a missing output, curves.jsonl with padding
+    members, best/ written without the run.json that train --resume needs."""
     code, stdout, stderr = sharded["wait"]()
     assert code == 0, stderr
     out = sharded["out"]
-    for name in ("members.csv", "members.json", "curves.jsonl", "best_config.json", "config.json", "actors.msgpack",
-                 "reduction.png", "sweep.json", "best/config.json", "best/checkpoint.msgpack", "best/eval.json"):
+    for name in sweep.OUTPUTS:
         assert (out / name).exists(), name
     csv_lines = (out / "members.csv").read_text().splitlines()
     assert len(csv_lines) == 5 and csv_lines[0].startswith("member,setting,group,seed,actor_lr,score")
@@ -225,6 +238,7 @@ def test_cli_writes_outputs_and_loadable_best_config(sharded, unsharded):
     _, members, result, _ = unsharded
     best = json.loads((out / "members.json").read_text())[result.best["member"]]
     assert "best member" in stdout and f"best member {best['member']} " in stdout
+    assert checkpoint.load_run(out / "best") == {"seed": best["seed"], "save_buffer": False}
     cfg = checkpoint.load_config(out, TrainConfig())
     assert cfg == members[best["member"]].cfg
     assert json.loads((out / "best_config.json").read_text()) == json.loads((out / "config.json").read_text())
@@ -250,6 +264,7 @@ def _result(red, med, med_steady, l_div=0, lrl_div=0):
 
 
 def test_selection_scores_paired_medians_after_fewest_extra_divergences(tiny_cfg):
+    """Mistakes: scoring by the unpaired reduction, or ranking by score before the extra LRL divergences."""
     res = _result(red=(0.9, 0.9, 0.9), med=(0.1, 0.2, 0.3), med_steady=(0.4, 0.5, None))
     assert sweep.score(res, "mse") == pytest.approx(0.2)  # the paired medians, not the unpaired reduction
     assert sweep.score(res, "steady") is None  # steady medians; an undefined axis leaves the score undefined
@@ -265,6 +280,7 @@ def test_selection_scores_paired_medians_after_fewest_extra_divergences(tiny_cfg
 
 
 def test_reported_winner_numbers_come_from_the_test_stream(unsharded):
+    """Mistake: the winner reported on the validation stream it was chosen on (the numbers would flatter it)."""
     spec, members, result, out = unsharded
     b = result.best
     m = members[b["member"]]
@@ -283,10 +299,60 @@ def test_reported_winner_numbers_come_from_the_test_stream(unsharded):
             assert _close(got["paired"]["reduction_median"][a], ref["paired"]["reduction_median"][a]), a
     # Not the validation numbers the winner was chosen on (other scenarios: even the nominal law L differs).
     val = json.loads((out / "members.json").read_text())[b["member"]]["eval"]
-    assert val["stream"] == "validation" and val == json.loads(json.dumps(result.evals[b["member"]]))
+    assert val["stream"] == "validation" and val == json.loads(files.dumps(result.evals[b["member"]]))
     assert not any(_close(saved["L"]["mse"][a], val["L"]["mse"][a]) for a in AXES)
     sweep_json = json.loads((out / "sweep.json").read_text())
     assert (sweep_json["select_stream"], sweep_json["report_stream"]) == ("validation", "test")
     text = sweep.format_summary(result, members)
-    assert "ranked on the validation stream" in text and sweep.format_paired(ref["paired"]) in text
-    assert sweep.format_paired(val["paired"]) not in text
+    assert "ranked on the validation stream" in text and format_paired(ref["paired"]) in text
+    assert format_paired(val["paired"]) not in text
+
+
+def _strict(text: str):
+    """json.loads that refuses NaN and Infinity (a strict parser)."""
+    def refuse(name):
+        raise ValueError(f"non-finite constant {name}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_every_json_output_is_strict(sharded):
+    """Mistakes: a json.dumps without allow_nan=False (NaN steady metrics of the tiny preset, the spec's
+    tau_max=inf would be written as NaN / Infinity), or a file written around auvjax.files."""
+    code, _, stderr = sharded["wait"]()
+    assert code == 0, stderr
+    out = sharded["out"]
+    names = [p for p in out.rglob("*.json")] + [out / "curves.jsonl"]
+    assert {p.name for p in names} >= {"members.json", "settings.json", "sweep.json", "eval.json", "config.json",
+                                       "run.json", "best_config.json", "curves.jsonl"}
+    for path in names:
+        for line in ([path.read_text()] if path.suffix == ".json" else path.read_text().splitlines()):
+            _strict(line)  # raises on NaN / Infinity
+    spec = _strict((out / "sweep.json").read_text())
+    assert spec["base"]["tau_max"] == ["inf", "inf", "inf"]  # as config.json writes it: readable as a spec again
+    rows = _strict((out / "members.json").read_text())
+    assert any(r["red_median_steady_x"] is None for r in rows)  # the tiny preset has no steady window: null
+    assert not list(out.glob(".*.tmp"))  # no temporary file of an atomic write left behind
+
+
+def test_settings_outputs_and_summary_show_the_confidence_intervals(sharded):
+    """Mistakes: settings.csv/json computed over members instead of settings, a CI over seeds of the wrong
+    setting, or the printed summary dropping the CI and the indistinguishable mark."""
+    code, stdout, stderr = sharded["wait"]()
+    assert code == 0, stderr
+    out = sharded["out"]
+    members = _strict((out / "members.json").read_text())
+    settings = _strict((out / "settings.json").read_text())
+    assert [s["rank"] for s in settings] == [1, 2] and sorted(s["setting"] for s in settings) == [0, 1]
+    for s in settings:
+        scores = [m["score"] for m in members if m["setting"] == s["setting"]]
+        assert s["seeds"] == [0, 1] and s["actor_lr"] == members[s["members"][0]]["actor_lr"]
+        assert _close(s["score_mean"], float(np.mean(scores)))
+        half = 12.706204736174707 * np.std(scores, ddof=1) / np.sqrt(2)  # t(0.975, 1 dof)
+        assert _close(s["score_ci95"], half) and _close(s["score_low"], s["score_mean"] - half)
+        assert all(m["setting_rank"] == s["rank"] for m in members if m["setting"] == s["setting"])
+    csv_rows = (out / "settings.csv").read_text().splitlines()
+    assert len(csv_rows) == 3 and "indistinguishable_from_best" in csv_rows[0].split(",")
+    ranking = _strict((out / "sweep.json").read_text())["ranking"]
+    assert ranking["best_setting"] == settings[0]["setting"] and ranking["stream"] == "validation"
+    assert ("95% CI" in stdout and "cannot be told apart" in stdout
+            and f"[{100 * settings[0]['score_low']:+.1f}, {100 * settings[0]['score_high']:+.1f}]" in stdout)

@@ -1,0 +1,85 @@
+"""The relative observation: the same for any translation and rotation of the whole mission; environments of one
+vmapped batch follow different path families and the trainer runs on them."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from auvjax import closed_loop as cl
+from auvjax import env as envlib
+from auvjax.dynamics import rotate
+from auvjax.references import FAMILIES, ReferenceConfig
+from auvjax.train import preset_config
+from auvjax.trainer import make_trainer
+
+THETA, SHIFT = 2.1, (137.0, -58.0)  # the rigid move of the whole mission: rotation [rad] and translation [m]
+
+
+def _env(observation: str) -> envlib.EnvConfig:
+    ref = ReferenceConfig(reference="mix", families="+".join(FAMILIES), random_path=True)
+    return envlib.EnvConfig(sim=cl.SimConfig(reference=ref, horizon=3.0, dtype="float64"), observation=observation)
+
+
+def _moved(state: envlib.EnvState, sim: cl.SimConfig) -> envlib.EnvState:
+    """The same mission rotated by THETA about the earth origin and translated by SHIFT: path, pose and the error
+    integral move with it, the body-frame velocities stay."""
+    c, s = jnp.cos(THETA), jnp.sin(THETA)
+    shift = jnp.asarray([SHIFT[0], SHIFT[1], THETA])
+    path = state.scen.path
+    origin = rotate(c, s, jnp.append(path.origin, 0.0))[:2] + shift[:2]
+    scen = state.scen.replace(path=path.replace(rotation=path.rotation + THETA, origin=origin))
+    plant = state.loop.plant.replace(eta=rotate(c, s, state.loop.plant.eta) + shift)
+    loop = state.loop.replace(plant=plant, z=rotate(c, s, state.loop.z))
+    return state.replace(scen=scen, loop=loop, meas=cl.measure(sim, scen, loop, jnp.zeros(())))
+
+
+def _observations(observation: str, key):
+    """Observations along 40 steps of one mission and of its moved copy, under the same random actions."""
+    cfg = _env(observation)
+    _, state = envlib.reset(key, cfg)
+    moved = _moved(state, cfg.sim)
+    step = jax.jit(lambda k, s, a: envlib.step(k, s, a, cfg))
+    out = [[envlib.observe(cfg, state.meas)], [envlib.observe(cfg, moved.meas)]]
+    for k in jax.random.split(jax.random.fold_in(key, 1), 40):
+        action = jax.random.uniform(k, (3,), jnp.float64, -0.5, 0.5)
+        for i, s in enumerate((state, moved)):
+            obs, s, *_ = step(k, s, action)
+            out[i].append(obs)
+            state, moved = (s, moved) if i == 0 else (state, s)
+    return np.asarray(out[0]), np.asarray(out[1])
+
+
+def test_relative_observation_is_invariant_to_moving_the_mission():
+    """Fails if an absolute position, heading or the mission time sneaks into the relative observation (e.g. the
+    error in the earth frame instead of the body frame, or eta[:2] / pos_scale appended); the extended observation,
+    which does carry them, must change."""
+    with jax.enable_x64(True):
+        for seed in range(3):
+            key = jax.random.key(seed)
+            a, b = _observations("relative", key)
+            assert a.shape == (41, envlib.obs_dim(_env("relative"))) and np.all(np.isfinite(a))
+            np.testing.assert_allclose(a, b, atol=1e-6)
+            assert np.abs(a[1:] - a[:1]).max() > 1e-2  # the mission moves: the check is not trivially passed
+            e, f = _observations("extended", key)
+            assert np.abs(e - f).max() > 0.1
+
+
+def test_a_vmapped_batch_mixes_families_and_trains():
+    """Fails if every environment of the batch follows one family (a path drawn once for the whole batch) or the
+    trainer cannot step a batch of mixed paths with the relative observation."""
+    cfg = preset_config("tiny")
+    cfg = cfg.replace(env=cfg.env.replace(observation="relative", sim=cfg.env.sim.replace(
+        reference=ReferenceConfig(reference="mix", random_path=True))), num_envs=16)
+    _, states = jax.vmap(envlib.reset, in_axes=(0, None))(jax.random.split(jax.random.key(0), 16), cfg.env)
+    assert len(set(np.asarray(states.scen.path.family).tolist())) >= 3
+    trainer = make_trainer(cfg)
+    ts, metrics = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.key(1), cfg), cfg)
+    assert np.isfinite(float(metrics["reward"])) and ts.obs.shape == (16, 24)
+
+
+@pytest.mark.parametrize("observation", envlib.OBSERVATIONS)
+def test_obs_dim_matches_observe(observation):
+    """Fails if obs_dim and observe disagree (the networks would be built for the wrong input width)."""
+    cfg = _env(observation).replace(sim=cl.SimConfig(reference=ReferenceConfig(reference="mix", random_path=True)))
+    obs, _ = envlib.reset(jax.random.key(0), cfg)
+    assert obs.shape == (envlib.obs_dim(cfg),)

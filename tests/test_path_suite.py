@@ -1,0 +1,80 @@
+"""experiments/path_suite.py: which paths a run saw, and the suite end to end at --tiny size on two tiny runs (one
+trained on the paper's circle, one on drawn mixed paths with the relative observation)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from auvjax.references import ReferenceConfig
+from auvjax.train import preset_config, run
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+
+import path_suite  # noqa: E402
+
+
+def _suite_ref(name: str) -> ReferenceConfig:
+    return ReferenceConfig().replace(**path_suite.SUITE[name][0])
+
+
+def test_seen_follows_families_and_ranges():
+    """Fails if `seen` ignores the ranges (a path faster than trained counted as seen), flips their comparison, or
+    counts a family the run never trained on."""
+    mix = ReferenceConfig(reference="mix", random_path=True)
+    circle = ReferenceConfig()
+    assert path_suite.seen(_suite_ref("circle"), mix) and path_suite.seen(_suite_ref("circle"), circle)
+    assert path_suite.seen(_suite_ref("zigzag"), mix) and path_suite.seen(_suite_ref("line"), mix)
+    for name in ("wide-fast-circle", "fast-line", "spiral", "lawnmower", "wander"):
+        assert not path_suite.seen(_suite_ref(name), mix), name
+    for name in path_suite.SUITE:
+        assert path_suite.seen(_suite_ref(name), circle) == (name == "circle"), name
+    held_out = [n for n in path_suite.SUITE if path_suite.SUITE[n][0]["reference"] not in mix.families.split("+")]
+    assert len(held_out) >= 2  # the issue asks for at least two families never trained on
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory):
+    """Two tiny runs, then the suite on both; returns the JSON and stdout."""
+    out = tmp_path_factory.mktemp("suite")
+    tiny = preset_config("tiny")
+    run(tiny, out / "circle", seed=808, progress=False)
+    mixed = tiny.replace(env=tiny.env.replace(observation="relative", sim=tiny.env.sim.replace(
+        reference=ReferenceConfig(reference="mix", random_path=True))))
+    run(mixed, out / "mixed", seed=809, progress=False)
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "path_suite.py"), "--tiny", "--run",
+                           str(out / "mixed"), "--run", str(out / "circle"), "--stream", "validation", "--out",
+                           str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads((out / "path_suite.json").read_text()), proc.stdout, out
+
+
+def test_suite_json_carries_the_machine_read_names(suite):
+    """Fails if a name the issue makes machine-read is missing or misplaced (paths.<name>.seen, paired.
+    reduction_median per axis, outcomes of L and LRL), or the outcome counts do not cover every scenario."""
+    res, stdout, out = suite
+    assert set(res["paths"]) == set(path_suite.TINY_SUITE)
+    for name, r in res["paths"].items():
+        assert isinstance(r["seen"], bool)
+        assert set(r["paired"]["reduction_median"]) == {"x", "y", "psi"}
+        for c in ("L", "LRL"):
+            assert set(r["outcomes"][c]) == {"tracked", "heading_lost", "diverged"}
+            assert sum(r["outcomes"][c].values()) == res["eval_rollouts"]
+    assert res["paths"]["circle"]["seen"] and not res["paths"]["lawnmower"]["seen"]
+    # the circle-only run is recognised and compared with the headline on the circle's scenarios
+    (versus,) = res["circle_vs_circle_only"]
+    assert versus["against"].endswith("circle") and set(versus["median"]) == {"x", "y", "psi"}
+    assert [r["run"] for r in res["runs"]] == [res["run"], versus["against"]]
+    assert isinstance(res["goal"]["holds"], bool)
+    assert (out / "path_suite.md").read_text().startswith("# Path suite") and "goal" in stdout
+
+
+def test_run_without_checkpoint_is_one_line_and_exit_2(tmp_path):
+    """Fails if a run folder without a checkpoint reaches JAX (a traceback) instead of one line and exit code 2."""
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "path_suite.py"), "--run", str(tmp_path),
+                           "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--run" in lines[0]
