@@ -186,7 +186,8 @@ def sweep_cases() -> list[tuple]:
 
 
 def fault_cases() -> list[tuple]:
-    """A disk that fills up mid-run (a 600 kB tmpfs; only where this process may mount one)."""
+    """A disk that fills up mid-run (a 200 kB tmpfs: the second checkpoint no longer fits beside the first; only where
+    this process may mount one)."""
     return [("faults", TRAIN, [*TINY, "--out", "{disk}/run"], ("disk", None), 1)]
 
 
@@ -196,7 +197,7 @@ CLASSES = {"flags": flag_cases, "output paths": output_cases, "run folders": run
 
 def _mount_small_disk(path: Path) -> bool:
     path.mkdir()
-    return subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(path)],
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(path)],
                           capture_output=True).returncode == 0
 
 

@@ -90,6 +90,7 @@ def test_unusable_output_folders_are_refused_before_training(tmp_path, capsys):
     a_file.write_text("x")
     assert "is a file" in _fails([*ONE_MEMBER, "--out", str(a_file)], capsys)
     assert "is a file" in _fails([*ONE_MEMBER, "--out", str(a_file / "under")], capsys)
+    assert "empty string" in _fails([*ONE_MEMBER, "--out", ""], capsys)  # not the default folder, silently
     if os.geteuid() != 0:  # root writes into read-only folders
         ro = tmp_path / "ro"
         ro.mkdir()

@@ -132,10 +132,12 @@ def main(argv=None) -> int:
     """CLI entry point."""
     argv = sys.argv[1:] if argv is None else list(argv)
     spec, members, _, args = parse(argv)
+    if args.out is not None and not args.out.strip():
+        cli.fail(PROG, "argument --out: expected a folder, got an empty string")
     cli.use_compile_cache(args.compile_cache, PROG)
     mesh = devices.population_mesh(args)  # before any other JAX operation
     lead = jax.process_index() == 0
-    out = Path(args.out or f"runs/sweep-{spec.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = Path(args.out if args.out is not None else f"runs/sweep-{spec.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     try:
         estimate = check_population(members, spec.members_per_program, mesh, args.max_memory_gb)
         refused = None
