@@ -228,6 +228,7 @@ def format_sim_table(report: dict) -> str:
 
 
 def add_sim_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of `bench sim`."""
     p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test, not a measurement")
     p.add_argument("--out", default="runs/bench/sim.json",
                    help="JSON report, checked writable before any work [default: runs/bench/sim.json]")
@@ -245,6 +246,7 @@ def add_sim_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_sim(args: argparse.Namespace) -> int:
+    """`bench sim`: JAX against NumPy simulation throughput over batch sizes (and devices); writes the report."""
     prog = "python -m auvjax.bench sim"
     plan = dict(SIM_QUICK if args.quick else SIM_FULL)
     for name, value in (("jax_n", args.jax_n), ("numpy_n", args.numpy_n), ("jax_steps", args.steps),

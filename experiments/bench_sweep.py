@@ -116,6 +116,7 @@ def worker(args) -> int:
 
 
 def main(argv=None) -> int:
+    """Measure population training at each size, write the report and print the table."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=_ints, default=[1, 4, 16, 64], help="population sizes [default: 1,4,16,64]")
     p.add_argument("--episodes", type=int, default=50, help="training episodes per member [default: 50]")

@@ -29,6 +29,7 @@ class Model:
 
     @classmethod
     def nominal(cls, dtype=np.float32) -> "Model":
+        """The paper's nominal model as (3, 1) columns."""
         col = lambda v: np.asarray(v, dtype)[:, None]
         return cls(col(PAPER_MASS), col(PAPER_DAMP_LIN), col(PAPER_DAMP_QUAD))
 
