@@ -41,7 +41,8 @@ def save(directory: Path, state, cfg, include_buffer: bool = True, seed: int | N
     Every file goes through a temporary file, fsync and rename (`auvjax.files`): a crash at any moment leaves the
     previous complete checkpoint or the new one. `config.json` is rewritten only when its content changes.
     """
-    directory = files.ensure_dir(directory)
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)  # callers prove --out writable up front (files.ensure_dir)
     config_text = files.dumps(config_to_dict(cfg)) + "\n"
     config_path = directory / CONFIG
     if not config_path.exists() or config_path.read_text(errors="replace") != config_text:

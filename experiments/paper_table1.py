@@ -548,8 +548,7 @@ def main(argv=None) -> int:
     print(f"trained in {train_s:.1f} s", file=sys.stderr, flush=True)
     ckpt = f"paper_seed{seeds[0]}"
     with cli.writing(PROG, "--out", out):
-        checkpoint.save(out / ckpt, jax.tree.map(lambda x: x[0], state), cfg, include_buffer=False)
-        files.write_json(out / ckpt / "run.json", {"seed": seeds[0], "save_buffer": False})
+        checkpoint.save(out / ckpt, jax.tree.map(lambda x: x[0], state), cfg, include_buffer=False, seed=seeds[0])
     actor = [jax.tree.map(lambda x, i=i: x[i], state.agent.actor_params) for i in range(len(seeds))]
     del state
 
