@@ -35,16 +35,21 @@ class Actor(nn.Module):
 
 
 class QNetwork(nn.Module):
-    """One state-action value MLP on concat(obs, action), returning Q of shape (...,)."""
+    """One state-action value MLP on concat(obs, action), returning Q of shape (...,); with `layer_norm` each hidden
+    layer is Dense -> LayerNorm -> relu (the normalised critic of e.g. Ball et al. 2023, RLPD)."""
 
     hidden: Sequence[int]
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         """Q(obs, action) with the trailing unit axis squeezed away."""
         x = jnp.concatenate([obs, action], axis=-1)
         for i, width in enumerate(self.hidden):
-            x = nn.relu(nn.Dense(width, name=f"hidden_{i}")(x))
+            x = nn.Dense(width, name=f"hidden_{i}")(x)
+            if self.layer_norm:
+                x = nn.LayerNorm(name=f"norm_{i}")(x)
+            x = nn.relu(x)
         return nn.Dense(1, name="out")(x)[..., 0]
 
 
@@ -56,6 +61,7 @@ class DoubleCritic(nn.Module):
     """
 
     hidden: Sequence[int]
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -68,5 +74,5 @@ class DoubleCritic(nn.Module):
             out_axes=0,
             axis_size=2,
         )
-        q = ensemble(self.hidden, name="ensemble")(obs, action)
+        q = ensemble(self.hidden, self.layer_norm, name="ensemble")(obs, action)
         return q[0], q[1]

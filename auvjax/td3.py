@@ -13,7 +13,7 @@ from flax import struct
 
 from auvjax.buffer import Transition
 from auvjax.config import field
-from auvjax.networks import Actor, DoubleCritic
+from auvjax.networks import Actor, DoubleCritic, QNetwork
 
 
 @struct.dataclass
@@ -37,6 +37,13 @@ class TD3Config:
                                  "(s' the stored next observation) to the actor loss; 0 disables", low=0.0, high=1e6)
     caps_spatial: float = field(0.0, "CAPS spatial smoothness weight: adds lambda_S mean |pi(s) - pi(s + sigma "
                                 "eps)|^2, eps ~ N(0, I), to the actor loss; 0 disables", low=0.0, high=1e6)
+    actor_q: str = field("q1", "critic the actor ascends: q1 (TD3 as published) or min (min(Q1, Q2), as sbx does)",
+                         static=True, choices=("q1", "min"))
+    target_update: str = field("delayed", "when the targets move: delayed (TD3 as published: both targets on every "
+                               "policy_delay-th step, with the actor) or critic-every-step (the target critic after "
+                               "every critic step, the target actor with the actor)", static=True,
+                               choices=("delayed", "critic-every-step"))
+    critic_layer_norm: bool = field(False, "LayerNorm after each hidden layer of both critics", static=True)
     caps_sigma: float = field(0.05, "CAPS spatial perturbation std, in (normalised) observation units", low=0.0,
                               high=1e3)
 
@@ -66,7 +73,7 @@ def _actor(config: TD3Config, actor_params) -> Actor:
 
 def _critic(config: TD3Config) -> DoubleCritic:
     """The twin critic module for `config`."""
-    return DoubleCritic(config.critic_hidden)
+    return DoubleCritic(config.critic_hidden, config.critic_layer_norm)
 
 
 def td3_init(key: jax.Array, config: TD3Config, obs_dim: int, act_dim: int) -> TD3State:
@@ -137,24 +144,38 @@ def keep_if(ok: jax.Array, new, old):
     return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
 
 
-def caps_penalty(config: TD3Config, actor_apply, obs, next_obs, key) -> jax.Array:
-    """CAPS (Mysore et al. 2021) smoothness terms of the actor loss: caps_temporal * mean |pi(s) - pi(s')|^2 +
-    caps_spatial * mean |pi(s) - pi(s + caps_sigma * eps)|^2 with eps ~ N(0, I) drawn from `key`."""
-    a = actor_apply(obs)
-    temporal = jnp.mean(jnp.sum((a - actor_apply(next_obs)) ** 2, axis=-1))
+def caps_actions(config: TD3Config, actor_apply, obs, next_obs, key) -> tuple[jax.Array, jax.Array]:
+    """(pi(s), the CAPS penalty) from ONE actor pass over s, s' and s + caps_sigma * eps stacked (eps ~ N(0, I)
+    from `key`): the penalty is caps_temporal * mean |pi(s) - pi(s')|^2 + caps_spatial * mean |pi(s) -
+    pi(s + caps_sigma * eps)|^2 (CAPS, Mysore et al. 2021)."""
     eps = jax.random.normal(key, obs.shape, obs.dtype)
-    spatial = jnp.mean(jnp.sum((a - actor_apply(obs + config.caps_sigma * eps)) ** 2, axis=-1))
-    return config.caps_temporal * temporal + config.caps_spatial * spatial
+    a, a_next, a_perturbed = jnp.split(actor_apply(jnp.concatenate([obs, next_obs, obs + config.caps_sigma * eps])),
+                                       3)
+    temporal = jnp.mean(jnp.sum((a - a_next) ** 2, axis=-1))
+    spatial = jnp.mean(jnp.sum((a - a_perturbed) ** 2, axis=-1))
+    return a, config.caps_temporal * temporal + config.caps_spatial * spatial
+
+
+def caps_penalty(config: TD3Config, actor_apply, obs, next_obs, key) -> jax.Array:
+    """The CAPS smoothness terms of the actor loss alone (`caps_actions`)."""
+    return caps_actions(config, actor_apply, obs, next_obs, key)[1]
+
+
+def q1_apply(config: TD3Config, critic_params, obs, action) -> jax.Array:
+    """Q1 alone from the twin critic's parameters (index 0 of the ensemble axis): half the work of both."""
+    q1_params = {"params": jax.tree.map(lambda p: p[0], critic_params["params"]["ensemble"])}
+    return QNetwork(config.critic_hidden, config.critic_layer_norm).apply(q1_params, obs, action)
 
 
 def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Config) -> tuple[TD3State, dict]:
     """One TD3 step: a twin-critic update, then every `policy_delay`-th step the actor and all target updates.
 
     Critic target y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', smoothed a'); loss = MSE(Q1, y) + MSE(Q2, y).
-    When (step + 1) % policy_delay == 0 (a `lax.cond`), the actor takes a step on -mean Q1(s, pi(s)) (plus the CAPS
-    smoothness terms, `caps_penalty`, with the key folded with 1) using the just-updated critic, and the target
-    actor and target twin critic are soft-updated; otherwise actor params, actor optimiser state and targets are
-    returned unchanged bit for bit.
+    When (step + 1) % policy_delay == 0 (a `lax.cond`), the actor takes a step on -mean Q(s, pi(s)) with Q = Q1 or
+    min(Q1, Q2) (`actor_q`; plus the CAPS smoothness terms, `caps_penalty`, with the key folded with 1) using the
+    just-updated critic, and the target actor and target twin critic are soft-updated; otherwise actor params,
+    actor optimiser state and targets are returned unchanged bit for bit. With `target_update` critic-every-step the
+    target critic is soft-updated after every critic step instead (the target actor still moves with the actor).
 
     A critic or actor step whose loss or gradient is not finite is skipped (`keep_if`): its parameters and
     optimiser state stay as they were, so one NaN batch cannot poison the networks.
@@ -183,19 +204,25 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
                                                           critic_opt_state),
                                               (state.critic_params, state.critic_opt_state))
     step = state.step + 1
+    every_step = config.target_update == "critic-every-step"
+    critic_target = soft_update(state.target_critic_params, critic_params, config.xi) if every_step \
+        else state.target_critic_params
 
     def actor_and_targets(_):
         actor = _actor(config, state.actor_params)
 
         def actor_loss_fn(params):
             apply = lambda obs: actor.apply(params, obs)
-            q1, _ = critic.apply(critic_params, batch.obs, apply(batch.obs))
-            # only computed when a CAPS weight is on (a real branch for one config; a select in a vmapped sweep)
-            penalty = jax.lax.cond((config.caps_temporal > 0) | (config.caps_spatial > 0),
-                                   lambda: caps_penalty(config, apply, batch.obs, batch.next_obs,
-                                                        jax.random.fold_in(key, 1)).astype(q1.dtype),
-                                   lambda: jnp.zeros((), q1.dtype))
-            return -jnp.mean(q1) + penalty
+            # the CAPS passes only when a CAPS weight is on (a real branch for one config; a select in a sweep)
+            a, penalty = jax.lax.cond((config.caps_temporal > 0) | (config.caps_spatial > 0),
+                                      lambda: caps_actions(config, apply, batch.obs, batch.next_obs,
+                                                           jax.random.fold_in(key, 1)),
+                                      lambda: (apply(batch.obs), jnp.zeros((), batch.obs.dtype)))
+            if config.actor_q == "q1":
+                q = q1_apply(config, critic_params, batch.obs, a)
+            else:
+                q = jnp.minimum(*critic.apply(critic_params, batch.obs, a))
+            return -jnp.mean(q) + penalty.astype(q.dtype)
 
         actor_loss, a_grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
         actor_ok = all_finite(actor_loss, a_grads)
@@ -208,7 +235,7 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
             actor_params,
             actor_opt_state,
             soft_update(state.target_actor_params, actor_params, config.xi),
-            soft_update(state.target_critic_params, critic_params, config.xi),
+            critic_target if every_step else soft_update(state.target_critic_params, critic_params, config.xi),
             actor_loss.astype(critic_loss.dtype),
             (~actor_ok).astype(critic_loss.dtype),
         )
@@ -218,7 +245,7 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
             state.actor_params,
             state.actor_opt_state,
             state.target_actor_params,
-            state.target_critic_params,
+            critic_target,
             jnp.zeros((), critic_loss.dtype),
             jnp.zeros((), critic_loss.dtype),
         )

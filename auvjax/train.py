@@ -32,9 +32,11 @@ PRESETS: dict[str, dict] = {
     # Global-norm gradient clipping at 1 keeps the paper's high actor learning rate from wrecking some seeds.
     # CAPS smoothness terms (temporal and spatial, weight 0.1 each) in the actor loss, chosen on validation by
     # experiments/smoothness.py (README), keep the compensator from chattering between its limits.
-    "paper": {"observation": "extended", "gamma": 0.95, "actor_hidden": (64, 64), "critic_hidden": (64, 64),
-              "updates_per_step": 2, "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0, "caps_temporal": 0.1,
-              "caps_spatial": 0.1},
+    # TD3's published minibatch (256) and target rate (xi 0.005): the preset of the Table 1, smoothness and
+    # robustness studies, which use it, so their results stay regenerable.
+    "paper-td3": {"observation": "extended", "gamma": 0.95, "actor_hidden": (64, 64), "critic_hidden": (64, 64),
+                  "updates_per_step": 2, "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0,
+                  "caps_temporal": 0.1, "caps_spatial": 0.1},
     # The same with the paper's literal state {x_d, y_d, psi_d, x, y, psi, u, v, r} as the observation.
     "paper-state": {"gamma": 0.95, "actor_hidden": (64, 64), "critic_hidden": (64, 64), "updates_per_step": 2,
                     "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1},
@@ -48,8 +50,12 @@ PRESETS: dict[str, dict] = {
              "batch_size": 16, "warmup_steps": 5, "num_chunks": 2, "buffer_size": 1000, "eval_rollouts": 4,
              "eval_horizon": 2.0},
 }
+# The default: paper-td3 with minibatches of 128 and target rate xi 0.02, chosen on validation by
+# experiments/sample_efficiency.py (README, sample efficiency): the paper's reductions in fewer vector steps, each
+# cheaper.
+PRESETS["paper"] = {**PRESETS["paper-td3"], "batch_size": 128, "xi": 0.02}
 # The paper preset in the realistic scenario: sensor noise, thrust limits and lag, a current (auvjax/scenarios.py).
-PRESETS["realistic"] = {**PRESETS["paper"], **SCENARIOS["realistic"]}
+PRESETS["realistic"] = {**PRESETS["paper-td3"], **SCENARIOS["realistic"]}
 DEFAULT_PRESET = "paper"
 METRICS = "metrics.jsonl"
 EVAL = "eval.json"

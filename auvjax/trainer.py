@@ -34,6 +34,9 @@ class TrainConfig:
     warmup_steps: int = field(200, "vector steps with the nominal law plus exploration noise only, before updates",
                               static=True, low=0, high=10**8)
     updates_per_step: int = field(1, "TD3 updates per vector step", static=True, low=1, high=1000)
+    reset_diverged: bool = field(False, "reset a diverged environment at once with a fresh scenario (as SB3-style "
+                                 "vector environments do) instead of freezing it until the common reset",
+                                 static=True)
     buffer_size: int = field(200_000, "replay buffer capacity (transitions)", static=True, low=1, high=10**9)
     num_chunks: int = field(10, "chunks (one jitted scan each) between progress reports and checkpoints; "
                             "must divide the total vector steps", static=True, low=1, high=10**6)
@@ -137,11 +140,23 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     v_step = jax.vmap(envlib.step, in_axes=(0, 0, 0, None))
 
     def init(key, c: TrainConfig) -> TrainState:
+        # The first vector step resets every environment (each episode starts with a reset), so the environments
+        # are only shaped here, as zeros: drawing them would be thrown away, and would double the reset's compile.
         k_agent, k_env, k_run = jax.random.split(key, 3)
-        obs, env_state = v_reset(jax.random.split(k_env, n_envs), c.env)
+        shapes = jax.eval_shape(v_reset, jax.random.split(k_env, n_envs), c.env)
+        obs, env_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
         buf = buffer_init(cfg.buffer_size, obs_dim, ACT_DIM, obs.dtype)
         return TrainState(td3_init(k_agent, c.td3, obs_dim, ACT_DIM), buf, env_state, obs,
                           jnp.zeros(n_envs, obs.dtype), k_run, jnp.zeros((), jnp.int32))
+
+    def reset_where(mask, obs, env_state, key, c_env):
+        """Environments where `mask` holds replaced by fresh ones (a `lax.cond`: no reset work when none is set)."""
+        def fresh():
+            new_obs, new_state = v_reset(jax.random.split(key, n_envs), c_env)
+            pick = lambda n, o: jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o)
+            return pick(new_obs, obs), jax.tree.map(pick, new_state, env_state)
+
+        return jax.lax.cond(jnp.any(mask), fresh, lambda: (obs, env_state))
 
     def updates(agent: TD3State, buf: ReplayBuffer, key, c: TD3Config):
         def one(carry, k):
@@ -175,12 +190,15 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         finite = lambda x: jnp.all(jnp.isfinite(x), axis=-1)
         valid = info["valid"] & finite(obs) & finite(action) & finite(next_obs) & jnp.isfinite(reward)
         buf = buffer_add(ts.buffer, obs, action, reward, next_obs, terminated.astype(obs.dtype), valid)
-        agent, (c_loss, a_loss, q, skipped, a_steps) = jax.lax.cond(ts.step >= warmup, updates, no_updates, ts.agent, buf,
-                                                           k_upd, c.td3)
+        agent, (c_loss, a_loss, q, skipped, a_steps) = jax.lax.cond(ts.step >= warmup, updates, no_updates, ts.agent,
+                                                                    buf, k_upd, c.td3)
+        if cfg.reset_diverged:  # the stored transition keeps its own next_obs; the next step starts afresh
+            next_obs, env_state = reset_where(env_state.loop.diverged, next_obs, env_state,
+                                              jax.random.fold_in(k_reset, 1), c.env)
         vf = valid.astype(jnp.float32)
         f32 = lambda x: x.astype(jnp.float32)  # the chunk statistics stay float32 whatever the simulation dtype
         ep_return = ep_return + jnp.where(valid, reward, 0.0)
-        done = truncated[0]
+        done = (ts.step + 1) % ep_steps == 0
         stats = Stats(
             reward=stats.reward + f32(jnp.sum(jnp.where(valid, reward, 0.0))),
             sq_err=stats.sq_err + f32(jnp.sum(jnp.where(valid[:, None], info["sq_err"], 0.0), axis=0)),

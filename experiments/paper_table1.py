@@ -95,8 +95,9 @@ def parse_seeds(p: argparse.ArgumentParser, text: str) -> list[int]:
 
 
 def experiment_config(tiny: bool) -> TrainConfig:
-    """The `paper` preset (or `tiny`, whose 2 s evaluation horizon gets a steady window from 1 s)."""
-    cfg = preset_config("tiny" if tiny else "paper")
+    """The `paper-td3` preset (or `tiny`, whose 2 s evaluation horizon gets a steady window from 1 s): the preset these
+    studies were run with, before the sample-efficiency defaults (README)."""
+    cfg = preset_config("tiny" if tiny else "paper-td3")
     if tiny:
         cfg = cfg.replace(env=cfg.env.replace(sim=cfg.env.sim.replace(steady_t0=0.5 * cfg.eval_horizon)))
     return cfg
@@ -605,7 +606,7 @@ def main(argv=None) -> int:
             lrl_ps[m][a] = {"mean": mean, "ci95": ci, "per_seed": vals}  # None where undefined, seeds line up
     beats = {m: {a: red["LRL"][m][a] is not None and red["LRL"][m][a] > PAPER_REDUCTION[a] for a in AXES}
              for m in ("mse", "mse_steady")}
-    res = {"preset": "tiny" if args.tiny else "paper", "command": command_line(), "backend": jax.default_backend(),
+    res = {"preset": "tiny" if args.tiny else "paper-td3", "command": command_line(), "backend": jax.default_backend(),
            "seeds": seeds, "streams": {"train": "train", "select": "validation", "report": "test"},
            "eval_rollouts": args.eval_rollouts, "settings": open_settings(cfg),
            "config": config.config_to_dict(cfg), "rows": rows, "labels": labels,

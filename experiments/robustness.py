@@ -291,7 +291,7 @@ def load_or_train(args) -> tuple[Path, object, int]:
         return run_dir, load_policy(run_dir), 0 if seed is None else seed
     from auvjax.train import preset_config, run
 
-    cfg = preset_config("tiny" if args.tiny else "paper")
+    cfg = preset_config("tiny" if args.tiny else "paper-td3")
     if args.tiny:  # a steady window inside the tiny 2 s evaluation horizon
         cfg = cfg.replace(env=cfg.env.replace(sim=cfg.env.sim.replace(steady_t0=0.5 * cfg.eval_horizon)))
     seed = args.seed or 0

@@ -96,7 +96,7 @@ def main(argv=None) -> int:
         cfg = fields.apply(base, values)
         for seed in args.seeds:
             members.append(sweep.Member(len(members), i, 0, seed, {"method": method, "weight": weight}, cfg))
-    spec = sweep.SweepSpec(preset="tiny" if args.tiny else "paper", seeds=tuple(args.seeds))
+    spec = sweep.SweepSpec(preset="tiny" if args.tiny else "paper-td3", seeds=tuple(args.seeds))
     print(f"training {len(members)} members ({len(grid)} settings x {len(args.seeds)} seeds) on "
           f"{len(jax.devices())} device(s)", file=sys.stderr, flush=True)
     result = sweep.run_sweep(spec, members, progress=True, plot=False)

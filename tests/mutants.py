@@ -4,7 +4,7 @@
 
 Copies the repository (without .venv, runs, .git) to a temporary folder, applies one mutation at a time, runs
 the test that exists to catch it (with the copy first on PYTHONPATH) and prints CAUGHT or MISSED. Not collected by
-pytest (it runs the suite 17 times); run it after changing a test or the code a mutation names.
+pytest (it runs one test per mutation); run it after changing a test or the code a mutation names.
 """
 import os
 import shutil
@@ -17,17 +17,29 @@ SRC = Path(__file__).resolve().parents[1]
 # (file, original text, mutated text, the mistake, the test that must fail)
 MUT = [
     ('auvjax/td3.py',
-     'q1, _ = critic.apply(critic_params, batch.obs, apply(batch.obs))',
-     '_, q1 = critic.apply(critic_params, batch.obs, apply(batch.obs))',
-     'actor loss on Q2', 'tests/test_td3.py::test_actor_gradient_is_that_of_q1_of_the_updated_critic'),
+     'q1_params = {"params": jax.tree.map(lambda p: p[0], critic_params["params"]["ensemble"])}',
+     'q1_params = {"params": jax.tree.map(lambda p: p[1], critic_params["params"]["ensemble"])}',
+     'actor loss on Q2', 'tests/test_td3.py::test_actor_gradient_is_that_of_the_chosen_q_of_the_updated_critic'),
     ('auvjax/td3.py',
-     'q1, _ = critic.apply(critic_params, batch.obs, apply(batch.obs))',
-     'q1 = jnp.minimum(*critic.apply(critic_params, batch.obs, apply(batch.obs)))',
-     'actor loss on min(Q1,Q2)', 'tests/test_td3.py::test_actor_gradient_is_that_of_q1_of_the_updated_critic'),
+     'if config.actor_q == "q1":',
+     'if config.actor_q == "nope":',
+     'actor loss on min(Q1,Q2) where Q1 was asked', 'tests/test_td3.py::test_actor_gradient_is_that_of_the_chosen_q_of_the_updated_critic'),
     ('auvjax/td3.py',
-     'q1, _ = critic.apply(critic_params, batch.obs, apply(batch.obs))',
-     'q1, _ = critic.apply(state.critic_params, batch.obs, apply(batch.obs))',
-     'actor loss on the pre-update critic', 'tests/test_td3.py::test_actor_gradient_is_that_of_q1_of_the_updated_critic'),
+     'q = jnp.minimum(*critic.apply(critic_params, batch.obs, a))',
+     'q = q1_apply(config, critic_params, batch.obs, a)',
+     'actor_q min ignored', 'tests/test_td3.py::test_actor_gradient_is_that_of_the_chosen_q_of_the_updated_critic'),
+    ('auvjax/td3.py',
+     'q = q1_apply(config, critic_params, batch.obs, a)',
+     'q = q1_apply(config, state.critic_params, batch.obs, a)',
+     'actor loss on the pre-update critic', 'tests/test_td3.py::test_actor_gradient_is_that_of_the_chosen_q_of_the_updated_critic'),
+    ('auvjax/td3.py',
+     'every_step = config.target_update == "critic-every-step"',
+     'every_step = False',
+     'target_update critic-every-step ignored', 'tests/test_td3.py::test_critic_target_every_step'),
+    ('auvjax/trainer.py',
+     'reset_where(env_state.loop.diverged,',
+     'reset_where(env_state.loop.diverged & False,',
+     'reset_diverged resets nothing', 'tests/test_train.py::test_reset_diverged_replaces_a_diverged_environment_at_once'),
     ('auvjax/td3.py',
      'keep_if(critic_ok,',
      'keep_if(True,',

@@ -281,34 +281,66 @@ def test_learns_contextual_bandit_optimum():
     assert loss[-200:].mean() < 0.01
 
 
-@pytest.mark.parametrize("critic_lr", [0.05])
-def test_actor_gradient_is_that_of_q1_of_the_updated_critic(critic_lr):
-    """The actor's gradient is exactly d/dtheta -mean Q1(s, pi(s)) under the critic of this very step.
+PICKS = {"q1": lambda q1, q2: q1, "q2": lambda q1, q2: q2, "min": jnp.minimum}
+
+
+@pytest.mark.parametrize("actor_q", ["q1", "min"])
+def test_actor_gradient_is_that_of_the_chosen_q_of_the_updated_critic(actor_q):
+    """The actor's gradient is exactly d/dtheta -mean Q(s, pi(s)) under the critic of this very step, with Q = Q1
+    (TD3 as published) or min(Q1, Q2) (`actor_q`).
 
     Adam's first moment after one step from zero is (1 - b1) * g, so the optimiser state exposes g itself. Catches
-    an actor loss on Q2, on min(Q1, Q2), or on the critic from before this step's update (critic_lr is large so
-    the two critics differ clearly).
+    an actor loss on the wrong critic (Q2, or Q1 where min was asked and the other way round), or on the critic
+    from before this step's update (critic_lr is large so the two critics differ clearly).
     """
-    cfg = SMALL.replace(policy_delay=1, critic_lr=critic_lr)
+    cfg = SMALL.replace(policy_delay=1, critic_lr=0.05, actor_q=actor_q)
     st = td3_init(jax.random.key(4), cfg, OBS, ACT)
     batch = _batch(7)
     new, _ = update(st, batch, jax.random.key(5), cfg)
 
     def loss(params, critic_params, pick):
         q1, q2 = DoubleCritic(cfg.critic_hidden).apply(critic_params, batch.obs, policy_apply(cfg, params, batch.obs))
-        return -jnp.mean(pick(q1, q2))
+        return -jnp.mean(PICKS[pick](q1, q2))
 
     grad = jax.jit(jax.grad(loss), static_argnums=2)
     mu = new.actor_opt_state.inner_state[0].mu
-    expected = grad(st.actor_params, new.critic_params, lambda q1, q2: q1)
+    expected = grad(st.actor_params, new.critic_params, actor_q)
     for m, g in zip(_np(mu), _np(expected)):
         np.testing.assert_allclose(m, 0.1 * g, rtol=2e-4, atol=1e-9)
-    wrong = {"Q2": (new.critic_params, lambda q1, q2: q2), "min": (new.critic_params, jnp.minimum),
-             "pre-update critic": (st.critic_params, lambda q1, q2: q1)}
+    wrong = {name: (new.critic_params, name) for name in PICKS if name != actor_q}
+    wrong["pre-update critic"] = (st.critic_params, actor_q)
     for name, (critic_params, pick) in wrong.items():
         other = grad(st.actor_params, critic_params, pick)
         gap = max(np.max(np.abs(0.1 * o - m)) / (np.max(np.abs(m)) + 1e-12) for m, o in zip(_np(mu), _np(other)))
         assert gap > 1e-2, name
+
+
+def test_critic_target_every_step():
+    """With target_update critic-every-step the target critic follows the soft rule after every critic step, the
+    target actor only with the actor. Catches the flag ignored (target critic still on the delay) or the target
+    actor moved on critic-only steps."""
+    cfg = SMALL.replace(policy_delay=2, target_update="critic-every-step")
+    st = init(jax.random.key(0), SMALL, OBS, ACT)
+    for i in range(2):
+        new, _ = update(st, _batch(i), jax.random.key(100 + i), cfg)
+        for x, t, o in zip(_np(new.target_critic_params), _np(st.target_critic_params), _np(new.critic_params)):
+            np.testing.assert_allclose(x, cfg.xi * o + (1 - cfg.xi) * t, rtol=1e-6, atol=1e-8)
+        assert _differs_everywhere(new.target_critic_params, st.target_critic_params)
+        assert _same(new.target_actor_params, st.target_actor_params) == (i == 0)
+        st = new
+
+
+def test_critic_layer_norm():
+    """critic_layer_norm puts a LayerNorm (one scale and bias per unit and critic) after every hidden layer of both
+    critics, and an update with it stays finite. Catches the flag not reaching the critic."""
+    cfg = SMALL.replace(critic_layer_norm=True)
+    st = init(jax.random.key(0), cfg, OBS, ACT)
+    names = set(st.critic_params["params"]["ensemble"])
+    assert {"norm_0", "norm_1"} <= names and "norm_0" not in init(jax.random.key(0), SMALL, OBS, ACT).critic_params[
+        "params"]["ensemble"]
+    assert st.critic_params["params"]["ensemble"]["norm_0"]["scale"].shape == (2, 32)
+    new, m = update(st, _batch(0), jax.random.key(1), cfg)
+    assert np.isfinite(float(m["critic_loss"])) and _differs_everywhere(new.critic_params, st.critic_params)
 
 
 def test_non_finite_updates_never_reach_the_parameters():

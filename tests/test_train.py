@@ -203,6 +203,30 @@ def test_stored_terminals_rewards_and_validity(tiny_cfg, jitted):
     assert len(rows["reward"]) < tiny_cfg.total_steps * tiny_cfg.num_envs
 
 
+def test_reset_diverged_replaces_a_diverged_environment_at_once(tiny_cfg, jitted):
+    """With reset_diverged a diverged environment starts a fresh scenario on the next step: every vector step then
+    stores one valid transition per environment and more rollouts diverge (the fresh ones can diverge again);
+    without it a diverged environment stays frozen and stores nothing until the common reset. Catches the reset
+    not applied (or applied to the wrong environments: a tracked one would be cut short and its next transition
+    would not continue its last one)."""
+    diverging = tiny_cfg.replace(env=tiny_cfg.env.replace(sim=tiny_cfg.env.sim.replace(err_max=0.7)))
+    frozen_state, frozen = jitted[2](jax.random.key(0), diverging)
+    tr = make_trainer(diverging.replace(reset_diverged=True))
+    state, metrics = jax.jit(tr.train)(jax.random.key(0), diverging.replace(reset_diverged=True))
+    rows = _stored(state)
+    assert len(rows["reward"]) == tiny_cfg.total_steps * tiny_cfg.num_envs > len(_stored(frozen_state)["reward"])
+    assert int(np.sum(rows["terminal"])) == int(np.sum(metrics["diverged"])) > int(np.sum(frozen["diverged"]))
+    # within an environment's slot, a transition continues the last one unless that one terminated (a reset)
+    n = tiny_cfg.num_envs
+    obs, nxt, term = rows["obs"].reshape(-1, n, rows["obs"].shape[-1]), rows["next_obs"].reshape(-1, n, rows[
+        "obs"].shape[-1]), rows["terminal"].reshape(-1, n)
+    ep = tiny_cfg.env.episode_steps
+    cont = np.all(obs[1:] == nxt[:-1], axis=-1)
+    boundary = (np.arange(1, len(obs)) % ep == 0)[:, None]
+    assert np.all(cont | boundary | (term[:-1] == 1))
+    assert not np.any(cont[term[:-1] == 1])
+
+
 def test_exploration_noise_on_the_policy_and_in_warmup(tiny_cfg, jitted):
     """With the actor frozen (actor_lr 0), stored actions are the policy plus N(0, expl_noise^2) after warm-up and
     the noise alone during it. Catches exploration turned off (the deterministic policy stored)."""

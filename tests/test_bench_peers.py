@@ -1,0 +1,258 @@
+"""experiments/bench_peers.py without training: the hyperparameter mapping, the adapter's logic, the pairing of the
+two libraries, the time-to-quality merge and the one-line errors. None of it needs sbx; the two tests that do are
+skipped without the `peers` extra. Each test names the one-line mistake it is there to catch."""
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from auvjax.metrics import PER_AXIS, SCALARS
+from auvjax.outcomes import DIVERGED, TRACKED
+from auvjax.streams import stream_key
+from auvjax.train import PRESETS, preset_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("bench_peers", ROOT / "experiments" / "bench_peers.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("bench_peers", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+bp = _load()
+
+
+def test_hyperparameters_follow_the_preset(monkeypatch):
+    # catches a hard-coded value (gamma 0.95, batch 256, widths 64x64), the two learning rates swapped, and
+    # learning_starts or the budget counted in vector steps instead of transitions (no x num_envs)
+    for name, value in (("gamma", 0.9), ("batch_size", 128), ("actor_hidden", (32, 16)), ("warmup_steps", 100),
+                        ("xi", 0.01), ("updates_per_step", 3)):
+        monkeypatch.setitem(PRESETS["paper"], name, value)
+    cfg = bp.bench_config(episodes=3)
+    td3 = cfg.td3
+    hp = bp.sbx_hyperparameters(cfg)
+    k = hp["td3_kwargs"]
+    assert (k["gamma"], k["batch_size"], k["tau"], k["gradient_steps"]) == (0.9, 128, 0.01, 3)
+    assert hp["policy_kwargs"]["net_arch"] == {"pi": [32, 16], "qf": list(td3.critic_hidden)}
+    assert k["learning_rate"] == td3.actor_lr and k["qf_learning_rate"] == td3.critic_lr != td3.actor_lr
+    assert k["learning_starts"] == 100 * cfg.num_envs
+    assert (k["policy_delay"], k["target_policy_noise"], k["target_noise_clip"], k["buffer_size"]) == \
+        (td3.policy_delay, td3.policy_noise, td3.noise_clip, cfg.buffer_size)
+    assert hp["action_noise"]["sigma"] == [td3.expl_noise] * 3
+    assert hp["total_timesteps"] == 3 * cfg.env.episode_steps * cfg.num_envs
+    assert hp["chunk_timesteps"] * bp.NUM_CHECKPOINTS == hp["total_timesteps"]
+    assert hp["not_in_sbx"] == {"caps_temporal": td3.caps_temporal, "caps_spatial": td3.caps_spatial,
+                                "caps_sigma": td3.caps_sigma}
+
+
+def test_budget_and_grad_clip_defaults():
+    # catches --episodes ignored or the preset's episodes not the default, chunks not NUM_CHECKPOINTS, and
+    # --sbx-no-grad-clip not turning the clip off
+    preset = preset_config("paper")
+    assert bp.bench_config().episodes == preset.episodes and bp.bench_config(2).episodes == 2
+    assert bp.bench_config().num_chunks == bp.NUM_CHECKPOINTS == 20
+    assert bp.sbx_hyperparameters(preset)["grad_clip_global_norm"] == preset.td3.max_grad_norm > 0
+    assert bp.sbx_hyperparameters(preset, grad_clip=False)["grad_clip_global_norm"] is None
+
+
+def test_differences_follow_the_config():
+    # catches the differences printed from the static table whatever the config (a preset without the clip or
+    # CAPS would still be reported as using them)
+    cfg = bp.bench_config()
+    assert [t for t, _, _ in bp.differences(cfg)] == [t for t, _, _ in bp.DIFFERENCES]
+    plain = cfg.replace(td3=cfg.td3.replace(max_grad_norm=0.0, caps_temporal=0.0, caps_spatial=0.0))
+    rows = {t: a for t, a, _ in bp.differences(plain)}
+    assert rows["gradient clip"].startswith("none") and rows["CAPS smoothness terms"].startswith("off")
+    assert {t: a for t, a, _ in bp.differences(cfg)}["gradient clip"] == dict(
+        (t, a) for t, a, _ in bp.DIFFERENCES)["gradient clip"]
+
+
+def test_step_infos_marks_only_time_limits_as_truncations():
+    # catches TimeLimit.truncated = truncated (a divergence at the time limit would then bootstrap) and
+    # done = truncated or done = terminated alone
+    terminated = np.array([True, False, True, False])
+    truncated = np.array([False, True, True, False])
+    obs = np.arange(8.0).reshape(4, 2)
+    dones, infos = bp.step_infos(terminated, truncated, obs)
+    assert dones.tolist() == [True, True, True, False]
+    assert [i.get("TimeLimit.truncated") for i in infos] == [False, True, False, None]
+    assert np.array_equal(infos[2]["terminal_observation"], obs[2]) and infos[3] == {}
+
+
+def test_sanitize_keeps_non_finite_values_out_of_the_buffer():
+    # catches a non-finite reward passed through, and the mask of changed transitions inverted
+    obs = np.array([[np.nan, np.inf, 1.0], [1.0, 2.0, 3.0], [-np.inf, 0.0, 0.0]], np.float32)
+    reward = np.array([np.nan, -1.0, -3.0], np.float32)
+    out, r, bad = (np.asarray(x) for x in bp.sanitize(obs, reward, 100.0))
+    assert np.isfinite(out).all() and out[0].tolist() == [0.0, bp.OBS_LIMIT, 1.0] and out[2, 0] == -bp.OBS_LIMIT
+    assert r.tolist() == [-200.0, -1.0, -3.0] and bad.tolist() == [True, False, True]
+
+
+def _tiny_env(**sim):
+    env = preset_config("tiny").env
+    return env.replace(sim=env.sim.replace(**sim))
+
+
+def test_vec_core_resets_at_the_time_limit_and_keeps_the_terminal_observation():
+    # catches a terminal_observation taken after the reset (it would equal the new episode's first observation)
+    # and a finished environment that is not reset (its step counter k would not be back at 0)
+    env = _tiny_env(horizon=0.3)  # 3 steps
+    core = bp.VecCore(env, 3, stream_key(0, "train"))
+    first = core.reset()
+    assert first.shape == (3, core.obs_dim) and first.dtype == np.float32
+    for _ in range(2):
+        obs, reward, dones, infos = core.step(np.zeros((3, 3), np.float32))
+        assert not dones.any() and infos == [{}, {}, {}]
+    obs, reward, dones, infos = core.step(np.zeros((3, 3), np.float32))
+    assert dones.all() and all(i["TimeLimit.truncated"] for i in infos)
+    assert all(not np.array_equal(i["terminal_observation"], o) for i, o in zip(infos, obs))
+    assert np.asarray(core.state.k).tolist() == [0, 0, 0]
+    assert core.counts == {"vector_steps": 3, "terminated": 0, "truncated": 3, "sanitized_transitions": 0}
+
+
+def test_vec_core_resets_a_diverged_environment_at_once():
+    # catches done = truncated only (a diverged environment would stay frozen until the time limit, as auvjax's
+    # trainer does, instead of SB3's immediate reset)
+    env = _tiny_env(horizon=0.3, err_max=1e-6)  # every start offset is beyond the bound: diverged at step 1
+    core = bp.VecCore(env, 3, stream_key(0, "train"))  # the programs of the test above (err_max is traced)
+    core.reset()
+    obs, reward, dones, infos = core.step(np.zeros((3, 3), np.float32))
+    assert dones.all() and not any(i["TimeLimit.truncated"] for i in infos)
+    assert np.asarray(core.state.k).tolist() == [0, 0, 0] and not np.asarray(core.state.loop.diverged).any()
+    assert (reward <= -env.diverge_penalty).all() and core.counts["terminated"] == 3
+
+
+def _fake_run(mse, diverged):
+    """(per_rollout, diverged) with every metric summarize needs; `mse` (3, N) for both MSE fields."""
+    n = mse.shape[1]
+    per = {name: np.ones((3, n)) for name in PER_AXIS} | {name: np.ones(n) for name in SCALARS}
+    per.update(mse=mse, mse_steady=mse, outcome=np.where(diverged, DIVERGED, TRACKED))
+    return per, np.asarray(diverged)
+
+
+def test_pair_libraries_ratio_is_auvjax_over_sbx_and_counts_what_it_leaves_out():
+    # catches the ratio inverted (sbx / auvjax gives 2, not 0.5) and the left-out scenarios miscounted
+    rng = np.random.default_rng(0)
+    sbx_mse = rng.uniform(1.0, 2.0, (3, 8))
+    sbx = _fake_run(sbx_mse, [False, True, False, True, False, False, False, False])
+    auv = _fake_run(0.5 * sbx_mse, [True, False, False, True, False, False, False, False])
+    p = bp.pair_libraries(auv, sbx)
+    assert p["n"] == 5 and p["excluded"] == 3
+    assert p["excluded_by"] == {"auvjax_only": 1, "sbx_only": 1, "both": 1}
+    assert p["ratio"]["median"] == pytest.approx({"x": 0.5, "y": 0.5, "psi": 0.5})
+    pooled = bp.pool_runs([sbx, sbx])
+    assert pooled[0]["mse"].shape == (3, 16) and pooled[1].shape == (16,)
+
+
+def test_merge_peers_replaces_peers_and_keeps_the_rest():
+    # catches an update of the old peers object (its stale keys would stay) and a merge that drops other keys
+    existing = {"per_seed": [{"seed": 100}], "summary": {"median_reached_s": 30.0},
+                "peers": {"old_library": {"per_seed": []}}}
+    merged = bp.merge_peers(existing, {"sbx": {"per_seed": [{"seed": 500}]}})
+    assert merged["peers"] == {"sbx": {"per_seed": [{"seed": 500}]}}
+    assert merged["per_seed"] == existing["per_seed"] and merged["summary"] == existing["summary"]
+    assert "sbx" not in existing["peers"]  # the input is left as it was
+
+
+def test_peers_block_holds_peer_libraries_only():
+    # catches auvjax written into `peers` as if it were a peer, and the per-seed rows without reached_s
+    row = {"seed": 500, "reached_s": 12.5, "test_reduction": {"x": 0.9, "y": 0.9, "psi": 0.8},
+           "test_reduction_median": {}, "reached_chunk": 3, "reached_vector_steps": 4000, "test_at": "reached",
+           "test_outcomes": {}, "train_s": 100.0, "final": {"reduction_of_means": {"x": 0.95}}}
+    report = {"libraries": {lib: {"per_seed": [row], "summary": {}} for lib in ("auvjax", "sbx")},
+              "versions": {}, "hyperparameters": {"auvjax": {}, "sbx": {}}, "eval_rollouts": {}, "budget": {},
+              "command": "c", "outputs": {"json": "x.json"}}
+    block = bp.peers_block(report)
+    assert list(block) == ["sbx"]
+    assert block["sbx"]["per_seed"][0]["reached_s"] == 12.5 and block["sbx"]["per_seed"][0]["seed"] == 500
+    assert block["sbx"]["auvjax_same_run"][0]["final_test_reduction"] == {"x": 0.95}
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Fail at once if a run gets past its checks (instead of compiling and training for minutes)."""
+    def refuse(*args, **kwargs):
+        """Stand-in for the first piece of real work."""
+        raise AssertionError("the benchmark started work despite a bad input")
+
+    monkeypatch.setattr(bp, "Evaluator", refuse)
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--libraries", "auvjax,foo"], "--libraries"),
+    (["--eval-rollouts", "64"], "--eval-rollouts"),
+    (["--seeds", "1,1"], "--seeds"),
+    (["--episodes", "0"], "--episodes"),
+])
+def test_bad_flags_exit_2_with_one_line(argv, flag, capsys, no_work):
+    # catches a flag parsed without its check (a bad value would start a run) and a traceback instead of one line
+    with pytest.raises(SystemExit) as exc:
+        bp.main(argv)
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and len(err.splitlines()) == 1 and flag in err
+
+
+def test_unusable_outputs_exit_2_before_any_work(tmp_path, capsys, no_work):
+    # catches --out or --ttq-json checked only at the end (after hours of training) or not at all
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    for argv, flag in ((["--out", str(blocker / "sub" / "bench")], "--out"), (["--out", ""], "--out")):
+        with pytest.raises(SystemExit) as exc:
+            bp.main(["--libraries", "auvjax", "--no-ttq-json", *argv])
+        err = capsys.readouterr().err.strip()
+        assert exc.value.code == 2 and len(err.splitlines()) == 1 and flag in err
+    broken = tmp_path / "ttq.json"
+    broken.write_text('{"per_seed": [NaN]}')
+    with pytest.raises(SystemExit) as exc:
+        bp.main(["--libraries", "auvjax", "--out", str(tmp_path / "b"), "--ttq-json", str(broken)])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and "--ttq-json" in err and len(err.splitlines()) == 1
+    assert broken.read_text() == '{"per_seed": [NaN]}'  # left as it was
+
+
+def test_differences_are_in_the_docstring():
+    # catches a difference added to the output (DIFFERENCES) but not documented in the script's docstring
+    doc = " ".join(bp.__doc__.split()).lower()
+    for topic, _, _ in bp.DIFFERENCES:
+        assert f"- {topic.lower()}" in doc, topic
+
+
+@pytest.fixture(scope="module")
+def peers():
+    """The `peers` extra's packages, imported once (torch alone takes seconds); the tests using it are skipped
+    without them (the project's own venv)."""
+    return pytest.importorskip("stable_baselines3"), pytest.importorskip("sbx")
+
+
+def test_sb3_vec_env_wraps_the_core(peers):
+    # catches an adapter SB3 cannot use: wrong spaces, a step that does not go through step_async/step_wait
+    from stable_baselines3.common.vec_env import VecEnv
+
+    core = bp.VecCore(_tiny_env(horizon=0.3), 3, stream_key(0, "train"))
+    venv = bp.sb3_vec_env(core)
+    assert isinstance(venv, VecEnv) and venv.num_envs == 3
+    assert venv.observation_space.shape == (core.obs_dim,) and venv.action_space.shape == (3,)
+    assert venv.reset().shape == (3, core.obs_dim) and venv.get_attr("render_mode") == [None] * 3
+    obs, reward, dones, infos = venv.step(np.zeros((3, 3), np.float32))
+    assert obs.shape == (3, core.obs_dim) and reward.shape == (3,) and len(infos) == 3
+    assert venv.env_is_wrapped(object) == [False] * 3
+
+
+def test_sbx_takes_the_mapped_hyperparameters(peers):
+    # catches a mapped name sbx ignores or renames (checked against the installed sbx's signatures, not from
+    # memory; building a model takes sbx ~60 small compiles, which the smoke run does)
+    import inspect
+
+    from sbx.td3.policies import TD3Policy
+
+    hp = bp.sbx_hyperparameters(preset_config("paper"))
+    td3_args = inspect.signature(peers[1].TD3.__init__).parameters
+    policy_args = inspect.signature(TD3Policy.__init__).parameters
+    assert set(hp["td3_kwargs"]) | {"policy_kwargs", "seed", "action_noise", "verbose"} <= set(td3_args)
+    assert set(hp["policy_kwargs"]) | {"optimizer_class"} <= set(policy_args)
+    assert td3_args["qf_learning_rate"].default is None  # without it sbx would train the critic at the actor's rate

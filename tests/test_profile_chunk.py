@@ -1,0 +1,224 @@
+"""experiments/profile_chunk.py: the trace parser groups a known synthetic trace correctly and attributes td3.py's
+functions, the component programs have the trainer's shapes, the pre-change actor loss it keeps for comparison equals
+the one built from td3.py's `caps_actions` and `q1_apply`, and that one is the loss `td3_update` computes."""
+import gzip
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from auvjax import env as envlib
+from auvjax.buffer import Transition
+from auvjax.td3 import td3_init, td3_update
+from auvjax.trainer import ACT_DIM, make_trainer
+
+PATH = Path(__file__).resolve().parents[1] / "experiments" / "profile_chunk.py"
+
+
+@pytest.fixture(scope="module")
+def pc():
+    """experiments/profile_chunk.py as a module."""
+    spec = importlib.util.spec_from_file_location("profile_chunk", PATH)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["profile_chunk"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+# A module in the printed format of `compiled.as_text()`: frame 1 vector_step, 2 td3_update (called from 1),
+# 3 caps_penalty (from 2), 4 buffer_add (from 1); a parent is printed as its id + 1 (1: a root).
+HLO = """HloModule jit_chunk, is_scheduled=true
+
+FileNames
+1 "/w/auvjax/trainer.py"
+2 "/w/auvjax/td3.py"
+3 "/w/auvjax/buffer.py"
+
+FunctionNames
+1 "make_trainer.<locals>.vector_step"
+2 "td3_update"
+3 "caps_penalty"
+4 "buffer_add"
+
+FileLocations
+1 {file_name_id=1 function_name_id=1 line=10 end_line=10 column=1 end_column=9}
+2 {file_name_id=2 function_name_id=2 line=20 end_line=20 column=1 end_column=9}
+3 {file_name_id=2 function_name_id=3 line=30 end_line=30 column=1 end_column=9}
+4 {file_name_id=3 function_name_id=4 line=40 end_line=40 column=1 end_column=9}
+
+StackFrames
+1 {file_location_id=1 parent_frame_id=1}
+2 {file_location_id=2 parent_frame_id=2}
+3 {file_location_id=3 parent_frame_id=3}
+4 {file_location_id=4 parent_frame_id=2}
+
+%fused_computation.1 (param_0.1: f32[256,64], param_1.1: f32[64,64]) -> f32[256,64] {
+  %param_0.1 = f32[256,64]{1,0} parameter(0)
+  %param_1.1 = f32[64,64]{1,0} parameter(1)
+  ROOT %dot.1 = f32[256,64]{1,0} dot(%param_0.1, %param_1.1), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+}
+
+%fused_computation.2 (param_0.2: f32[200,23], param_1.2: s32[64,1], param_2.2: f32[64,23]) -> f32[200,23] {
+  %param_0.2 = f32[200,23]{1,0} parameter(0)
+  %param_1.2 = s32[64,1]{1,0} parameter(1)
+  %param_2.2 = f32[64,23]{1,0} parameter(2)
+  ROOT %scatter.1 = f32[200,23]{1,0} scatter(%param_0.2, %param_1.2, %param_2.2), update_window_dims={1}
+}
+
+%fused_computation.3 (param_0.3: f32[64]) -> f32[64] {
+  %param_0.3 = f32[64]{0} parameter(0)
+  ROOT %add.1 = f32[64]{0} add(%param_0.3, %param_0.3)
+}
+
+%cond.1 (arg.1: (s32[], u32[4])) -> pred[] {
+  %arg.1 = (s32[], u32[4]{0}) parameter(0)
+  ROOT %constant.1 = pred[] constant(false)
+}
+
+%body.1 (arg.2: (s32[], u32[4])) -> (s32[], u32[4]) {
+  %arg.2 = (s32[], u32[4]{0}) parameter(0)
+  %get-tuple-element.1 = u32[4]{0} get-tuple-element(%arg.2), index=1
+  %copy.9 = u32[4]{0} copy(%get-tuple-element.1)
+  %get-tuple-element.2 = s32[] get-tuple-element(%arg.2), index=0
+  ROOT %tuple.1 = (s32[], u32[4]{0}) tuple(%get-tuple-element.2, %copy.9)
+}
+
+ENTRY %main.1 (p.1: f32[256,64], p.2: f32[64,64], p.3: f32[200,23], p.4: s32[64,1], p.5: f32[64,23], p.6: (s32[], u32[4]), p.7: f32[64]) -> f32[64] {
+  %p.1 = f32[256,64]{1,0} parameter(0)
+  %p.2 = f32[64,64]{1,0} parameter(1)
+  %p.3 = f32[200,23]{1,0} parameter(2)
+  %p.4 = s32[64,1]{1,0} parameter(3)
+  %p.5 = f32[64,23]{1,0} parameter(4)
+  %p.6 = (s32[], u32[4]{0}) parameter(5)
+  %p.7 = f32[64]{0} parameter(6)
+  %ynn_fusion.1 = f32[256,64]{1,0} fusion(%p.1, %p.2), kind=kCustom, calls=%fused_computation.1, metadata={op_name="jit(chunk)/while/body/jvp(Actor)/hidden_0/dot_general" stack_frame_id=3}, backend_config={"fusion_config":{"kind":"__ynn_fusion"}}
+  %scatter_fusion = f32[200,23]{1,0} fusion(%p.3, %p.4, %p.5), kind=kLoop, calls=%fused_computation.2, metadata={op_name="jit(chunk)/while/body/scatter" stack_frame_id=4}
+  %while.3 = (s32[], u32[4]{0}) while(%p.6), condition=%cond.1, body=%body.1, metadata={op_name="jit(chunk)/while/body/jit(_normal)/jit(_uniform)/threefry2x32/while" stack_frame_id=3}
+  ROOT %add_fusion = f32[64]{0} fusion(%p.7), kind=kLoop, calls=%fused_computation.3, metadata={op_name="jit(chunk)/while/body/add" stack_frame_id=1}
+}
+"""
+
+# (line, name, start_ns, dur_ns): the threefry loop (100 ns) holds its body's executor (90 ns) holding a copy
+# (20 ns) and the copy's profiler marker (1 ns); then a dot, a scatter, an add and an event not in the HLO (a Python
+# span, say, dropped).
+EVENTS = [(0, "while.3", 0, 100), (0, "ThunkExecutor::Execute", 5, 90), (0, "copy.9", 10, 20),
+          (0, "end: copy.9", 31, 1), (0, "ynn_fusion.1", 200, 50), (0, "scatter_fusion", 300, 30),
+          (0, "add_fusion", 400, 10), (0, "mystery", 500, 5)]
+
+
+def _check(agg):
+    cat = agg["by_category"]
+    assert cat["RNG (threefry)"] == pytest.approx(99e-9)  # loop 10 + its executor 69 + the carry copy 20
+    assert cat["dot (matmul)"] == pytest.approx(50e-9)
+    assert cat["scatter/DUS (buffer writes)"] == pytest.approx(30e-9)
+    assert cat["elementwise fusion"] == pytest.approx(10e-9)
+    assert cat["profiler markers"] == pytest.approx(1e-9)
+    assert cat["other"] == 0.0  # the event not in the HLO is dropped, only counted
+    assert agg["total_s"] == pytest.approx(190e-9)  # the sum of the outermost events' durations
+    comp = agg["by_component"]
+    assert comp["caps"] == pytest.approx(149e-9)  # the dot and the whole RNG loop sit under caps_penalty
+    assert comp["buffer_add"] == pytest.approx(30e-9)
+    assert comp["trainer_glue"] == pytest.approx(10e-9)
+    assert comp["unattributed"] == pytest.approx(1e-9)  # the marker
+    assert comp["critic_update"] == 0.0
+    assert agg["unmatched_events"] == 1 and agg["unmatched_names"] == {"mystery": 1}
+    assert {o["name"]: o["component"] for o in agg["ops"]}["copy.9"] == "caps"
+
+
+def test_parser_groups_a_synthetic_trace(pc):
+    """The HLO index resolves stack frames, and `aggregate` sorts a known trace into categories and components."""
+    index = pc.parse_hlo(HLO)
+    assert index.instrs["while.3"].opcode == "while" and index.instrs["p.6"].shape == "(s32[], u32[4]{0})"
+    chain = pc.frame_chain(index, 3)
+    assert [fn for _, fn, _ in chain] == ["caps_penalty", "td3_update", "make_trainer.<locals>.vector_step"]
+    assert [fn for _, fn, _ in pc.frame_chain(index, 4)] == ["buffer_add", "make_trainer.<locals>.vector_step"]
+    _check(pc.aggregate(EVENTS, index))
+
+
+def test_components_recognise_td3_functions(pc):
+    """Ops under td3.py's `caps_actions` (or the `caps_penalty` wrapper) count as CAPS, under `q1_apply` as the actor
+    branch, whatever the frames around them."""
+    outer = [("td3.py", "td3_update.<locals>.actor_and_targets.<locals>.actor_loss_fn", 2),
+             ("td3.py", "td3_update", 1), ("trainer.py", "make_trainer.<locals>.vector_step", 3)]
+    for fn, part in (("caps_actions", "caps"), ("caps_penalty", "caps"), ("q1_apply", "actor_targets")):
+        assert pc.component_of([("networks.py", "Actor.__call__", 9), ("td3.py", fn, 5)] + outer) == part, fn
+        assert pc.component_of([("td3.py", fn, 5)]) == part, fn
+    assert pc.component_of([("networks.py", "QNetwork.__call__", 9)] + outer[1:]) == "critic_update"
+
+
+def test_trace_json_reader(pc, tmp_path):
+    """A Chrome-format trace.json.gz of the same events (out of order, in us) gives the same tables."""
+    trace = {"traceEvents": [{"ph": "M", "pid": 1, "name": "process_name"}]
+             + [{"ph": "X", "pid": 1, "tid": 7, "ts": start / 1e3, "dur": dur / 1e3, "name": name}
+                for _, name, start, dur in reversed(EVENTS)]}
+    path = tmp_path / "t.trace.json.gz"
+    with gzip.open(path, "wt") as f:
+        json.dump(trace, f)
+    events = pc.events_from_trace_json(path)
+    assert [e[1] for e in events] == [e[1] for e in EVENTS]
+    _check(pc.aggregate(events, pc.parse_hlo(HLO)))
+
+
+def _shapes(tree):
+    """(shape, dtype) per leaf."""
+    return jax.tree.map(lambda x: (x.shape, x.dtype), tree)
+
+
+def test_component_programs_have_the_trainers_shapes(pc, tiny_cfg):
+    """The env, buffer-add and update programs return the trainer's state pieces with its shapes and dtypes."""
+    cfg = tiny_cfg
+    trainer = make_trainer(cfg)
+    state = jax.eval_shape(trainer.init, jax.random.key(0), cfg)
+    after = state  # a chunk's scan carries the state with these shapes and dtypes
+    n, e, u, b = cfg.chunk_steps, cfg.num_envs, cfg.updates_per_step, cfg.td3.batch_size
+    key = lambda *shape: jax.eval_shape(lambda k: pc._keys(k, *shape), jax.random.key(0))
+    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
+    env_state, obs, _ = jax.eval_shape(pc.env_program(cfg), state.env, state.obs, state.step, f32(e, ACT_DIM),
+                                       key(n, e), key(n, e), cfg)
+    assert _shapes(env_state) == _shapes(after.env) and _shapes(obs) == _shapes(after.obs)
+    d = envlib.obs_dim(cfg.env)
+    buf = jax.eval_shape(pc.add_program(cfg), state.buffer, f32(n, e, d), f32(n, e, ACT_DIM), f32(n, e), f32(n, e, d),
+                         f32(n, e), jax.ShapeDtypeStruct((n, e), bool))
+    assert _shapes(buf) == _shapes(after.buffer)
+    pool = Transition(f32(64, d), f32(64, ACT_DIM), f32(64), f32(64, d), f32(64))
+    agent, _ = jax.eval_shape(pc.update_program(cfg), state.agent, pool, key(n, u), cfg.td3)
+    assert _shapes(agent) == _shapes(after.agent)
+    assert jax.eval_shape(pc.sample_program(cfg), state.buffer, key(n, u)).shape == ()
+    assert b <= 64
+
+
+def test_actor_losses_agree_with_td3_update(pc, tiny_cfg):
+    """The pre-change loss (`actor_loss_before`), suggestion 1 alone and the loss from td3.py's `caps_actions` and
+    `q1_apply` give the same loss and gradient, CAPS on; the last is the actor loss `td3_update` reports."""
+    c = tiny_cfg.td3.replace(caps_temporal=0.3, caps_spatial=0.2, policy_delay=1)  # CAPS on, the actor every step
+    d, k = envlib.obs_dim(tiny_cfg.env), jax.random.split(jax.random.key(2), 3)
+    state = jax.jit(td3_init, static_argnums=(2, 3))(jax.random.key(1), c, d, ACT_DIM)
+    # a trained-looking actor: scale the near-zero output layer up so the CAPS terms are not ~0
+    state = state.replace(actor_params=jax.tree_util.tree_map_with_path(
+        lambda p, x: x * 1e3 if "out" in jax.tree_util.keystr(p) else x, state.actor_params))
+    batch = Transition(jax.random.normal(k[0], (16, d)), jnp.zeros((16, ACT_DIM)), jnp.zeros(16),
+                       jax.random.normal(k[1], (16, d)), jnp.zeros(16))
+    nocaps = c.replace(caps_temporal=0.0, caps_spatial=0.0)
+
+    @jax.jit
+    def all_losses(state):
+        # td3_update's actor step uses the critic it has just updated: evaluate the losses with that one
+        new, metrics = td3_update(state, batch, k[2], c)
+        grad = lambda fn, cc: jax.value_and_grad(lambda q: fn(cc, q, new.critic_params, batch, k[2]))(
+            state.actor_params)
+        return ([grad(pc.ACTOR_LOSSES[n], c) for n in ("before", "batched", "batched_q1")],
+                pc.actor_loss_before(nocaps, state.actor_params, new.critic_params, batch, k[2]),
+                metrics["actor_loss"])
+
+    results, loss_nocaps, td3_loss = all_losses(state)
+    (ref_loss, ref_grad), others = results[0], results[1:]
+    assert abs(float(ref_loss - loss_nocaps)) > 1e-4  # the CAPS terms count
+    for name, (loss, g) in zip(("batched", "batched_q1"), others):
+        np.testing.assert_allclose(float(loss), float(ref_loss), rtol=1e-5)
+        assert pc.max_rel_diff(ref_grad, g) < 1e-4, name
+    np.testing.assert_allclose(float(td3_loss), float(others[-1][0]), rtol=1e-6)
