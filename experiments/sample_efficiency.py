@@ -2,7 +2,7 @@
 
     python experiments/sample_efficiency.py [--seeds 820,821,822] [--candidates NAME,...] [--out experiments/results]
 
-Each candidate is the `paper` preset with one change (or the combination of the ones that helped):
+Each candidate is the `paper-td3` preset (the default when the study ran) with one change (or a combination):
 the update-to-data ratio, the batch size, the target-update schedule, the actor loss on min(Q1, Q2), LayerNorm
 in the critics, resetting diverged environments at once, the warm-up length, the policy delay. Every candidate
 trains on each seed with the time-to-quality stop rule of `python -m auvjax.bench train` (`bench.time_to_quality`:
@@ -27,14 +27,15 @@ import numpy as np  # noqa: E402
 
 from common import command_line, write_json  # noqa: E402
 
-from auvjax import bench, cli, config  # noqa: E402
+from auvjax import bench, cli  # noqa: E402
 from auvjax.files import read_json, write_text  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
+from auvjax.sweep.spec import Fields  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
 from auvjax.trainer import make_trainer  # noqa: E402
 
 PROG = "python experiments/sample_efficiency.py"
-# name -> field overrides on the paper preset (one change each; "faithful" is the preset itself)
+# name -> field overrides on BASE_PRESET (one change each; "faithful" is the preset itself)
 CANDIDATES: dict[str, dict] = {
     "faithful": {},
     "actor-min-q": {"actor_q": "min"},
@@ -51,11 +52,13 @@ CANDIDATES: dict[str, dict] = {
 }
 
 
+BASE_PRESET = "paper-td3"  # the default preset when the study ran (TD3's published batch 256 and xi 0.005)
+FIELDS = Fields(preset_config(BASE_PRESET))
+
+
 def candidate_config(overrides: dict):
-    """The paper preset with `overrides` (field name -> value) applied."""
-    base = preset_config("paper")
-    paths = config.field_paths(base)
-    return config.apply_updates(base, {paths[k]: v for k, v in overrides.items()})
+    """The study's base preset with `overrides` (field name -> value) applied."""
+    return FIELDS.apply(FIELDS.base, overrides)
 
 
 def step_seconds(cfg, repeats: int = 3) -> float:
@@ -103,7 +106,7 @@ def merge_rows(path: Path, rows: list[dict], seeds: list[int]) -> list[dict]:
 
 def format_markdown(rows: list[dict], meta: dict) -> str:
     """The study as a markdown table, ranked by the estimated training seconds to reach on validation."""
-    lines = ["# Sample efficiency: TD3 variations on the paper preset", "",
+    lines = [f"# Sample efficiency: TD3 variations on the {BASE_PRESET} preset", "",
              f"Commands (one study, run in parts; each row records its own): `{meta['command']}`", f"Machine: {meta['environment']['cpu_model']}, "
              f"{meta['environment']['cpu_count']} cores (1-minute load average at the start "
              f"{meta['environment']['load_avg_1min_start']}, at the end {meta['environment']['load_avg_1min_end']})", "",
@@ -122,7 +125,7 @@ def format_markdown(rows: list[dict], meta: dict) -> str:
     for r in order:
         per = " / ".join(str(p["vector_steps"]) if p["reached"] else f"never ({p['vector_steps']})"
                          for p in r["per_seed"])
-        change = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "(paper preset)"
+        change = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or f"({BASE_PRESET} preset)"
         fmt = lambda x, f: "-" if x is None else format(x, f)
         lines.append(f"| {r['name']} | {change} | {r['seeds_reached']}/{r['seeds']} | {per} | "
                      f"{fmt(r['median_steps_to_reach'], '.0f')} | {1e3 * r['s_per_vector_step']:.2f} | "
@@ -148,8 +151,10 @@ def parse(argv) -> argparse.Namespace:
     for item in args.candidates.split(","):
         name, _, combo = item.partition("=")
         if combo:
-            overrides = dict(part.split(":", 1) for part in combo.split("+"))
-            args.chosen[name] = {k: _value(p, k, v) for k, v in overrides.items()}
+            try:
+                args.chosen[name] = dict(_override(part) for part in combo.split("+"))
+            except cli.UsageError as err:
+                p.error(str(err))
         elif name in CANDIDATES:
             args.chosen[name] = CANDIDATES[name]
         else:
@@ -159,19 +164,11 @@ def parse(argv) -> argparse.Namespace:
     return args
 
 
-def _value(parser, name: str, text: str):
-    """A combination's field value parsed like the trainer's flag of that name."""
-    template = preset_config("paper")
-    paths = config.field_paths(template)
-    if name not in paths:
-        parser.error(f"argument --candidates: unknown field {name!r}")
-    current = template
-    for part in paths[name]:
-        current = getattr(current, part)
-    kind = type(current)
-    if kind is bool:
-        return text.lower() in ("1", "true", "yes")
-    return kind(text)
+def _override(text: str) -> tuple[str, object]:
+    """FIELD:VALUE of a combination, the value parsed and checked like the sweep's (bounds, choices)."""
+    raw, _, value = text.partition(":")
+    name = FIELDS.name(raw, "--candidates")
+    return name, FIELDS.parse(name, value, "--candidates")
 
 
 def main(argv=None) -> int:
@@ -182,7 +179,7 @@ def main(argv=None) -> int:
     rows = []
     for name, overrides in args.chosen.items():
         cfg = candidate_config(overrides)
-        print(f"== {name}: {overrides or 'paper preset'}", flush=True)
+        print(f"== {name}: {overrides or BASE_PRESET + ' preset'}", flush=True)
         block = bench.time_to_quality(cfg, args.seeds, args.validation_rollouts, 16)
         rows.append(summarize_candidate(name, overrides, block, step_seconds(cfg)))
         r = rows[-1]
