@@ -12,13 +12,16 @@ from auvjax.stats import paired, summarize
 from auvjax.td3 import TD3Config, policy_apply
 
 
-def compensator(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params=None):
+def compensator(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params=None, policy=None):
     """measurement -> tau_extra = scale * actor(observe(measurement)); without `actor_params` the returned function
-    takes them as a second argument, `(measurement, actor_params)`, so one compiled rollout serves any parameters."""
+    takes them as a second argument, `(measurement, actor_params)`, so one compiled rollout serves any parameters.
+    `policy(params, obs) -> action in [-1, 1]^3` replaces this project's actor (e.g. a peer library's)."""
     scale = jnp.asarray(env_cfg.action_scale)
+    if policy is None:
+        policy = lambda params, obs: policy_apply(td3_cfg, params, obs)
 
     def apply(meas: cl.Measurement, params):
-        return scale.astype(meas.nu.dtype) * policy_apply(td3_cfg, params, observe(env_cfg, meas))
+        return scale.astype(meas.nu.dtype) * policy(params, observe(env_cfg, meas))
 
     return apply if actor_params is None else (lambda meas: apply(meas, actor_params))
 

@@ -87,7 +87,7 @@ import numpy as np
 from auvjax import bench, cli, files
 from auvjax import env as envlib
 from auvjax.config import config_to_dict
-from auvjax.evaluation import comparison, compensator as auvjax_compensator, eval_sim
+from auvjax.evaluation import comparison, compensator, eval_sim
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
 from auvjax.rollout import make_rollout
@@ -338,16 +338,9 @@ def sbx_actor(cfg: TrainConfig):
     return Actor(net_arch=list(cfg.td3.actor_hidden), action_dim=ACT_DIM)
 
 
-def sbx_compensator(env_cfg: envlib.EnvConfig, actor):
-    """`(measurement, params) -> scale * actor(observe(measurement))` for sbx's actor (which wants a batch axis)."""
-    scale = jnp.asarray(env_cfg.action_scale)
-
-    def apply(meas, params):
-        """One rollout's correction: the actor on its observation, in force units."""
-        obs = envlib.observe(env_cfg, meas)
-        return scale.astype(meas.nu.dtype) * actor.apply(params, obs[None])[0]
-
-    return apply
+def sbx_policy(actor):
+    """`(params, obs) -> action` of sbx's actor for one observation (the actor wants a batch axis)."""
+    return lambda params, obs: actor.apply(params, obs[None])[0]
 
 
 def example_params(lib: str, cfg: TrainConfig):
@@ -372,8 +365,7 @@ class Evaluator:
         for stream, n in self.counts.items():
             self.programs[stream, "L"] = make_rollout(sim, n).lower(key).compile()
             for lib in libraries:
-                comp = auvjax_compensator(cfg.env, cfg.td3) if lib == "auvjax" else \
-                    sbx_compensator(cfg.env, sbx_actor(cfg))
+                comp = compensator(cfg.env, cfg.td3, policy=None if lib == "auvjax" else sbx_policy(sbx_actor(cfg)))
                 run = make_rollout(sim, n, compensator=comp, action_scale=cfg.env.action_scale)
                 self.programs[stream, lib] = run.lower(key, example_params(lib, cfg)).compile()
 
