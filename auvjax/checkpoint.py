@@ -149,8 +149,11 @@ def load_run(directory: Path) -> dict:
 
 
 def _check_like(template, raw, path: str, where=()) -> None:
-    """Raise FileFormatError unless `raw` has the keys, shapes and dtypes of the state dict `template`."""
+    """Raise FileFormatError unless `raw` has the keys, shapes and dtypes of the state dict `template`. An optional
+    field the template has off (None) and `raw` lacks (a checkpoint older than the field) is filled in as None."""
     if isinstance(template, dict):
+        if isinstance(raw, dict):
+            raw.update({k: None for k in template if k not in raw and template[k] is None})
         if not isinstance(raw, dict) or set(raw) != set(template):
             raise files.FileFormatError(f"{path} does not match this config (at {'/'.join(where) or 'top'})")
         for k in template:

@@ -50,6 +50,9 @@ class SimConfig:
                                    "exceeds this [rad] (a settled offset or a limit cycle; README)", low=0.0)
     hf_cutoff: float = field(2.0, "control-quality metric: the fraction of tau's power above this frequency [rad/s] "
                              "(twice the paper's 1 rad/s disturbance)", low=1e-6, high=1e6)
+    estimate_disturbance: bool = field(False, "run the disturbance observer (bandwidth --dob-bandwidth) beside any "
+                                       "law and hand its estimate d_hat of the lumped disturbance (model error + d) "
+                                       "to the compensator's observation (extended or relative)", static=True)
     comp_lowpass: float = field(0.0, "time constant of a first-order low-pass on the compensator's output [s] "
                                 "(0: none); applied in training and evaluation alike", low=0.0, high=1e3)
     dtype: str = field("float32", "floating-point precision (float64 needs JAX_ENABLE_X64=1)", static=True,
@@ -88,7 +91,7 @@ class LoopState:
     dist: DisturbanceState
     tau_extra: jax.Array
     diverged: jax.Array
-    observer: jax.Array = None  # the disturbance observer's state z (controller dob only)
+    observer: jax.Array = None  # the disturbance observer's state z (controller dob or estimate_disturbance only)
     sensor_white: jax.Array = None  # (2, 3): the white sensor noise of the next measurement (sensor noise only)
 
 
@@ -107,6 +110,7 @@ class Measurement:
     eta_d_dot: jax.Array = None  # the reference's velocity and acceleration (earth frame) and the error integral z
     eta_d_ddot: jax.Array = None
     z: jax.Array = None
+    d_hat: jax.Array = None  # the disturbance observer's estimate of the lumped disturbance (when the loop runs one)
 
 
 def draw_scenario(key, cfg: SimConfig, t0=0.0) -> tuple[Scenario, DisturbanceState]:
@@ -118,6 +122,11 @@ def draw_scenario(key, cfg: SimConfig, t0=0.0) -> tuple[Scenario, DisturbanceSta
     bias = sensors.draw_bias(key, cfg.sensors, dtype) if cfg.sensors.sensor_noise else None
     path = draw_path(jax.random.fold_in(key, 2), cfg.reference, dtype) if drawn(cfg.reference) else None
     return Scenario(true_params(k_plant, cfg.plant, dtype), dparams, jnp.asarray(t0, dtype), bias, path), dstate
+
+
+def runs_observer(cfg: SimConfig) -> bool:
+    """Whether the loop carries the disturbance observer: for the dob law, or for the observation."""
+    return cfg.controller.controller == "dob" or cfg.estimate_disturbance
 
 
 def observer_model(cfg: SimConfig, like) -> tuple[AUVParams, jax.Array]:
@@ -139,7 +148,7 @@ def initial_state(cfg: SimConfig, scen: Scenario, dstate: DisturbanceState, offs
         eta = eta + offset
     white = jnp.zeros((2, 3), dtype) if cfg.sensors.sensor_noise else None
     z_obs = None
-    if cfg.controller.controller == "dob":  # start with a zero estimate at the first measurement
+    if runs_observer(cfg):  # start with a zero estimate at the first measurement
         nu_m = nu if white is None else sensors.measured(eta, nu, scen.sensor_bias, white)[1]
         model, gain = observer_model(cfg, nu_m)
         z_obs = observer.initial(model, nu_m, gain, cfg.dt)
@@ -156,11 +165,14 @@ def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
     ref = tuple(column(r, eta) for r in reference(time, cfg.reference, scen.path))
     trk = virtual_control(eta, nu, state.z, ref, cfg.controller)
     kind = cfg.controller.controller
+    d_hat = None
+    if runs_observer(cfg):
+        model, gain = observer_model(cfg, nu)
+        d_hat = observer.estimate(model, state.observer, nu, gain, cfg.dt)
     if kind in ("nominal", "dob", "smc"):
         tau = backstepping(columns(nominal_params(cfg.plant, eta.dtype), nu), nu, trk, cfg.controller)
         if kind == "dob":
-            model, gain = observer_model(cfg, nu)
-            tau = tau - observer.estimate(model, state.observer, nu, gain, cfg.dt)
+            tau = tau - d_hat
         elif kind == "smc":
             tau = tau + sliding_term(nu, trk, cfg.controller)
     elif kind == "oracle":
@@ -175,7 +187,7 @@ def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
     e_true = tracking_error(state.plant.eta, ref[0]) if cfg.sensors.sensor_noise else trk.e
     eta_d, eta_d_dot, eta_d_ddot = (jnp.broadcast_to(r, eta.shape) for r in ref)
     return Measurement(time, eta, nu, eta_d, trk, tau, state.tau_extra, e_true, eta_d_dot=eta_d_dot,
-                       eta_d_ddot=eta_d_ddot, z=state.z)
+                       eta_d_ddot=eta_d_ddot, z=state.z, d_hat=d_hat)
 
 
 def is_bad(cfg: SimConfig, plant: PlantState, e) -> jax.Array:
@@ -196,7 +208,7 @@ def advance(cfg: SimConfig, scen: Scenario, state: LoopState, meas: Measurement,
     plant = plant_step(cfg.plant, comps, scen.plant, scen.disturbance, state.dist, state.plant, tau_cmd, meas.t,
                        cfg.dt, cfg.substeps)
     z_obs, white = state.observer, state.sensor_white
-    if cfg.controller.controller == "dob":
+    if runs_observer(cfg):
         model, gain = observer_model(cfg, meas.nu)
         z_obs = observer.update(model, z_obs, meas.nu, saturate(tau_cmd, column(cfg.plant.tau_max, tau_cmd)), gain,
                                 cfg.dt)

@@ -36,6 +36,11 @@ class EnvConfig:
     rate_weight: float = field(0.0, "reward weight on the squared change of the applied compensation per step, "
                                "in action units (sum over axes of ((tau_extra_k - tau_extra_{k-1}) / scale)^2)",
                                low=0.0, high=1e6)
+    nominal_rate_weight: float = field(0.0, "reward weight on the squared change per step of the nominal law's tau "
+                                       "that the step causes, in action units (sum over axes of ((tau_nominal_{k+1} "
+                                       "- tau_nominal_k) / scale)^2): with rate_weight, the rate of the whole "
+                                       "command (the nominal law reacts to the jitter a compensator causes)",
+                                       low=0.0, high=1e6)
     random_phase: bool = field(True, "start each episode at a random point of the reference (mission time "
                                "t0 ~ U(0, 2 pi / omega))", static=True)
     offset_std: tuple = field((0.5, 0.5, 0.1), "std of the random start offset of eta [m, m, rad]", low=0.0)
@@ -65,13 +70,27 @@ class EnvState:
 
 
 def obs_dim(cfg: EnvConfig) -> int:
-    """Length of the observation vector."""
-    return {"paper": 11, "extended": 23, "relative": 24}[cfg.observation]
+    """Length of the observation vector (3 more with the disturbance estimate)."""
+    return {"paper": 11, "extended": 23, "relative": 24}[cfg.observation] + (3 if with_estimate(cfg) else 0)
+
+
+def with_estimate(cfg: EnvConfig) -> bool:
+    """Whether the observation ends with the disturbance observer's estimate d_hat (never the paper's state)."""
+    return cfg.sim.estimate_disturbance and cfg.observation != "paper"
 
 
 def observe(cfg: EnvConfig, meas: cl.Measurement) -> jax.Array:
     """Normalised observation; angles enter as sin/cos, never as the raw growing psi_d. `relative` is the same for
-    any translation and rotation of the whole mission (every vector in the body frame)."""
+    any translation and rotation of the whole mission (every vector in the body frame). With
+    `sim.estimate_disturbance`, extended and relative end with d_hat / action_scale (a body-frame force)."""
+    obs = _observe(cfg, meas)
+    if with_estimate(cfg):
+        obs = jnp.concatenate([obs, meas.d_hat / jnp.asarray(cfg.action_scale, meas.nu.dtype)])
+    return obs
+
+
+def _observe(cfg: EnvConfig, meas: cl.Measurement) -> jax.Array:
+    """The observation without the disturbance estimate."""
     vel = jnp.asarray([cfg.vel_scale, cfg.vel_scale, cfg.vel_scale / 10], meas.nu.dtype)
     err = jnp.asarray([cfg.err_scale, cfg.err_scale, cfg.err_scale / 5], meas.nu.dtype)
     scale = jnp.asarray(cfg.action_scale, meas.nu.dtype)
@@ -108,7 +127,8 @@ def reset(key, cfg: EnvConfig):
 
 def step(key, state: EnvState, action, cfg: EnvConfig):
     """Apply tau_nominal + a * scale (low-passed if configured) for one sample; returns (obs, state, reward,
-    terminated, truncated, info). The cost is e'Qe + a'Ra + rate_weight * |change of the applied compensation|^2.
+    terminated, truncated, info). The cost is e'Qe + a'Ra + rate_weight * |change of the applied compensation|^2
+    + nominal_rate_weight * |change of the nominal tau from this sample to the next|^2 (both in action units).
 
     `info["valid"]` is False for transitions of a rollout that had already diverged (never store those);
     `info["sq_err"]` is the squared tracking error after the step, per axis; the per-step cost is capped at
@@ -124,9 +144,11 @@ def step(key, state: EnvState, action, cfg: EnvConfig):
     meas = cl.measure(sim, state.scen, loop, k.astype(dtype) * sim.dt)
     e = meas.e_true  # the true error: with sensor noise the agent observes only the measured one
     terminated = loop.diverged & ~was_diverged
-    rate = (tau_extra - state.loop.tau_extra) / jnp.where(scale > 0, scale, 1.0)
+    unit = jnp.where(scale > 0, scale, 1.0)
+    rate = (tau_extra - state.loop.tau_extra) / unit
+    nominal_rate = (meas.tau_nominal - state.meas.tau_nominal) / unit
     cost = jnp.sum(jnp.asarray(cfg.q_weight, dtype) * e * e) + jnp.sum(jnp.asarray(cfg.r_weight, dtype) * action**2) \
-        + cfg.rate_weight * jnp.sum(rate * rate)
+        + cfg.rate_weight * jnp.sum(rate * rate) + cfg.nominal_rate_weight * jnp.sum(nominal_rate * nominal_rate)
     cost = jnp.minimum(cost, cfg.diverge_penalty) + jnp.where(terminated, cfg.diverge_penalty, 0.0)
     truncated = k >= cfg.episode_steps
     obs = observe(cfg, meas)

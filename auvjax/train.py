@@ -42,9 +42,13 @@ PRESETS: dict[str, dict] = {
                     "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1},
     # One compensator for many paths: the paper preset with the relative observation (no absolute position, heading
     # or time) and a path drawn per episode from the training families (random size, speed, direction, rotation).
-    "paths": {"observation": "relative", "reference": "mix", "random_path": True, "gamma": 0.95,
-              "actor_hidden": (64, 64), "critic_hidden": (64, 64), "updates_per_step": 2, "episodes": 100,
-              "num_chunks": 20, "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1},
+    # The relative observation cannot read the disturbance's phase off the position on one circle, so the
+    # disturbance observer's estimate d_hat (bandwidth 10 rad/s, the DOB baseline's choice on validation) rides in
+    # it; with 128x128 networks. Chosen on validation (README, many paths).
+    "paths": {"observation": "relative", "reference": "mix", "random_path": True, "estimate_disturbance": True,
+              "dob_bandwidth": (10.0, 10.0, 10.0), "gamma": 0.95, "actor_hidden": (128, 128),
+              "critic_hidden": (128, 128), "updates_per_step": 2, "episodes": 100, "num_chunks": 20,
+              "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1},
     # Seconds, for smoke tests.
     "tiny": {"num_envs": 4, "episodes": 2, "horizon": 1.0, "actor_hidden": (16, 16), "critic_hidden": (16, 16),
              "batch_size": 16, "warmup_steps": 5, "num_chunks": 2, "buffer_size": 1000, "eval_rollouts": 4,

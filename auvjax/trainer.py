@@ -121,6 +121,9 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.eval_horizon < cfg.env.sim.dt:
         raise ValueError(f"argument --eval-horizon: must be at least one sample time --dt ({cfg.env.sim.dt:g} s), "
                          f"got {cfg.eval_horizon:g}")
+    if cfg.env.sim.estimate_disturbance and cfg.env.observation == "paper":
+        raise ValueError("argument --estimate-disturbance: needs --observation extended or relative (the paper's "
+                         "state has no room for the estimate)")
     for flag, widths in (("--actor-hidden", cfg.td3.actor_hidden), ("--critic-hidden", cfg.td3.critic_hidden)):
         if not widths:
             raise ValueError(f"argument {flag}: expected at least one hidden layer width (1 to 4096), got none")

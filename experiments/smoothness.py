@@ -2,9 +2,11 @@
 
     python experiments/smoothness.py [--seeds 200,201,202] [--devices 2] [--tiny] [--out experiments/results]
 
-Every setting is one member config, the unsmoothed `paper` preset plus one smoothing setting, of ONE vmapped,
+Every setting is one member config, the unsmoothed `paper-td3` preset plus one smoothing setting, of ONE vmapped,
 sharded population (`auvjax.sweep.run_sweep`; every smoothing weight is a traced field): no smoothing; CAPS
-(`caps_temporal` = `caps_spatial` = w); the action-rate penalty (`rate_weight` = w); the low-pass on the
+(`caps_temporal` = `caps_spatial` = w); the action-rate penalty (`rate_weight` = w); the penalty on the rate of
+the whole command, compensator and nominal law (`rate_weight` = `nominal_rate_weight` = w: the nominal law reacts to
+the jitter a compensator causes, `control_rate_split.py`); the low-pass on the
 compensator's output (`comp_lowpass` = tc). Each member is evaluated on its seed's VALIDATION stream (by the
 sweep, L and LRL) beside the oracle there; the setting is chosen on those numbers alone, by the goal of the
 issue: the LRL control rate at most GOAL_RATE x the oracle's on every axis, the compensator's saturation fraction
@@ -42,8 +44,9 @@ from auvjax.streams import stream_key  # noqa: E402
 
 GOAL_RATE, GOAL_SATURATION, GOAL_REDUCTION = 2.0, 0.05, 0.90
 METHODS = {"none": (), "caps": ("caps_temporal", "caps_spatial"), "rate": ("rate_weight",),
-           "lowpass": ("comp_lowpass",)}
-WEIGHTS = {"caps": (0.1, 1.0, 10.0), "rate": (0.01, 0.1, 1.0), "lowpass": (0.2, 0.5, 1.0)}
+           "nominal-rate": ("rate_weight", "nominal_rate_weight"), "lowpass": ("comp_lowpass",)}
+WEIGHTS = {"caps": (0.1, 1.0, 10.0), "rate": (0.01, 0.1, 1.0), "nominal-rate": (0.01, 0.1, 1.0),
+           "lowpass": (0.2, 0.5, 1.0)}
 
 
 def parse(argv) -> argparse.Namespace:
@@ -54,8 +57,15 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--devices", type=int, default=2, help="CPU devices to split the host into [2]")
     p.add_argument("--eval-rollouts", type=int, default=None, help="rollouts per stream and seed [256; --tiny: 4]")
     p.add_argument("--tiny", action="store_true", help="smoke-test size: the tiny preset, one weight per method")
+    p.add_argument("--methods", default=None, help="the methods to study besides none, a comma list of "
+                   f"{', '.join(m for m in METHODS if m != 'none')} [all]")
     p.add_argument("--out", default="experiments/results", help="output folder [experiments/results]")
     args = p.parse_args(argv)
+    args.methods = [m for m in METHODS if m != "none"] if args.methods is None else args.methods.split(",")
+    if not args.methods or any(m not in METHODS or m == "none" for m in args.methods) \
+            or len(set(args.methods)) != len(args.methods):
+        p.error(f"argument --methods: expected distinct names from {', '.join(m for m in METHODS if m != 'none')}, "
+                f"got {','.join(args.methods)!r}")
     try:
         args.seeds = [int(s) for s in (args.seeds or ("200" if args.tiny else "200,201,202")).split(",")]
     except ValueError:
@@ -70,11 +80,11 @@ def parse(argv) -> argparse.Namespace:
     return args
 
 
-def settings(tiny: bool) -> list[tuple[str, float, dict]]:
-    """(method, weight, config values) of every setting; `none` first."""
+def settings(tiny: bool, methods=tuple(m for m in METHODS if m != "none")) -> list[tuple[str, float, dict]]:
+    """(method, weight, config values) of every setting of `methods`; `none` first."""
     out = [("none", 0.0, {})]
     for method, fields in METHODS.items():
-        if method != "none":
+        if method in methods:
             for w in WEIGHTS[method][1:2] if tiny else WEIGHTS[method]:
                 out.append((method, w, {f: w for f in fields}))
     return out
@@ -90,7 +100,7 @@ def main(argv=None) -> int:
     base = experiment_config(args.tiny).replace(eval_rollouts=args.eval_rollouts)
     fields = sweep.Fields(base)
     base = fields.apply(base, {f: 0.0 for fs in METHODS.values() for f in fs})  # unsmoothed, whatever the preset
-    grid = settings(args.tiny)
+    grid = settings(args.tiny, args.methods)
     members = []
     for i, (method, weight, values) in enumerate(grid):
         cfg = fields.apply(base, values)
@@ -183,7 +193,7 @@ def write_figures(out, grid, rows, chosen, members, result, base, horizon) -> li
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    markers = {"none": "o", "caps": "s", "rate": "^", "lowpass": "D"}
+    markers = {"none": "o", "caps": "s", "rate": "^", "nominal-rate": "v", "lowpass": "D"}
     for j, (ax, a) in enumerate(zip(axes, AXES)):
         for name, style in (("L", "kx"), ("retuned", "g+"), ("oracle", "r*")):
             s = rows[0]["all"][name]

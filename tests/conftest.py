@@ -27,3 +27,16 @@ def pytest_configure(config):
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+# The modules that take longest (module-scoped fixtures that run experiment scripts, notebooks, multi-process
+# sweeps), longest first. `--dist loadfile` hands whole modules to the two workers in collection order, so these go
+# first and the short ones fill in behind them (longest-first packing) instead of one long module starting last.
+SLOW_FIRST = ("test_experiments.py", "test_notebooks.py", "test_path_suite.py", "test_sweep_distributed.py",
+              "test_sweep_cli.py", "test_resume.py", "test_train.py", "test_bench.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run the slowest modules first (a stable sort: the order within a module is kept)."""
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))

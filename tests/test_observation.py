@@ -15,9 +15,10 @@ from auvjax.trainer import make_trainer
 THETA, SHIFT = 2.1, (137.0, -58.0)  # the rigid move of the whole mission: rotation [rad] and translation [m]
 
 
-def _env(observation: str) -> envlib.EnvConfig:
+def _env(observation: str, estimate: bool = False) -> envlib.EnvConfig:
     ref = ReferenceConfig(reference="mix", families="+".join(FAMILIES), random_path=True)
-    return envlib.EnvConfig(sim=cl.SimConfig(reference=ref, horizon=3.0, dtype="float64"), observation=observation)
+    sim = cl.SimConfig(reference=ref, horizon=3.0, dtype="float64", estimate_disturbance=estimate)
+    return envlib.EnvConfig(sim=sim, observation=observation)
 
 
 def _moved(state: envlib.EnvState, sim: cl.SimConfig) -> envlib.EnvState:
@@ -33,9 +34,9 @@ def _moved(state: envlib.EnvState, sim: cl.SimConfig) -> envlib.EnvState:
     return state.replace(scen=scen, loop=loop, meas=cl.measure(sim, scen, loop, jnp.zeros(())))
 
 
-def _observations(observation: str, key):
+def _observations(observation: str, key, estimate: bool = False):
     """Observations along 40 steps of one mission and of its moved copy, under the same random actions."""
-    cfg = _env(observation)
+    cfg = _env(observation, estimate)
     _, state = envlib.reset(key, cfg)
     moved = _moved(state, cfg.sim)
     step = jax.jit(lambda k, s, a: envlib.step(k, s, a, cfg))
@@ -62,6 +63,11 @@ def test_relative_observation_is_invariant_to_moving_the_mission():
             assert np.abs(a[1:] - a[:1]).max() > 1e-2  # the mission moves: the check is not trivially passed
             e, f = _observations("extended", key)
             assert np.abs(e - f).max() > 0.1
+        # the disturbance estimate is a body-frame force: with it the relative observation stays invariant
+        a, b = _observations("relative", jax.random.key(0), estimate=True)
+        assert a.shape == (41, envlib.obs_dim(_env("relative", True)))
+        np.testing.assert_allclose(a, b, atol=1e-6)
+        assert np.abs(a[1:, -3:]).max() > 1e-2
 
 
 def test_a_vmapped_batch_mixes_families_and_trains():
@@ -83,3 +89,37 @@ def test_obs_dim_matches_observe(observation):
     cfg = _env(observation).replace(sim=cl.SimConfig(reference=ReferenceConfig(reference="mix", random_path=True)))
     obs, _ = envlib.reset(jax.random.key(0), cfg)
     assert obs.shape == (envlib.obs_dim(cfg),)
+
+
+def test_disturbance_estimate_rides_beside_the_law_and_tracks_the_disturbance():
+    """Fails if estimate_disturbance also feeds d_hat into the nominal law (the loop would change), if the
+    observation drops or rescales d_hat, or if the observer sees the nominal tau alone instead of the applied command
+    (its estimate would carry the compensation: 90 N of error here, against the paper's d of 200 N)."""
+    from auvjax import disturbances
+    from auvjax.rollout import make_rollout
+
+    sim = cl.SimConfig(horizon=10.0)
+    sim = sim.replace(plant=sim.plant.replace(eps_mass=0.0, eps_damp=0.0),
+                      controller=sim.controller.replace(dob_bandwidth=(10.0,) * 3))
+    on = sim.replace(estimate_disturbance=True)
+    key = jax.random.key(5)
+    off_trace, on_trace = (make_rollout(s, 3, trajectory=True)(key)[2] for s in (sim, on))
+    np.testing.assert_array_equal(np.asarray(off_trace.eta), np.asarray(on_trace.eta))
+    cfg = envlib.EnvConfig(sim=on, observation="relative")
+    assert envlib.obs_dim(cfg) == envlib.obs_dim(cfg.replace(sim=sim)) + 3
+    _, state = envlib.reset(key, cfg)
+    step = jax.jit(lambda k, s: envlib.step(k, s, jnp.asarray([0.3, -0.2, 0.1]), cfg))
+    scale = np.asarray(cfg.action_scale)
+    est, true = [], []
+    for k in jax.random.split(key, 60):
+        obs, state, *_ = step(k, state)
+        est.append(np.asarray(obs[-3:]) * scale)
+        mid = state.meas.t - 0.5 * on.dt  # the estimate is of the force over the sample just flown
+        true.append(np.asarray(disturbances.force(mid, on.disturbance.components, state.scen.disturbance,
+                                                  state.loop.dist)))
+    np.testing.assert_allclose(est[-1], np.asarray(state.meas.d_hat), rtol=1e-5)
+    # x and y, 2 s in (past the observer's 0.1 s settling): within a quarter of d's amplitude (the 1 rad/s d lags
+    # by |j / (j + 10)| ~ 0.1); psi is left out: the one-sample inverse model misses the Munk moment's change
+    # within a sample (the sway velocity swings by ~1 m/s), about 10 N m of the 14 N m d
+    est, true = np.asarray(est)[20:, :2], np.asarray(true)[20:, :2]
+    assert np.all(np.abs(est - true).max(axis=0) < 0.25 * np.abs(true).max(axis=0))

@@ -78,3 +78,25 @@ def test_run_without_checkpoint_is_one_line_and_exit_2(tmp_path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "--run" in lines[0]
+
+
+def test_control_rate_split_on_a_trained_run(suite):
+    """experiments/control_rate_split.py end to end on the tiny circle run. Fails if the applied rate exceeds the sum
+    of the nominal law's and the compensator's (saturation only shrinks changes), if a trained compensator reports
+    no rate of its own, or if the report loses a run or the oracle."""
+    _, _, out = suite
+    run_dir = str(out / "circle")
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "control_rate_split.py"), "--tiny", "--run",
+                           run_dir, "--stream", "validation", "--out", str(out)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    res = json.loads((out / "control_rate_split.json").read_text())
+    (r,) = res["runs"].values()
+    assert list(res["runs"]) == [run_dir] and r["key"] == "stream_key(808, 'validation')"
+    lrl = r["LRL"]
+    assert 0 < lrl["n"] <= r["rollouts"] and 0 < r["oracle"]["n"] <= r["rollouts"]
+    for a in ("x", "y", "psi"):
+        assert lrl["tau"][a] <= (lrl["nominal"][a] + lrl["compensator"][a]) * (1 + 1e-6)
+        assert r["oracle"]["tau"][a] > 0
+    assert any(lrl["compensator"][a] > 0 for a in ("x", "y", "psi"))
+    assert (out / "control_rate_split.md").read_text().startswith("# Where the control rate comes from")

@@ -208,3 +208,56 @@ def test_training_with_x64_enabled(tmp_path, dtype):
     assert raw["buffer"]["obs"].dtype == np.dtype(dtype)
     result = files.read_json(tmp_path / "run" / train.EVAL)
     assert all(v is not None and np.isfinite(v) for v in result["LRL"]["mse"].values())
+
+
+def test_a_checkpoint_older_than_an_optional_field_restores(uninterrupted, tmp_path):
+    """A checkpoint written before an optional field existed (here: the measurement's disturbance estimate d_hat,
+    off in this config) restores to the same state; a missing field that is ON in the config is still refused.
+    Fails if every missing key is accepted (a silent restore with holes) or none is (old runs could not resume)."""
+    import hashlib
+
+    import jax
+    from flax import serialization
+
+    from auvjax.streams import stream_key
+    from auvjax.trainer import TrainConfig, make_trainer
+
+    d = _copy_run(uninterrupted, tmp_path / "run")
+    path = d / checkpoint.CHECKPOINT
+    raw = checkpoint.read_state_dict(path)
+    assert "d_hat" in raw["env"]["meas"] and raw["env"]["meas"]["d_hat"] is None
+    del raw["env"]["meas"]["d_hat"]
+    payload = serialization.msgpack_serialize(raw)
+    path.write_bytes(checkpoint.MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+    cfg = checkpoint.load_config(d, TrainConfig())
+    template = jax.jit(make_trainer(cfg).init)(stream_key(3, "train"), cfg)
+    restored = checkpoint.restore(d, template)
+    original = checkpoint.restore(uninterrupted, template)
+    assert int(restored.step) == int(original.step) > 0
+    np.testing.assert_array_equal(np.asarray(restored.obs), np.asarray(original.obs))
+    del raw["env"]["meas"]["nu"]  # a field every config has
+    payload = serialization.msgpack_serialize(raw)
+    path.write_bytes(checkpoint.MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+    with pytest.raises(files.FileFormatError, match="does not match"):
+        checkpoint.restore(d, template)
+
+
+def test_evaluate_repeats_eval_json_on_test_and_differs_on_validation(uninterrupted, tmp_path, capsys):
+    """`python -m auvjax.evaluate`: on the test stream it reproduces the run's eval.json (fails if it draws another
+    seed's or stream's scenarios, or evaluates other parameters than the checkpoint's); on validation the scenarios
+    differ; a folder without a run is one line and exit code 2."""
+    from auvjax import evaluate
+
+    out = {}
+    for stream in ("test", "validation"):
+        assert evaluate.main([str(uninterrupted), "--stream", stream, "--json", str(tmp_path / f"{stream}.json")]) == 0
+        out[stream] = files.read_json(tmp_path / f"{stream}.json")
+    written = files.read_json(uninterrupted / train.EVAL)
+    for block in ("L", "LRL", "oracle", "paired"):
+        assert out["test"][block] == written[block], block
+    assert out["test"]["seed"] == 3 and out["validation"]["stream"] == "validation"
+    assert out["validation"]["L"]["mse"] != written["L"]["mse"]
+    assert "validation stream of seed 3" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as stop:
+        evaluate.main([str(tmp_path)])
+    assert stop.value.code == 2

@@ -1,0 +1,161 @@
+"""Where a compensated run's control rate comes from: the rate of tau split into the compensator's part and the
+nominal law's terms.
+
+    python experiments/control_rate_split.py --run DIR [--run DIR ...] [--stream test] [--eval-rollouts 64]
+                                             [--out experiments/results] [--name control_rate_split] [--tiny]
+
+For each run: N scenarios of its evaluation simulation (`auvjax.evaluation.eval_sim`), drawn from
+`stream_key(seed, stream)` with the run's own seed, flown by LRL (the run's compensator) and by the oracle, with
+their trajectories recorded. Over the rollouts that did not diverge, per axis, the control rate
+mean |x_k - x_{k-1}| / T (the `control_rate` of `auvjax.metrics`) of:
+- `tau`: the applied (saturated) command, the figure `eval.json` reports;
+- `compensator`: tau_extra, the compensator's part;
+- `nominal`: the nominal law's tau, and its three terms (eq. 10 with the nominal model):
+  `mass` M_hat (nu_c_dot - kv (nu - nu_c)), `coriolis` C_hat(nu) nu (its N component is the Munk moment
+  (M_y - M_x) u v) and `damping` D_hat(nu) nu. The split is linear, so by the triangle inequality the terms' rates
+  bound the nominal's, and the nominal's and the compensator's bound tau's (up to saturation);
+and the rate mean |nu_k - nu_{k-1}| / T of u, v and r (how much the vehicle itself jitters). The oracle (true
+model, true disturbance fed forward: the floor the goal of issue 12 measures against) gets `tau` and `nu`.
+
+Writes <name>.md and <name>.json to --out.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common import command_line, write_json  # noqa: E402
+
+from auvjax import cli, files  # noqa: E402
+from auvjax.checkpoint import load_policy, load_run  # noqa: E402
+from auvjax.dynamics import Dnu, columns, coriolis  # noqa: E402
+from auvjax.evaluation import eval_sim, oracle_sim  # noqa: E402
+from auvjax.metrics import AXES  # noqa: E402
+from auvjax.plant import nominal_params  # noqa: E402
+from auvjax.rollout import Trace, make_rollout  # noqa: E402
+from auvjax.streams import stream_key  # noqa: E402
+
+PROG = "python experiments/control_rate_split.py"
+NU = ("u", "v", "r")
+TERMS = ("mass", "coriolis", "damping")
+TINY_ROLLOUTS, TINY_HORIZON = 4, 2.0
+
+
+def parse(argv) -> argparse.Namespace:
+    """Command-line options; a run folder without a checkpoint is one line and exit 2."""
+    p = cli.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("--run", action="append", required=True, metavar="DIR", help="trained run folder (repeatable)")
+    p.add_argument("--stream", choices=("validation", "test"), default="test",
+                   help="key stream of the scenarios: validation while developing, test to report [test]")
+    p.add_argument("--eval-rollouts", type=cli.bounded(int, 1, 1 << 16), default=None,
+                   help=f"scenarios per run (1 to 65536) [64; --tiny: {TINY_ROLLOUTS}]")
+    p.add_argument("--out", default="experiments/results",
+                   help="output folder, checked writable before any work [experiments/results]")
+    p.add_argument("--name", default="control_rate_split", help="file name of the report, without .md/.json")
+    p.add_argument("--tiny", action="store_true", help=f"smoke-test size: {TINY_ROLLOUTS} scenarios, "
+                   f"{TINY_HORIZON:g} s")
+    cli.add_compile_cache_flag(p)
+    args = p.parse_args(argv)
+    args.eval_rollouts = args.eval_rollouts or (TINY_ROLLOUTS if args.tiny else 64)
+    for run in args.run:
+        if not (Path(run) / "checkpoint.msgpack").exists():
+            p.error(f"argument --run: no checkpoint.msgpack in {run}")
+    if not args.name.strip() or "/" in args.name:
+        p.error(f"argument --name: expected a file name, got {args.name!r}")
+    return args
+
+
+def rate(x: np.ndarray, dt: float) -> np.ndarray:
+    """Per axis, mean |x_k - x_{k-1}| / T over steps and rollouts of x with shape (steps, 3, N)."""
+    return np.abs(np.diff(x, axis=0)).mean(axis=(0, 2)) / dt
+
+
+def nominal_terms(model, nu: np.ndarray) -> dict[str, np.ndarray]:
+    """The Coriolis and damping terms of the nominal law at the recorded nu (steps, 3, N), in float64; the mass term
+    is the rest."""
+    nu_axes_first = np.moveaxis(nu, 1, 0)  # (3, steps, N): the layout the dynamics functions broadcast against
+    model = columns(model, nu_axes_first)
+    back = lambda x: np.moveaxis(np.asarray(x, np.float64), 0, 1)
+    return {"coriolis": back(coriolis(model.mass, nu_axes_first)), "damping": back(Dnu(model, nu_axes_first))}
+
+
+def split(trace: Trace, model, dt: float) -> dict:
+    """The control-rate split of one batch of recorded rollouts (the kept ones: not diverged at the end)."""
+    kept = ~np.asarray(trace.diverged[-1])
+    pick = lambda x: np.asarray(x, np.float64)[:, :, kept]
+    tau_nominal, nu = pick(trace.tau_nominal), pick(trace.nu)
+    terms = nominal_terms(model, np.asarray(trace.nu)[:, :, kept])  # in the simulation's own precision
+    terms = {"mass": tau_nominal - terms["coriolis"] - terms["damping"], **terms}
+    axes = lambda v: dict(zip(AXES, map(float, v)))
+    return {"n": int(kept.sum()), "tau": axes(rate(pick(trace.tau), dt)),
+            "compensator": axes(rate(pick(trace.tau_extra), dt)), "nominal": axes(rate(tau_nominal, dt)),
+            "nominal_terms": {k: axes(rate(terms[k], dt)) for k in TERMS},
+            "nu": dict(zip(NU, map(float, rate(nu, dt))))}
+
+
+def one_run(directory: str, stream: str, n: int, tiny: bool) -> dict:
+    """LRL's split and the oracle's rates on n scenarios of the run's own seed and the given stream."""
+    policy = load_policy(directory)
+    cfg, seed = policy.config, load_run(Path(directory))["seed"]
+    sim = eval_sim(cfg.env, TINY_HORIZON if tiny else cfg.eval_horizon)
+    key = stream_key(seed, stream)
+    model = nominal_params(sim.plant, sim.jdtype)
+    _, _, lrl = make_rollout(sim, n, trajectory=True, compensator=policy.compensator)(key)
+    _, _, floor = make_rollout(oracle_sim(sim), n, trajectory=True)(key)
+    lrl, floor = jax.device_get((lrl, floor))
+    oracle = split(floor, model, sim.dt)
+    return {"seed": seed, "key": f"stream_key({seed}, '{stream}')", "rollouts": n, "LRL": split(lrl, model, sim.dt),
+            "oracle": {k: oracle[k] for k in ("n", "tau", "nu")}}
+
+
+def markdown(res: dict) -> str:
+    """The report: one table of rates per run."""
+    g = lambda v: f"{v:.3g}"
+    lines = ["# Where the control rate comes from: tau split into the compensator and the nominal law's terms", "",
+             f"Command: `{res['command']}`  ", f"Wall time {res['wall_s']:.0f} s; stream `{res['stream']}`.", "",
+             "Control rate mean |x_k - x_{k-1}| / T per axis (x, y: N/s; psi: N m/s), over the rollouts that did not "
+             "diverge. `nominal` = `mass` + `coriolis` + `damping` (eq. 10 with the nominal model; the N component of "
+             "`coriolis` is the Munk moment (M_y - M_x) u v); tau = nominal + compensator before saturation. "
+             "The last rows: the vehicle's own rate mean |nu_k - nu_{k-1}| / T (u, v: m/s^2; r: rad/s^2).", ""]
+    for name, r in res["runs"].items():
+        lrl, oracle = r["LRL"], r["oracle"]
+        lines += [f"## `{name}` ({r['key']}; LRL kept {lrl['n']}, oracle kept {oracle['n']} of {r['rollouts']})", "",
+                  "| rate | x | y | psi |", "|---|---|---|---|"]
+        rows = [("LRL: applied tau", lrl["tau"]), ("LRL: compensator", lrl["compensator"]),
+                ("LRL: nominal law", lrl["nominal"])]
+        rows += [(f"LRL: nominal, {k} term", lrl["nominal_terms"][k]) for k in TERMS]
+        rows += [("oracle: applied tau", oracle["tau"])]
+        lines += [f"| {label} | " + " | ".join(g(v[a]) for a in AXES) + " |" for label, v in rows]
+        lines += [f"| {label}: nu rate (u / v / r) | " + " | ".join(g(v[k]) for k in NU) + " |"
+                  for label, v in (("LRL", lrl["nu"]), ("oracle", oracle["nu"]))]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """Fly each run's LRL and the oracle, write <name>.md/.json, print the report."""
+    args = parse(sys.argv[1:] if argv is None else argv)
+    t_all = time.perf_counter()
+    cli.use_compile_cache(args.compile_cache, PROG)
+    out = cli.output_dir(PROG, "--out", args.out)
+    res = {"command": command_line(), "stream": args.stream,
+           "runs": {run: one_run(run, args.stream, args.eval_rollouts, args.tiny) for run in args.run}}
+    res["wall_s"] = time.perf_counter() - t_all
+    text = markdown(res)
+    with cli.writing(PROG, "--out", out):
+        write_json(out / f"{args.name}.json", res)
+        files.write_text(out / f"{args.name}.md", text)
+    print(text)
+    print(f"wrote {out / args.name}.md and .json")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
