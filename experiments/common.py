@@ -116,6 +116,16 @@ def ratio_str(x) -> str:
     return f"**{x:.3g}**" if x > 1 else f"{x:.3g}"
 
 
+def check_report_args(parser, runs, name: str) -> None:
+    """One line and exit 2 (through `parser.error`) for a --run folder without a checkpoint or a --name that is not
+    a file name."""
+    for run in runs:
+        if not (Path(run) / "checkpoint.msgpack").exists():
+            parser.error(f"argument --run: no checkpoint.msgpack in {run}")
+    if not name.strip() or "/" in name:
+        parser.error(f"argument --name: expected a file name, got {name!r}")
+
+
 def command_line() -> str:
     """How this script was invoked (for the reports)."""
     return " ".join(["python", os.path.relpath(sys.argv[0])] + sys.argv[1:])

@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 
-from common import command_line, pct, write_json  # noqa: E402
+from common import check_report_args, command_line, pct, write_json  # noqa: E402
 
 from auvjax import cli, files  # noqa: E402
 from auvjax.checkpoint import load_policy  # noqa: E402
@@ -88,11 +88,7 @@ def parse(argv) -> argparse.Namespace:
     cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
     args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
-    for run in args.run:
-        if not (Path(run) / "checkpoint.msgpack").exists():
-            p.error(f"argument --run: no checkpoint.msgpack in {run}")
-    if not args.name.strip() or "/" in args.name:
-        p.error(f"argument --name: expected a file name, got {args.name!r}")
+    check_report_args(p, args.run, args.name)
     return args
 
 
