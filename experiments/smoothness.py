@@ -161,7 +161,7 @@ def main(argv=None) -> int:
                           "reduction_median": pair["vs_base"]["LRL"]["reduction_median"],
                           "all": {k: summarize(*v) for k, v in pooled.items()}})
     figures = write_figures(out, grid, test_rows, chosen, members, result, base, horizon)
-    res = {"command": command_line(), "seeds": args.seeds, "devices": len(jax.devices()),
+    res = {"command": command_line(), "preset": spec.preset, "seeds": args.seeds, "devices": len(jax.devices()),
            "select_stream": "validation", "report_stream": "test",
            "goal": {"rate_over_oracle_max": GOAL_RATE, "saturation_fraction_max": GOAL_SATURATION,
                     "reduction_median_min_xy": GOAL_REDUCTION},
@@ -262,7 +262,7 @@ def markdown(res: dict) -> str:
     lines = ["# Smooth compensation: smoothing method x weight", "",
              f"Command: `{res['command']}`  ", f"Wall time {res['wall_s']['total']:.0f} s (sweep "
              f"{res['wall_s']['sweep']:.0f} s on {res['devices']} devices); seeds {res['seeds']}; every member is "
-             "the unsmoothed `paper` preset with one smoothing setting.", "",
+             f"the unsmoothed `{res['preset']}` preset with one smoothing setting.", "",
              f"Choice, on the validation streams only: {res['criterion']}. Chosen: **{c['method']} "
              f"{c['weight']:g}**: on validation it {'meets' if c['meets_bounds'] else 'does NOT meet'} the rate and "
              f"saturation bounds and {'meets' if c['meets_reduction'] else 'does NOT meet'} the reduction. The "
