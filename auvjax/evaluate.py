@@ -40,9 +40,8 @@ def main(argv=None) -> int:
     cli.use_compile_cache(args.compile_cache, PROG)
     json_path = cli.output_file(PROG, "--json", args.json) if args.json else None  # writable, before any work
     from auvjax.evaluation import compare
-    from auvjax.rollout import format_control, format_table
     from auvjax.streams import stream_key
-    from auvjax.train import format_paired
+    from auvjax.train import format_report
 
     try:
         policy = checkpoint.load_policy(args.run)
@@ -54,10 +53,7 @@ def main(argv=None) -> int:
     result = compare(cfg.env, cfg.td3, policy.actor_params, stream_key(seed, args.stream), n, cfg.eval_horizon,
                      oracle=True)
     result.update(seed=seed, stream=args.stream, run=str(args.run))
-    rows = {name: result[name] for name in ("L", "LRL", "oracle")}
-    print(format_table(rows))
-    print(format_control(rows))
-    print(format_paired(result["paired"]))
+    print(format_report(result))
     print(f"{args.stream} stream of seed {seed}, {n} rollouts")
     if json_path is not None:
         with cli.writing(PROG, "--json", json_path):

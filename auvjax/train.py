@@ -265,10 +265,7 @@ def main(argv=None) -> int:
         print(f"python -m auvjax.train: error: writing {out} failed ({err.strerror or err}); the last complete "
               f"checkpoint is kept, continue with --resume {out}", file=sys.stderr)
         return 1
-    rows = {name: result[name] for name in ("L", "LRL", "oracle")}
-    print(format_table(rows))
-    print(format_control(rows))
-    print(format_paired(result["paired"]))
+    print(format_report(result))
     print(f"test stream of seed {seed}, {cfg.eval_rollouts} rollouts; training {result['train_seconds']:.1f} s; "
           f"wrote {out}/{EVAL} and figures")
     return 0
@@ -277,6 +274,13 @@ def main(argv=None) -> int:
 def percent(x) -> str:
     """A fraction as a signed percentage with one decimal, 'n/a' for None."""
     return "n/a" if x is None else f"{100 * x:+.1f}%"
+
+
+def format_report(result: dict) -> str:
+    """An evaluation (`auvjax.evaluation.compare` with the oracle) as text: the tracking and control-quality tables
+    of L, LRL and the oracle, then the paired reductions."""
+    rows = {name: result[name] for name in ("L", "LRL", "oracle")}
+    return "\n".join([format_table(rows), format_control(rows), format_paired(result["paired"])])
 
 
 def format_paired(pair: dict) -> str:

@@ -96,10 +96,9 @@ def split(trace: Trace, model, dt: float) -> dict:
             "nu": dict(zip(NU, map(float, rate(nu, dt))))}
 
 
-def one_run(directory: str, stream: str, n: int, tiny: bool) -> dict:
+def one_run(policy, seed: int, stream: str, n: int, tiny: bool) -> dict:
     """LRL's split and the oracle's rates on n scenarios of the run's own seed and the given stream."""
-    policy = load_policy(directory)
-    cfg, seed = policy.config, load_run(Path(directory))["seed"]
+    cfg = policy.config
     sim = eval_sim(cfg.env, TINY_HORIZON if tiny else cfg.eval_horizon)
     key = stream_key(seed, stream)
     model = nominal_params(sim.plant, sim.jdtype)
@@ -141,8 +140,13 @@ def main(argv=None) -> int:
     t_all = time.perf_counter()
     cli.use_compile_cache(args.compile_cache, PROG)
     out = cli.output_dir(PROG, "--out", args.out)
+    try:  # every run loads before any work: a corrupt one is one line, not a traceback after the others
+        loaded = {run: (load_policy(run), load_run(Path(run))["seed"]) for run in args.run}
+    except files.FileFormatError as err:
+        cli.fail(PROG, f"argument --run: {err}")
     res = {"command": command_line(), "stream": args.stream,
-           "runs": {run: one_run(run, args.stream, args.eval_rollouts, args.tiny) for run in args.run}}
+           "runs": {run: one_run(policy, seed, args.stream, args.eval_rollouts, args.tiny)
+                    for run, (policy, seed) in loaded.items()}}
     res["wall_s"] = time.perf_counter() - t_all
     text = markdown(res)
     with cli.writing(PROG, "--out", out):

@@ -58,11 +58,15 @@ def test_split_of_the_nominal_law(nominal_trace):
     assert control_rate_split.split(diverged, model, sim.dt)["n"] == res["n"] - 1
 
 
-def test_run_without_checkpoint_is_one_line_and_exit_2(tmp_path):
-    """Fails if a run folder without a checkpoint reaches JAX (a traceback) instead of one line and exit code 2."""
+@pytest.mark.parametrize("checkpoint", [None, b"not a checkpoint"], ids=["missing", "corrupt"])
+def test_a_bad_run_folder_is_one_line_and_exit_2(tmp_path, checkpoint):
+    """Fails if a run folder without a checkpoint, or with a corrupt one, ends in a traceback instead of one line
+    naming --run and exit code 2."""
+    if checkpoint is not None:
+        (tmp_path / "checkpoint.msgpack").write_bytes(checkpoint)
     proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "control_rate_split.py"), "--run",
                            str(tmp_path), "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
-    assert proc.returncode == 2
+    assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "--run" in lines[0]
+    assert len(lines) == 1 and "--run" in lines[0], proc.stderr
