@@ -18,6 +18,7 @@ class Actor(nn.Module):
 
     hidden: Sequence[int]
     action_dim: int
+    near_zero_out: bool = True  # False: flax's default init of the output layer (as sbx and SB3 do)
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
@@ -25,13 +26,9 @@ class Actor(nn.Module):
         x = obs
         for i, width in enumerate(self.hidden):
             x = nn.relu(nn.Dense(width, name=f"hidden_{i}")(x))
-        x = nn.Dense(
-            self.action_dim,
-            kernel_init=nn.initializers.variance_scaling(ACTOR_OUT_INIT_SCALE, "fan_in", "uniform"),
-            bias_init=nn.initializers.zeros,
-            name="out",
-        )(x)
-        return jnp.tanh(x)
+        out_init = {"kernel_init": nn.initializers.variance_scaling(ACTOR_OUT_INIT_SCALE, "fan_in", "uniform"),
+                    "bias_init": nn.initializers.zeros} if self.near_zero_out else {}
+        return jnp.tanh(nn.Dense(self.action_dim, name="out", **out_init)(x))
 
 
 class QNetwork(nn.Module):

@@ -44,6 +44,9 @@ class TD3Config:
                                "every critic step, the target actor with the actor)", static=True,
                                choices=("delayed", "critic-every-step"))
     critic_layer_norm: bool = field(False, "LayerNorm after each hidden layer of both critics", static=True)
+    actor_init: str = field("near-zero", "the actor's output layer at init: near-zero (an untrained compensator is a "
+                            "no-op) or default (flax's lecun-normal kernel, as sbx and SB3 start)", static=True,
+                            choices=("near-zero", "default"))
     caps_sigma: float = field(0.05, "CAPS spatial perturbation std, in (normalised) observation units", low=0.0,
                               high=1e3)
 
@@ -85,7 +88,7 @@ def td3_init(key: jax.Array, config: TD3Config, obs_dim: int, act_dim: int) -> T
     k_actor, k_critic = jax.random.split(key)
     obs = jnp.zeros((1, obs_dim))
     act = jnp.zeros((1, act_dim))
-    actor_params = Actor(config.actor_hidden, act_dim).init(k_actor, obs)
+    actor_params = Actor(config.actor_hidden, act_dim, config.actor_init == "near-zero").init(k_actor, obs)
     critic_params = _critic(config).init(k_critic, obs, act)
     return TD3State(
         actor_params=actor_params,

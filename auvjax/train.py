@@ -56,8 +56,9 @@ PRESETS: dict[str, dict] = {
 }
 # The default: paper-td3 with minibatches of 128 and target rate xi 0.02, chosen on validation by
 # experiments/sample_efficiency.py (README, sample efficiency): the paper's reductions in fewer vector steps, each
-# cheaper.
-PRESETS["paper"] = {**PRESETS["paper-td3"], "batch_size": 128, "xi": 0.02}
+# cheaper; and the actor ascending min(Q1, Q2) (as sbx does), chosen on validation by experiments/final_quality.py
+# (README, final quality): the best of sbx's differences after the full budget, and fewer median steps to reach.
+PRESETS["paper"] = {**PRESETS["paper-td3"], "batch_size": 128, "xi": 0.02, "actor_q": "min"}
 # The paper preset in the realistic scenario: sensor noise, thrust limits and lag, a current (auvjax/scenarios.py).
 PRESETS["realistic"] = {**PRESETS["paper-td3"], **SCENARIOS["realistic"]}
 DEFAULT_PRESET = "paper"

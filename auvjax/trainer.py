@@ -31,8 +31,11 @@ class TrainConfig:
     td3: TD3Config = TD3Config()
     num_envs: int = field(64, "environments stepped in parallel (vmapped)", static=True, low=1, high=1 << 20)
     episodes: int = field(20, "training episodes (all environments reset together)", static=True, low=1, high=10**7)
-    warmup_steps: int = field(200, "vector steps with the nominal law plus exploration noise only, before updates",
+    warmup_steps: int = field(200, "vector steps with the nominal law plus warmup_action only, before updates",
                               static=True, low=0, high=10**8)
+    warmup_action: str = field("noise", "the warm-up's compensation: noise (clip(N(0, expl_noise^2)) on top of the "
+                               "nominal law) or uniform (U[-1, 1] per axis, as sbx and SB3 fill learning_starts)",
+                               static=True, choices=("noise", "uniform"))
     updates_per_step: int = field(1, "TD3 updates per vector step", static=True, low=1, high=1000)
     reset_diverged: bool = field(False, "reset a diverged environment at once with a fresh scenario (as SB3-style "
                                  "vector environments do) instead of freezing it until the common reset",
@@ -185,8 +188,11 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
                                       lambda: (ts.obs, ts.env))
         ep_return = jnp.where(new_episode, 0.0, ts.ep_return)
         policy_action = explore(k_act, c.td3, ts.agent.actor_params, obs)
-        warm_action = jnp.clip(c.td3.expl_noise * jax.random.normal(k_warm, policy_action.shape, policy_action.dtype),
-                               -1.0, 1.0)
+        if cfg.warmup_action == "uniform":
+            warm_action = jax.random.uniform(k_warm, policy_action.shape, policy_action.dtype, -1.0, 1.0)
+        else:
+            warm_action = jnp.clip(c.td3.expl_noise * jax.random.normal(k_warm, policy_action.shape,
+                                                                        policy_action.dtype), -1.0, 1.0)
         action = jnp.where(ts.step < warmup, warm_action, policy_action)
         next_obs, env_state, reward, terminated, truncated, info = v_step(jax.random.split(k_env, n_envs), env_state,
                                                                           action, c.env)

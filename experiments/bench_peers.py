@@ -135,11 +135,18 @@ NOT_IN_SBX = ("caps_temporal", "caps_spatial", "caps_sigma")  # TD3Config fields
 
 def differences(cfg: TrainConfig) -> list[tuple[str, str, str]]:
     """DIFFERENCES with auvjax's side read from `cfg` where the config can change it (the critic the actor ascends,
-    the target schedule, the clip and CAPS weights; options absent from the config read as their defaults)."""
+    the target schedule, the clip and CAPS weights, the warm-up's actions, the actor's output init and the resets;
+    options absent from the config read as their defaults)."""
     td3 = cfg.td3
     every_step = getattr(td3, "target_update", "delayed") == "critic-every-step"
     caps = (td3.caps_temporal, td3.caps_spatial)
     own = {"actor loss": "-min(Q1, Q2)(s, pi(s)) (actor_q min)" if getattr(td3, "actor_q", "q1") == "min" else None,
+           "warm-up": "warmup_steps vector steps with uniform actions in [-1, 1]^3 (warmup_action uniform)"
+                      if getattr(cfg, "warmup_action", "noise") == "uniform" else None,
+           "actor output layer": "flax default init (actor_init default)"
+                                 if getattr(td3, "actor_init", "near-zero") == "default" else None,
+           "episode resets": "all environments reset together every episode; a diverged one is reset at once with a "
+                             "fresh scenario (reset_diverged)" if getattr(cfg, "reset_diverged", False) else None,
            "target networks": "target critic after every critic update, target actor on the delayed actor steps "
                               "(target_update critic-every-step)" if every_step else None,
            "gradient clip": "none (max_grad_norm 0)" if td3.max_grad_norm <= 0 else None,

@@ -18,8 +18,11 @@ def pytest_configure(config):
     import jax
 
     # Test shapes are tiny, so compile time dominates: trade XLA's backend optimisation for 3-5x faster compiles
-    # (in this process and in every CLI or kernel it starts). Results stay deterministic run to run.
-    fast = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    # (in this process and in every CLI or kernel it starts), and XLA:CPU's MLIR fusion emitters for its older
+    # LLVM IR ones (about half the compile time of the tiny training program again: 8.8 s -> 4.9 s on a 2-core EPYC).
+    # Results stay deterministic run to run.
+    fast = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
+            "--xla_cpu_use_fusion_emitters=false")
     if fast not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + fast).strip()
     cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "auvjax-xla-cache"))

@@ -16,6 +16,20 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1]
 # (file, original text, mutated text, the mistake, the test that must fail)
 MUT = [
+    ('auvjax/trainer.py',
+     'warm_action = jax.random.uniform(k_warm, policy_action.shape, policy_action.dtype, -1.0, 1.0)',
+     'warm_action = jax.random.uniform(k_warm, policy_action.shape, policy_action.dtype)',
+     'uniform warm-up drawn one-sided, U[0, 1]',
+     'tests/test_train.py::test_uniform_warmup_stores_uniform_actions_then_the_policy'),
+    ('auvjax/trainer.py',
+     'if cfg.warmup_action == "uniform":',
+     'if cfg.warmup_action == "never":',
+     'warmup_action uniform ignored',
+     'tests/test_train.py::test_uniform_warmup_stores_uniform_actions_then_the_policy'),
+    ('auvjax/td3.py',
+     'Actor(config.actor_hidden, act_dim, config.actor_init == "near-zero")',
+     'Actor(config.actor_hidden, act_dim)',
+     'actor_init default ignored', 'tests/test_td3.py::test_actor_default_init_is_not_a_no_op'),
     ('auvjax/env.py',
      'nominal_rate = (meas.tau_nominal - state.meas.tau_nominal) / unit',
      'nominal_rate = (state.meas.tau_nominal - state.meas.tau_nominal) / unit',

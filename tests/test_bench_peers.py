@@ -70,6 +70,11 @@ def test_differences_follow_the_config():
     assert rows["gradient clip"].startswith("none") and rows["CAPS smoothness terms"].startswith("off")
     assert {t: a for t, a, _ in bp.differences(cfg)}["gradient clip"] == dict(
         (t, a) for t, a, _ in bp.DIFFERENCES)["gradient clip"]
+    sbx_like = cfg.replace(warmup_action="uniform", reset_diverged=True, td3=cfg.td3.replace(actor_init="default"))
+    rows = {t: a for t, a, _ in bp.differences(sbx_like)}
+    assert "uniform" in rows["warm-up"] and "flax default" in rows["actor output layer"]
+    assert "reset at once" in rows["episode resets"]
+    assert {t: a for t, a, _ in bp.differences(cfg)}["warm-up"] == dict((t, a) for t, a, _ in bp.DIFFERENCES)["warm-up"]
 
 
 def test_step_infos_marks_only_time_limits_as_truncations():

@@ -85,6 +85,19 @@ def test_init_targets_equal_online_and_actor_near_zero():
     assert q1.shape == q2.shape == (N,) and not np.allclose(q1, q2)  # two independent critics
 
 
+def test_actor_default_init_is_not_a_no_op():
+    """actor_init default gives flax's lecun-normal output layer (sbx's start): actions of order 0.1-1 where the
+    near-zero init gives ~0, and the hidden layers are the same draw. Catches the flag ignored either way."""
+    near = init(jax.random.key(0), SMALL, OBS, ACT)
+    default = init(jax.random.key(0), SMALL.replace(actor_init="default"), OBS, ACT)
+    obs = 3 * np.random.default_rng(1).standard_normal((256, OBS))
+    a = np.asarray(apply(SMALL, default.actor_params, obs))
+    assert np.std(a) > 0.1 and np.abs(a).max() < 1.0
+    assert np.abs(np.asarray(apply(SMALL, near.actor_params, obs))).max() < 0.01
+    hidden = lambda st: {k: v for k, v in st.actor_params["params"].items() if k != "out"}
+    assert _same(hidden(near), hidden(default))
+
+
 @pytest.mark.parametrize("delay", [2, 3])
 def test_delayed_actor_and_target_updates(delay):
     """Critic moves every step; actor, its optimiser and targets only every policy_delay-th."""

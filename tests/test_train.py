@@ -41,14 +41,20 @@ def test_same_seed_same_params_different_seed_different(tiny_cfg, jitted):
 
 
 def test_scanned_train_equals_chunk_loop(tiny_cfg, jitted):
+    """The scanned train is the chunk loop: the same keys, counters and buffer exactly, the same floats to rounding
+    (they are two XLA programs, and the older emitters tests/conftest.py selects round a few of them 1 ulp apart).
+    Catches a chunk skipped or run twice, the state or key not carried from one chunk to the next."""
     init, chunk, train = jitted
     full, metrics = train(jax.random.key(3), tiny_cfg)
     state = init(jax.random.key(3), tiny_cfg)
     for i in range(tiny_cfg.num_chunks):
         state, m = chunk(state, tiny_cfg)
-        np.testing.assert_array_equal(np.asarray(m["reward"]), np.asarray(metrics["reward"][i]))
+        np.testing.assert_allclose(np.asarray(m["reward"]), np.asarray(metrics["reward"][i]), rtol=1e-5)
     for x, y in zip(_leaves(full), _leaves(state)):
-        np.testing.assert_array_equal(x, y)
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+        else:
+            np.testing.assert_array_equal(x, y)
 
 
 def test_updates_start_after_warmup_and_buffer_fills(tiny_cfg, jitted):
@@ -238,6 +244,22 @@ def test_exploration_noise_on_the_policy_and_in_warmup(tiny_cfg, jitted):
     noise = cfg.td3.expl_noise
     assert 0.75 * noise < np.std(rows["action"][warm:] - policy[warm:]) < 1.25 * noise
     assert 0.75 * noise < np.std(rows["action"][:warm]) < 1.25 * noise
+
+
+def test_uniform_warmup_stores_uniform_actions_then_the_policy(tiny_cfg):
+    """With warmup_action uniform the warm-up's stored actions are U[-1, 1] per axis (as sbx fills learning_starts);
+    after it, the policy plus N(0, expl_noise^2) as before. Catches the flag ignored (the warm-up's noise kept, std
+    0.1), a one-sided draw (U[0, 1]) or the uniform actions leaking past the warm-up."""
+    cfg = tiny_cfg.replace(warmup_action="uniform", td3=tiny_cfg.td3.replace(actor_lr=0.0))
+    state, _ = jax.jit(make_trainer(cfg).train)(jax.random.key(2), cfg)
+    rows = _stored(state)
+    warm = cfg.warmup_steps * cfg.num_envs
+    a = rows["action"][:warm]
+    assert np.all(np.abs(a) <= 1.0) and a.min() < -0.8 and a.max() > 0.8
+    assert abs(np.std(a) - 1 / np.sqrt(3)) < 0.1 and abs(np.mean(a)) < 0.15  # U[-1, 1]: std 0.577, mean 0
+    policy = np.asarray(jax.jit(policy_apply, static_argnums=0)(cfg.td3, state.agent.actor_params, rows["obs"]))
+    noise = cfg.td3.expl_noise
+    assert 0.75 * noise < np.std(rows["action"][warm:] - policy[warm:]) < 1.25 * noise
 
 
 def test_L_and_LRL_are_evaluated_on_the_same_scenarios(tiny_cfg, jitted):
