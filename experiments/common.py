@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import files
+from auvjax.checkpoint import CHECKPOINT
 from auvjax.metrics import AXES
 from auvjax.rollout import make_rollout
 from auvjax.stats import mean_ci
@@ -116,12 +117,17 @@ def ratio_str(x) -> str:
     return f"**{x:.3g}**" if x > 1 else f"{x:.3g}"
 
 
+def check_runs(parser, runs) -> None:
+    """One line and exit 2 (through `parser.error`) for a --run folder without a checkpoint."""
+    for run in runs:
+        if not (Path(run) / CHECKPOINT).exists():
+            parser.error(f"argument --run: no {CHECKPOINT} in {run}")
+
+
 def check_report_args(parser, runs, name: str) -> None:
     """One line and exit 2 (through `parser.error`) for a --run folder without a checkpoint or a --name that is not
     a file name."""
-    for run in runs:
-        if not (Path(run) / "checkpoint.msgpack").exists():
-            parser.error(f"argument --run: no checkpoint.msgpack in {run}")
+    check_runs(parser, runs)
     if not name.strip() or "/" in name:
         parser.error(f"argument --name: expected a file name, got {name!r}")
 

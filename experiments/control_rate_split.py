@@ -82,18 +82,21 @@ def nominal_terms(model, nu: np.ndarray) -> dict[str, np.ndarray]:
     return {"coriolis": back(coriolis(model.mass, nu_axes_first)), "damping": back(Dnu(model, nu_axes_first))}
 
 
-def split(trace: Trace, model, dt: float) -> dict:
-    """The control-rate split of one batch of recorded rollouts (the kept ones: not diverged at the end)."""
+def split(trace: Trace, dt: float, model=None) -> dict:
+    """The rates of one batch of recorded rollouts (the kept ones: not diverged at the end): the applied tau and nu;
+    with the nominal `model`, also the compensator's part, the nominal law's and its three terms."""
     kept = ~np.asarray(trace.diverged[-1])
     pick = lambda x: np.asarray(x, np.float64)[:, :, kept]
-    tau_nominal, nu = pick(trace.tau_nominal), pick(trace.nu)
-    terms = nominal_terms(model, np.asarray(trace.nu)[:, :, kept])  # in the simulation's own precision
-    terms = {"mass": tau_nominal - terms["coriolis"] - terms["damping"], **terms}
     axes = lambda v: dict(zip(AXES, map(float, v)))
-    return {"n": int(kept.sum()), "tau": axes(rate(pick(trace.tau), dt)),
-            "compensator": axes(rate(pick(trace.tau_extra), dt)), "nominal": axes(rate(tau_nominal, dt)),
-            "nominal_terms": {k: axes(rate(terms[k], dt)) for k in TERMS},
-            "nu": dict(zip(NU, map(float, rate(nu, dt))))}
+    parts = {}
+    if model is not None:
+        tau_nominal = pick(trace.tau_nominal)
+        terms = nominal_terms(model, np.asarray(trace.nu)[:, :, kept])  # in the simulation's own precision
+        terms = {"mass": tau_nominal - terms["coriolis"] - terms["damping"], **terms}
+        parts = {"compensator": axes(rate(pick(trace.tau_extra), dt)), "nominal": axes(rate(tau_nominal, dt)),
+                 "nominal_terms": {k: axes(rate(terms[k], dt)) for k in TERMS}}
+    return {"n": int(kept.sum()), "tau": axes(rate(pick(trace.tau), dt)), **parts,
+            "nu": dict(zip(NU, map(float, rate(pick(trace.nu), dt))))}
 
 
 def one_run(policy, seed: int, stream: str, n: int, tiny: bool) -> dict:
@@ -105,9 +108,8 @@ def one_run(policy, seed: int, stream: str, n: int, tiny: bool) -> dict:
     _, _, lrl = make_rollout(sim, n, trajectory=True, compensator=policy.compensator)(key)
     _, _, floor = make_rollout(oracle_sim(sim), n, trajectory=True)(key)
     lrl, floor = jax.device_get((lrl, floor))
-    oracle = split(floor, model, sim.dt)
-    return {"seed": seed, "key": f"stream_key({seed}, '{stream}')", "rollouts": n, "LRL": split(lrl, model, sim.dt),
-            "oracle": {k: oracle[k] for k in ("n", "tau", "nu")}}
+    return {"seed": seed, "key": f"stream_key({seed}, '{stream}')", "rollouts": n, "LRL": split(lrl, sim.dt, model),
+            "oracle": split(floor, sim.dt)}
 
 
 def markdown(res: dict) -> str:

@@ -29,15 +29,15 @@ from common import command_line, pct, write_json  # noqa: E402
 from auvjax import cli, files  # noqa: E402
 from auvjax.bench import _seed_list, environment  # noqa: E402
 from auvjax.config import config_to_dict, json_value  # noqa: E402
+from auvjax.metrics import AXES  # noqa: E402
 from auvjax.stats import mean_ci  # noqa: E402
-from auvjax.sweep.spec import Fields  # noqa: E402
+from auvjax.sweep.spec import Fields, format_value  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
 
 PROG = "python experiments/final_quality.py"
 PRESET = "paper"
 STUDY_BASE = {"actor_q": "q1"}  # the preset's default when the study ran; the study chose min(Q1, Q2) since
 FIELDS = Fields(preset_config(PRESET))
-AXES = ("x", "y", "psi")
 SBX = {"actor_init": "default", "warmup_action": "uniform", "target_update": "critic-every-step", "actor_q": "min",
        "reset_diverged": True}
 # name -> field overrides on the preset; the first is the base every other one is paired against
@@ -53,11 +53,6 @@ CANDIDATES: dict[str, dict] = {
 }
 
 
-def flag_value(value) -> str:
-    """A config value as the sweep's command line spells it."""
-    return str(value).lower() if isinstance(value, bool) else str(value)
-
-
 def study_overrides(overrides: dict) -> dict:
     """A candidate's changes on top of the study's base (STUDY_BASE)."""
     return {**STUDY_BASE, **overrides}
@@ -65,7 +60,7 @@ def study_overrides(overrides: dict) -> dict:
 
 def sweep_command(overrides: dict, seeds: list[int], out: Path, overwrite: bool) -> list[str]:
     """The `python -m auvjax.sweep` command line of one candidate."""
-    flags = [x for k, v in study_overrides(overrides).items() for x in ("--" + k.replace("_", "-"), flag_value(v))]
+    flags = [x for k, v in study_overrides(overrides).items() for x in ("--" + k.replace("_", "-"), format_value(v, exact=True))]
     return [sys.executable, "-m", "auvjax.sweep", "--preset", PRESET, *flags, "--seeds", ",".join(map(str, seeds)),
             "--out", str(out), "--no-plot", "--no-progress", *(["--overwrite"] if overwrite else [])]
 
@@ -115,8 +110,9 @@ def format_markdown(res: dict) -> str:
     env = res["environment"]
     lines = ["# Final quality: sbx's differences, one at a time, after the full budget", "",
              f"`{res['command']}` on {env['cpu_model']} ({env['cpu_count']} cores); each candidate's sweep command "
-             "is in the JSON. The `paper` preset as it was when the study ran (CAPS on, the actor on Q1) with the change named, trained for the whole budget, "
-             f"development seeds {res['seeds']}; every figure is on the VALIDATION stream "
+             "is in the JSON. The `paper` preset as it was when the study ran (CAPS on, the actor on Q1) with the "
+             f"change named, trained for the whole budget, development seeds {res['seeds']}; every figure is on the "
+             "VALIDATION stream "
              f"({res['eval_rollouts']} rollouts per seed), nothing on test.", "",
              "`reduction` is the paired median MSE reduction against L (per-rollout ratios, scenarios that diverged "
              "under neither), mean over seeds; `vs base` is its difference to the base preset, paired by seed "

@@ -34,7 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import METRICS, command_line, grid_rollouts, ratio_str, split_cells, stack_keys, write_json  # noqa: E402
+from common import (METRICS, check_runs, command_line, grid_rollouts, ratio_str, split_cells,  # noqa: E402
+                    stack_keys, write_json)
 
 from auvjax import cli, files, sharding  # noqa: E402
 
@@ -84,8 +85,8 @@ def parse(argv) -> argparse.Namespace:
     cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
     args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
-    if args.run and not (Path(args.run) / "checkpoint.msgpack").exists():
-        p.error(f"argument --run: no checkpoint.msgpack in {args.run}")
+    if args.run:
+        check_runs(p, [args.run])
     return args
 
 

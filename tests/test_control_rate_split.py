@@ -47,7 +47,7 @@ def test_split_of_the_nominal_law(nominal_trace):
     np.testing.assert_allclose(terms["coriolis"][:, 2], (mass[1] - mass[0]) * u * v, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(terms["coriolis"][:, 0], -mass[1] * v * r, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(terms["damping"][:, 1], (lin[1] + quad[1] * np.abs(v)) * v, rtol=1e-5, atol=1e-6)
-    res = control_rate_split.split(trace, model, sim.dt)
+    res = control_rate_split.split(trace, sim.dt, model)
     assert res["n"] == int((~np.asarray(trace.diverged[-1])).sum()) > 0
     assert all(v == 0.0 for v in res["compensator"].values())  # L has no compensator
     assert all(res["nominal"][a] > 0 for a in res["nominal"])
@@ -55,7 +55,7 @@ def test_split_of_the_nominal_law(nominal_trace):
         assert res["nominal"][a] <= sum(res["nominal_terms"][k][a] for k in control_rate_split.TERMS) * (1 + 1e-9)
     diverged = trace.replace(diverged=np.asarray(trace.diverged).copy())
     diverged.diverged[:, 0] = True
-    assert control_rate_split.split(diverged, model, sim.dt)["n"] == res["n"] - 1
+    assert control_rate_split.split(diverged, sim.dt, model)["n"] == res["n"] - 1
 
 
 @pytest.mark.parametrize("checkpoint", [None, b"not a checkpoint"], ids=["missing", "corrupt"])
