@@ -24,8 +24,10 @@ class EnvConfig:
     """The simulation an episode runs, the action scale, the observation and the reward."""
 
     sim: cl.SimConfig = cl.SimConfig(start="on-reference", horizon=20.0)
-    action_scale: tuple = field((300.0, 800.0, 40.0), "force of a = +-1 per axis [N, N, N m]: sized to the paper's "
-                                "d(t) amplitude (200, 600, 14) plus the model-error forces", low=0.0, high=1e6)
+    action_scale: tuple = field((300.0, 800.0, 40.0), "force of a = +-1 per axis [N, N, N m]: the paper's d(t) "
+                                "amplitude (200, 600, 14) plus a margin; in sway the model error adds up to ~500 N on "
+                                "the paper's circle, so there the task needs more than 0.99 x 800 N on ~13% of the "
+                                "samples (experiments/control_rate_split.py, README)", low=0.0, high=1e6)
     observation: str = field("paper", "paper: {x_d, y_d, psi_d, x, y, psi, u, v, r} (angles as sin/cos); extended: "
                              "adds wrapped errors, nu - nu_c, the nominal tau and the previous action; relative: no "
                              "absolute position, heading or time: the errors and their integral in the body frame, "

@@ -16,6 +16,15 @@ mean |x_k - x_{k-1}| / T (the `control_rate` of `auvjax.metrics`) of:
   bound the nominal's, and the nominal's and the compensator's bound tau's (up to saturation);
 and the rate mean |nu_k - nu_{k-1}| / T of u, v and r (how much the vehicle itself jitters). The oracle (true
 model, true disturbance fed forward: the floor the goal of issue 12 measures against) gets `tau` and `nu`.
+`bands`: where in frequency the jitter lives, over the steady window: the share of the power of the per-sample change
+(x_k - x_{k-1}) / T in each band of BANDS [rad/s] (the paper's disturbance is at 1 rad/s), for nu and, for LRL, the
+compensator's output.
+
+`needed`: what the task asks of a compensator. On the oracle's own trajectory, the oracle's tau minus the nominal
+law's tau at the same state is the correction that turns the nominal law into the oracle; per axis, its peak |.|
+(median and largest over the rollouts) and the share of samples where it exceeds SATURATED_ACTION x action_scale
+(the saturation fraction a compensator flying the oracle's path would show: the floor of the goal's saturation
+bound at this action scale). Computed for simulations without sensor noise (the trace holds the true state).
 
 Writes <name>.md and <name>.json to --out.
 """
@@ -34,18 +43,20 @@ import numpy as np  # noqa: E402
 from common import check_report_args, command_line, write_json  # noqa: E402
 
 from auvjax import cli, files  # noqa: E402
+from auvjax import closed_loop as cl  # noqa: E402
 from auvjax.checkpoint import load_policy, load_run  # noqa: E402
 from auvjax.dynamics import Dnu, columns, coriolis  # noqa: E402
 from auvjax.evaluation import eval_sim, oracle_sim  # noqa: E402
-from auvjax.metrics import AXES  # noqa: E402
-from auvjax.plant import nominal_params  # noqa: E402
-from auvjax.rollout import Trace, make_rollout  # noqa: E402
+from auvjax.metrics import AXES, SATURATED_ACTION  # noqa: E402
+from auvjax.plant import PlantState, nominal_params  # noqa: E402
+from auvjax.rollout import Trace, draw_batch, make_rollout  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 
 PROG = "python experiments/control_rate_split.py"
 NU = ("u", "v", "r")
 TERMS = ("mass", "coriolis", "damping")
 TINY_ROLLOUTS, TINY_HORIZON = 4, 2.0
+BANDS = (0.0, 0.8, 1.2, 3.0, 6.0, 12.0, float("inf"))  # rad/s: around the paper's 1 rad/s disturbance, then up
 
 
 def parse(argv) -> argparse.Namespace:
@@ -73,6 +84,16 @@ def rate(x: np.ndarray, dt: float) -> np.ndarray:
     return np.abs(np.diff(x, axis=0)).mean(axis=(0, 2)) / dt
 
 
+def band_shares(x: np.ndarray, dt: float) -> np.ndarray:
+    """Per axis, the share of the power of (x_k - x_{k-1}) / T (x: steps, 3, N; mean removed per rollout, power
+    averaged over rollouts) in each band [BANDS[i], BANDS[i + 1]) of angular frequency [rad/s]: shape (3, bands)."""
+    d = np.diff(x, axis=0) / dt
+    power = (np.abs(np.fft.rfft(d - d.mean(axis=0), axis=0)) ** 2).mean(axis=2)  # (frequencies, 3)
+    w = 2 * np.pi * np.fft.rfftfreq(d.shape[0], dt)
+    per_band = np.stack([power[(w >= lo) & (w < hi)].sum(axis=0) for lo, hi in zip(BANDS[:-1], BANDS[1:])], axis=1)
+    return per_band / np.maximum(per_band.sum(axis=1, keepdims=True), np.finfo(float).tiny)
+
+
 def nominal_terms(model, nu: np.ndarray) -> dict[str, np.ndarray]:
     """The Coriolis and damping terms of the nominal law at the recorded nu (steps, 3, N), in float64; the mass term
     is the rest."""
@@ -82,21 +103,56 @@ def nominal_terms(model, nu: np.ndarray) -> dict[str, np.ndarray]:
     return {"coriolis": back(coriolis(model.mass, nu_axes_first)), "damping": back(Dnu(model, nu_axes_first))}
 
 
-def split(trace: Trace, dt: float, model=None) -> dict:
-    """The rates of one batch of recorded rollouts (the kept ones: not diverged at the end): the applied tau and nu;
-    with the nominal `model`, also the compensator's part, the nominal law's and its three terms."""
+def split(trace: Trace, dt: float, model=None, steady_t0: float = 0.0) -> dict:
+    """The rates of one batch of recorded rollouts (the kept ones: not diverged at the end): the applied tau and nu,
+    and the band shares of nu's jitter from `steady_t0` [s] on; with the nominal `model`, also the compensator's
+    part (and its band shares), the nominal law's and its three terms."""
     kept = ~np.asarray(trace.diverged[-1])
     pick = lambda x: np.asarray(x, np.float64)[:, :, kept]
     axes = lambda v: dict(zip(AXES, map(float, v)))
+    steady = np.asarray(trace.t)[:, 0] >= steady_t0
+    bands = lambda x, names: dict(zip(names, band_shares(pick(x)[steady], dt).tolist()))
     parts = {}
     if model is not None:
         tau_nominal = pick(trace.tau_nominal)
         terms = nominal_terms(model, np.asarray(trace.nu)[:, :, kept])  # in the simulation's own precision
         terms = {"mass": tau_nominal - terms["coriolis"] - terms["damping"], **terms}
         parts = {"compensator": axes(rate(pick(trace.tau_extra), dt)), "nominal": axes(rate(tau_nominal, dt)),
-                 "nominal_terms": {k: axes(rate(terms[k], dt)) for k in TERMS}}
+                 "nominal_terms": {k: axes(rate(terms[k], dt)) for k in TERMS},
+                 "compensator_bands": bands(trace.tau_extra, AXES)}
     return {"n": int(kept.sum()), "tau": axes(rate(pick(trace.tau), dt)), **parts,
-            "nu": dict(zip(NU, map(float, rate(pick(trace.nu), dt))))}
+            "nu": dict(zip(NU, map(float, rate(pick(trace.nu), dt)))), "nu_bands": bands(trace.nu, NU)}
+
+
+def needed_correction(sim: cl.SimConfig, key, n: int, oracle: Trace) -> np.ndarray:
+    """The oracle's recorded tau minus the nominal law's tau at the same recorded states (steps, 3, n), for the n
+    scenarios `key` draws (those the oracle flew); `sim` is the simulation under the nominal law."""
+    if sim.sensors.sensor_noise:
+        raise ValueError("the needed correction is defined for simulations without sensor noise")
+    scen, state0, _ = draw_batch(key, sim, n)
+
+    def integral(z, e):  # the loop's own update z <- z + T e, in its order, so z matches the oracle's bit for bit
+        return z + sim.dt * e, z
+
+    _, z = jax.lax.scan(integral, state0.z, oracle.e)
+
+    def nominal_tau(eta, nu, z_k, t):
+        state = state0.replace(plant=PlantState(eta, nu, state0.plant.tau), z=z_k)
+        return cl.measure(sim, scen, state, t).tau_nominal
+
+    law = jax.jit(jax.vmap(nominal_tau))(oracle.eta, oracle.nu, z, oracle.t[:, 0])  # t: (steps, n), one time per step
+    return np.asarray(oracle.tau_nominal, np.float64) - np.asarray(law, np.float64)
+
+
+def needed_summary(correction: np.ndarray, kept: np.ndarray, action_scale) -> dict:
+    """Per axis over the kept rollouts: the median and largest peak |correction| and the share of samples with
+    |correction| > SATURATED_ACTION x action_scale."""
+    c = np.abs(correction[:, :, kept])
+    peak = c.max(axis=0)  # (3, rollouts)
+    over = c > SATURATED_ACTION * np.asarray(action_scale, np.float64)[None, :, None]
+    axes = lambda v: dict(zip(AXES, map(float, v)))
+    return {"n": int(kept.sum()), "action_scale": axes(action_scale), "peak_median": axes(np.median(peak, axis=1)),
+            "peak_max": axes(peak.max(axis=1)), "share_over_scale": axes(over.mean(axis=(0, 2)))}
 
 
 def one_run(policy, seed: int, stream: str, n: int, tiny: bool) -> dict:
@@ -108,8 +164,13 @@ def one_run(policy, seed: int, stream: str, n: int, tiny: bool) -> dict:
     _, _, lrl = make_rollout(sim, n, trajectory=True, compensator=policy.compensator)(key)
     _, _, floor = make_rollout(oracle_sim(sim), n, trajectory=True)(key)
     lrl, floor = jax.device_get((lrl, floor))
-    return {"seed": seed, "key": f"stream_key({seed}, '{stream}')", "rollouts": n, "LRL": split(lrl, sim.dt, model),
-            "oracle": split(floor, sim.dt)}
+    t0 = min(sim.steady_t0, 0.5 * sim.horizon)  # a horizon shorter than the steady window (--tiny): its second half
+    res = {"seed": seed, "key": f"stream_key({seed}, '{stream}')", "rollouts": n,
+           "LRL": split(lrl, sim.dt, model, t0), "oracle": split(floor, sim.dt, steady_t0=t0), "bands_from_s": t0}
+    if not sim.sensors.sensor_noise:
+        res["needed"] = needed_summary(needed_correction(sim, key, n, floor), ~np.asarray(floor.diverged[-1]),
+                                       cfg.env.action_scale)
+    return res
 
 
 def markdown(res: dict) -> str:
@@ -132,6 +193,23 @@ def markdown(res: dict) -> str:
         lines += [f"| {label} | " + " | ".join(g(v[a]) for a in AXES) + " |" for label, v in rows]
         lines += [f"| {label}: nu rate (u / v / r) | " + " | ".join(g(v[k]) for k in NU) + " |"
                   for label, v in (("LRL", lrl["nu"]), ("oracle", oracle["nu"]))]
+        edges = [f"{lo:g}-{hi:g}" if hi != float("inf") else f">{lo:g}" for lo, hi in zip(BANDS[:-1], BANDS[1:])]
+        lines += ["", f"Where the jitter lives: the share of the power of the per-sample change in each band [rad/s], "
+                  f"from {r['bands_from_s']:g} s on.", "", "| signal | " + " | ".join(edges) + " |",
+                  "|---|" + "---|" * len(edges)]
+        rows = [(f"LRL: {k}", v) for k, v in lrl["nu_bands"].items()]
+        rows += [(f"LRL: compensator {k}", v) for k, v in lrl["compensator_bands"].items()]
+        rows += [(f"oracle: {k}", v) for k, v in oracle["nu_bands"].items()]
+        lines += [f"| {label} | " + " | ".join(f"{x:.2f}" for x in v) + " |" for label, v in rows]
+        if "needed" in r:
+            need = r["needed"]
+            lines += ["", f"What the task needs of a compensator (the oracle's tau minus the nominal law's on the "
+                      f"oracle's path, {need['n']} rollouts): a compensator flying this path would saturate "
+                      f"(|a| > {SATURATED_ACTION:g}) the share of samples below.", "",
+                      "| needed correction | x | y | psi |", "|---|---|---|---|"]
+            rows = [("action scale", need["action_scale"]), ("peak, median over rollouts", need["peak_median"]),
+                    ("peak, largest", need["peak_max"]), ("share of samples over the scale", need["share_over_scale"])]
+            lines += [f"| {label} | " + " | ".join(g(v[a]) for a in AXES) + " |" for label, v in rows]
         lines.append("")
     return "\n".join(lines)
 

@@ -1,23 +1,34 @@
-"""Final quality: which of sbx's visible differences make its compensator better after the full budget.
+"""Final quality: candidate changes to the `paper` preset, each trained for the full budget, read on validation.
 
-    python experiments/final_quality.py [--seeds 860,861,862,863] [--candidates NAME,...]
-                                        [--out experiments/results/final_quality]
+    python experiments/final_quality.py [--study sbx|authority] [--seeds S,S,...] [--candidates NAME,...]
+                                        [--out DIR]
 
-`experiments/bench_peers.py` found sbx's TD3 ending 2-4x lower in per-scenario MSE than auvjax's after the same
-budget, and lists the differences between the two setups. Each candidate here is the `paper` preset as it was when
-the study ran (the actor on Q1: STUDY_BASE) with one of those differences (or all of them) and is trained for the
-whole budget by `python -m auvjax.sweep`: one static point, its seeds as the population, into OUT/<name>/. A folder
-whose sweep has the same resolved config (its config.json) and seeds is read, not retrained, so the study may be
-run in parts (the committed folders keep the sweeps' tables and configs; their `best/` checkpoints and
-actors.msgpack are left out of the repository). Everything is read off the
-validation stream (each sweep's members.json); differences to the base preset are paired by seed, on the same
-validation scenarios. Nothing is evaluated on test: this study only explains, the headline is the peer benchmark's.
+Two studies, each a list of candidates paired against its first (`base`):
+- `sbx` (issue 15): `experiments/bench_peers.py` found sbx's TD3 ending 2-4x lower in per-scenario MSE than
+  auvjax's after the same budget, and lists the differences between the two setups; each candidate is the preset as
+  it was when the study ran (the actor on Q1, the action scale 300 / 800 / 40) with one of those differences, or all
+  of them. Out: experiments/results/final_quality.
+- `authority` (issue 12): the compensator's force per unit action in sway. `control_rate_split.py` measures what
+  the task needs of a compensator (the oracle's tau minus the nominal law's on the oracle's path): in sway more than
+  0.99 x 800 N on 13% of the samples, so a compensator with the old action scale saturates at least that often if
+  it tracks like the oracle. Candidates: the old 800 N, 1,200 N (the 600 N sway disturbance plus 25% of the
+  ~2.1 kN sway damping at the circle's 2 m/s), and 1,200 N with the whole-command rate penalty; and, for the heading
+  rate (the Munk moment's answer to surge jitter, `control_rate_split.py`), the low-pass on the compensator's output
+  (0.2 s) and CAPS's spatial perturbation 4x wider (sigma 0.2). Out: experiments/results/final_quality/authority.
+
+Each candidate is trained by `python -m auvjax.sweep`: one static point, its seeds as the population, into
+OUT/<name>/. A folder whose sweep has the same resolved config (its config.json) and seeds is read, not retrained,
+so a study may be run in parts (the committed folders keep the sweeps' tables and configs; their `best/`
+checkpoints and actors.msgpack are left out of the repository). Everything is read off the validation stream (each
+sweep's members.json) beside the oracle on the same validation scenarios; differences to the base are paired by
+seed. Nothing is evaluated on test: a study chooses, the headline runs report.
 """
 from __future__ import annotations
 
 import argparse
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -25,66 +36,117 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 from common import command_line, pct, write_json  # noqa: E402
+from smoothness import GOAL_RATE, GOAL_REDUCTION, GOAL_SATURATION, goal_check, goal_score  # noqa: E402
 
 from auvjax import cli, files  # noqa: E402
 from auvjax.bench import _seed_list, environment  # noqa: E402
 from auvjax.config import config_to_dict, json_value  # noqa: E402
+from auvjax.evaluation import eval_sim, oracle_sim  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
+from auvjax.rollout import evaluate  # noqa: E402
+from auvjax.streams import stream_key  # noqa: E402
 from auvjax.stats import mean_ci  # noqa: E402
 from auvjax.sweep.spec import Fields, format_value  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
 
 PROG = "python experiments/final_quality.py"
 PRESET = "paper"
-STUDY_BASE = {"actor_q": "q1"}  # the preset's default when the study ran; the study chose min(Q1, Q2) since
 FIELDS = Fields(preset_config(PRESET))
 SBX = {"actor_init": "default", "warmup_action": "uniform", "target_update": "critic-every-step", "actor_q": "min",
        "reset_diverged": True}
-# name -> field overrides on the preset; the first is the base every other one is paired against
-CANDIDATES: dict[str, dict] = {
-    "base": {},
-    "actor-default-init": {"actor_init": "default"},
-    "uniform-warmup": {"warmup_action": "uniform"},
-    "target-every-step": {"target_update": "critic-every-step"},
-    "actor-min-q": {"actor_q": "min"},
-    "reset-diverged": {"reset_diverged": True},
-    "sbx-like": SBX,
-    "sbx-like-no-caps": {**SBX, "caps_temporal": 0.0, "caps_spatial": 0.0},
+OLD_SCALE, NEW_SCALE = (300.0, 800.0, 40.0), (300.0, 1200.0, 40.0)
+
+
+@dataclass(frozen=True)
+class Study:
+    """A list of candidates (name -> field overrides on `base`, the preset as it was when the study ran; the first
+    candidate is the one every other is paired against), its default seeds and output folder, and its title."""
+
+    title: str
+    base: dict
+    candidates: dict
+    seeds: tuple
+    out: str
+    choose_by_goal: bool = False  # choose by issue 12's goal, the rule of experiments/smoothness.py
+
+
+STUDIES = {
+    "sbx": Study("sbx's differences, one at a time", {"actor_q": "q1", "action_scale": OLD_SCALE}, {
+        "base": {},
+        "actor-default-init": {"actor_init": "default"},
+        "uniform-warmup": {"warmup_action": "uniform"},
+        "target-every-step": {"target_update": "critic-every-step"},
+        "actor-min-q": {"actor_q": "min"},
+        "reset-diverged": {"reset_diverged": True},
+        "sbx-like": SBX,
+        "sbx-like-no-caps": {**SBX, "caps_temporal": 0.0, "caps_spatial": 0.0},
+    }, (860, 861, 862, 863), "experiments/results/final_quality"),
+    "authority": Study("the compensator's authority in sway, and the heading rate", {"action_scale": OLD_SCALE}, {
+        "base": {},
+        "scale-y-1200": {"action_scale": NEW_SCALE},
+        "scale-y-1200-command-rate-0.1": {"action_scale": NEW_SCALE, "rate_weight": 0.1, "nominal_rate_weight": 0.1},
+        "lowpass-0.2": {"comp_lowpass": 0.2},
+        "caps-sigma-0.2": {"caps_sigma": 0.2},
+    }, (880, 881, 882), "experiments/results/final_quality/authority", choose_by_goal=True),
 }
 
 
-def study_overrides(overrides: dict) -> dict:
-    """A candidate's changes on top of the study's base (STUDY_BASE)."""
-    return {**STUDY_BASE, **overrides}
+def study_overrides(study: Study, overrides: dict) -> dict:
+    """A candidate's changes on top of its study's base."""
+    return {**study.base, **overrides}
 
 
-def sweep_command(overrides: dict, seeds: list[int], out: Path, overwrite: bool) -> list[str]:
+def flag_text(v) -> str:
+    """A value as the text its config flag reads: tuples comma-separated, floats exact."""
+    return ",".join(map(flag_text, v)) if isinstance(v, (tuple, list)) else format_value(v, exact=True)
+
+
+def sweep_command(study: Study, overrides: dict, seeds: list[int], out: Path, overwrite: bool) -> list[str]:
     """The `python -m auvjax.sweep` command line of one candidate."""
-    flags = [x for k, v in study_overrides(overrides).items() for x in ("--" + k.replace("_", "-"), format_value(v, exact=True))]
+    flags = [x for k, v in study_overrides(study, overrides).items() for x in ("--" + k.replace("_", "-"), flag_text(v))]
     return [sys.executable, "-m", "auvjax.sweep", "--preset", PRESET, *flags, "--seeds", ",".join(map(str, seeds)),
             "--out", str(out), "--no-plot", "--no-progress", *(["--overwrite"] if overwrite else [])]
 
 
-def finished(folder: Path, overrides: dict, seeds: list[int]) -> bool:
+def finished(study: Study, folder: Path, overrides: dict, seeds: list[int]) -> bool:
     """Whether `folder` holds the finished sweep of this candidate's resolved config and these seeds."""
     try:
         sweep, trained = files.read_json(folder / "sweep.json"), files.read_json(folder / "config.json")
     except files.FileFormatError:
         return False
-    wanted = config_to_dict(FIELDS.apply(FIELDS.base, study_overrides(overrides)))
+    wanted = config_to_dict(FIELDS.apply(FIELDS.base, study_overrides(study, overrides)))
     return trained == wanted and sweep.get("seeds") == list(seeds) and (folder / "members.json").is_file()
 
 
-def candidate_row(name: str, overrides: dict, members: list[dict]) -> dict:
-    """One candidate's validation figures: per seed and their means over seeds."""
+def oracle_rates(study: Study, seeds: list[int], rollouts: int) -> dict[int, dict]:
+    """Per seed, the oracle's control rate per axis on that seed's validation scenarios (the floor of issue 12)."""
+    cfg = FIELDS.apply(FIELDS.base, study.base)
+    sim = oracle_sim(eval_sim(cfg.env, cfg.eval_horizon))
+    return {s: evaluate(sim, stream_key(s, "validation"), rollouts)["control_rate"] for s in seeds}
+
+
+def candidate_row(name: str, overrides: dict, members: list[dict], oracle: dict[int, dict]) -> dict:
+    """One candidate's validation figures, with LRL's control rate over the oracle's (`oracle`: seed -> rate per
+    axis on the same scenarios): per seed and their means over seeds."""
     members = sorted(members, key=lambda m: m["seed"])
     keys = ([f"red_median_{a}" for a in AXES] + [f"LRL_control_rate_{a}" for a in AXES]
             + [f"LRL_saturation_{a}" for a in AXES] + ["LRL_diverged", "LRL_heading_lost", "L_diverged",
                                                          "L_heading_lost", "score", "train_seconds_per_member"])
-    per_seed = [{"seed": m["seed"], **{k: m[k] for k in keys}} for m in members]
+    per_seed = [{"seed": m["seed"], **{k: m[k] for k in keys},
+                 **{f"rate_over_oracle_{a}": m[f"LRL_control_rate_{a}"] / oracle[m["seed"]][a] for a in AXES}}
+                for m in members]
+    keys += [f"rate_over_oracle_{a}" for a in AXES]
     mean = {k: mean_ci(np.asarray([p[k] for p in per_seed], float))[0] for k in keys}
     return {"name": name, "overrides": {k: json_value(v) for k, v in overrides.items()}, "per_seed": per_seed,
             "mean": mean, "eval_rollouts": members[0]["eval_rollouts"], "eval_stream": members[0]["eval_stream"]}
+
+
+def goal_standing(row: dict) -> dict:
+    """A candidate's `smoothness.goal_check` from the medians over its seeds."""
+    median = lambda k: float(np.median([p[k] for p in row["per_seed"]]))
+    return goal_check({a: median(f"rate_over_oracle_{a}") for a in AXES},
+                      {a: median(f"LRL_saturation_{a}") for a in AXES}, {a: median(f"red_median_{a}") for a in ("x", "y")},
+                      float(np.median([p["LRL_diverged"] + p["LRL_heading_lost"] for p in row["per_seed"]])))
 
 
 def paired_to_base(row: dict, base: dict) -> dict:
@@ -108,17 +170,18 @@ def points(diff: dict) -> str:
 def format_markdown(res: dict) -> str:
     """The study as markdown: one row per candidate, validation only."""
     env = res["environment"]
-    lines = ["# Final quality: sbx's differences, one at a time, after the full budget", "",
+    base = ", ".join(f"{k}={json_value(v)}" for k, v in res["study_base"].items())
+    lines = [f"# Final quality: {res['title']}, after the full budget", "",
              f"`{res['command']}` on {env['cpu_model']} ({env['cpu_count']} cores); each candidate's sweep command "
-             "is in the JSON. The `paper` preset as it was when the study ran (CAPS on, the actor on Q1) with the "
-             f"change named, trained for the whole budget, development seeds {res['seeds']}; every figure is on the "
-             "VALIDATION stream "
-             f"({res['eval_rollouts']} rollouts per seed), nothing on test.", "",
+             f"is in the JSON. The `paper` preset as it was when the study ran ({base}) with the change named, "
+             f"trained for the whole budget, development seeds {res['seeds']}; every figure is on the VALIDATION "
+             f"stream ({res['eval_rollouts']} rollouts per seed), nothing on test.", "",
              "`reduction` is the paired median MSE reduction against L (per-rollout ratios, scenarios that diverged "
-             "under neither), mean over seeds; `vs base` is its difference to the base preset, paired by seed "
-             "(mean, 95% CI over seeds), in percentage points. `rate` is LRL's control rate in y [N/s] and `sat` "
-             "its compensator's saturation fraction in y, means over seeds (chatter costs what it buys).", "",
-             "| candidate | change | reduction x / y / psi | vs base x | vs base y | vs base psi | rate y | sat y | "
+             "under neither), mean over seeds; `vs base` is its difference to the base, paired by seed (mean, 95% CI "
+             "over seeds), in percentage points. `rate / oracle` is LRL's control rate over the oracle's on the same "
+             "scenarios and `sat` its compensator's saturation fraction (|a| > 0.99), per axis x / y / psi, means "
+             "over seeds (chatter costs what it buys; issue 12 asks for at most 2 and 0.05).", "",
+             "| candidate | change | reduction x / y / psi | vs base x | vs base y | vs base psi | rate / oracle | sat | "
              "LRL lost / diverged (all seeds) | train s per member |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["candidates"]:
         m = r["mean"]
@@ -127,26 +190,40 @@ def format_markdown(res: dict) -> str:
         lost = sum(p["LRL_heading_lost"] for p in r["per_seed"])
         div = sum(p["LRL_diverged"] for p in r["per_seed"])
         change = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "(preset)"
-        lines.append(f"| {r['name']} | {change} | {red} | {' | '.join(vs)} | {m['LRL_control_rate_y']:.0f} | "
-                     f"{m['LRL_saturation_y']:.3f} | {lost} / {div} | {m['train_seconds_per_member']:.0f} |")
+        rate = " / ".join(f"{m[f'rate_over_oracle_{a}']:.2f}" for a in AXES)
+        sat = " / ".join(f"{m[f'LRL_saturation_{a}']:.3f}" for a in AXES)
+        lines.append(f"| {r['name']} | {change} | {red} | {' | '.join(vs)} | {rate} | {sat} | {lost} / {div} | "
+                     f"{m['train_seconds_per_member']:.0f} |")
+    if "chosen" in res:
+        lines += ["", f"Choice, by issue 12's goal (LRL control rate at most {GOAL_RATE:g}x the oracle's and saturation "
+                  f"at most {GOAL_SATURATION:g} on every axis, paired median reduction at least {GOAL_REDUCTION:.0%} "
+                  "on x and y; medians over seeds) and the rule of `experiments/smoothness.py` (all of the goal "
+                  "first, then the reduction; then the fewest lost rollouts; then the lowest worst-axis rate "
+                  f"ratio): **{res['chosen']}**. Candidates meeting all of it: "
+                  + (", ".join(r["name"] for r in res["candidates"] if r["goal"]["feasible"]) or "none") + "."]
     return "\n".join(lines) + "\n"
 
 
 def parse(argv) -> argparse.Namespace:
     """Command-line options."""
     p = cli.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=_seed_list, default=[860, 861, 862, 863], metavar="S,S,...",
-                   help="development seeds (never the headline's) [860,861,862,863]")
-    p.add_argument("--candidates", default=",".join(CANDIDATES), metavar="NAME,...",
-                   help=f"candidates to train or read, 'base' always among them [{','.join(CANDIDATES)}]")
-    p.add_argument("--out", default="experiments/results/final_quality", metavar="DIR",
-                   help="study folder: one sweep folder per candidate, final_quality.md/.json "
-                        "[experiments/results/final_quality]")
+    p.add_argument("--study", choices=sorted(STUDIES), default="sbx", help="which study [sbx]")
+    p.add_argument("--seeds", type=_seed_list, default=None, metavar="S,S,...",
+                   help="development seeds (never the headline's) [sbx: 860-863; authority: 880-882]")
+    p.add_argument("--candidates", default=None, metavar="NAME,...",
+                   help="candidates to train or read, 'base' always among them [all of the study's: "
+                        + "; ".join(f"{k}: {','.join(v.candidates)}" for k, v in STUDIES.items()) + "]")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="study folder: one sweep folder per candidate, final_quality.md/.json ["
+                        + "; ".join(f"{k}: {v.out}" for k, v in STUDIES.items()) + "]")
     args = p.parse_args(argv)
-    names = [n for n in args.candidates.split(",") if n]
-    unknown = [n for n in names if n not in CANDIDATES]
+    study = args.study = STUDIES[args.study]
+    args.seeds = list(args.seeds or study.seeds)
+    args.out = args.out or study.out
+    names = [n for n in (args.candidates or ",".join(study.candidates)).split(",") if n]
+    unknown = [n for n in names if n not in study.candidates]
     if unknown:
-        p.error(f"argument --candidates: unknown {', '.join(unknown)}; choose from {', '.join(CANDIDATES)}")
+        p.error(f"argument --candidates: unknown {', '.join(unknown)}; choose from {', '.join(study.candidates)}")
     args.candidates = ["base"] + [n for n in dict.fromkeys(names) if n != "base"]
     return args
 
@@ -154,23 +231,32 @@ def parse(argv) -> argparse.Namespace:
 def main(argv=None) -> int:
     """Train (or read) every candidate's sweep, then write the paired validation table."""
     args = parse(argv)
+    study = args.study
     out = cli.output_dir(PROG, "--out", args.out)
-    rows = []
+    rows, oracle = [], None
     for name in args.candidates:
-        folder, overrides = out / name, CANDIDATES[name]
-        if not finished(folder, overrides, args.seeds):
-            cmd = sweep_command(overrides, args.seeds, folder, overwrite=folder.exists())
+        folder, overrides = out / name, study.candidates[name]
+        if not finished(study, folder, overrides, args.seeds):
+            cmd = sweep_command(study, overrides, args.seeds, folder, overwrite=folder.exists())
             print(f"{name}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
             if subprocess.run(cmd).returncode != 0:
                 print(f"{PROG}: error: candidate {name}: the sweep failed (its error is above)", file=sys.stderr)
                 return 1
-        row = candidate_row(name, overrides, files.read_json(folder / "members.json"))
-        row["command"] = " ".join(["python", *sweep_command(overrides, args.seeds, folder, False)[1:]])
+        members = files.read_json(folder / "members.json")
+        oracle = oracle or oracle_rates(study, args.seeds, members[0]["eval_rollouts"])
+        row = candidate_row(name, overrides, members, oracle)
+        row["command"] = " ".join(["python", *sweep_command(study, overrides, args.seeds, folder, False)[1:]])
         rows.append(row)
     for row in rows:
         row["vs_base"] = paired_to_base(row, rows[0])
-    res = {"command": command_line(), "environment": environment(), "preset": PRESET, "seeds": args.seeds,
-           "stream": "validation", "eval_rollouts": rows[0]["eval_rollouts"], "base": "base", "candidates": rows}
+        if study.choose_by_goal:
+            row["goal"] = goal_standing(row)
+    res = {"command": command_line(), "environment": environment(), "preset": PRESET, "title": study.title,
+           "study_base": {k: json_value(v) for k, v in study.base.items()}, "seeds": args.seeds,
+           "stream": "validation", "eval_rollouts": rows[0]["eval_rollouts"], "base": "base",
+           "oracle_control_rate": {str(s): r for s, r in oracle.items()}, "candidates": rows}
+    if study.choose_by_goal:
+        res["chosen"] = max(rows, key=lambda r: goal_score(r["goal"]))["name"]
     with cli.writing(PROG, "--out", out):
         write_json(out / "final_quality.json", res)
         files.write_text(out / "final_quality.md", format_markdown(res))

@@ -49,6 +49,24 @@ WEIGHTS = {"caps": (0.1, 1.0, 10.0), "rate": (0.01, 0.1, 1.0), "nominal-rate": (
            "lowpass": (0.2, 0.5, 1.0)}
 
 
+def goal_check(ratio: dict, sat: dict, red: dict, lost: float) -> dict:
+    """One setting's standing against the goal from its validation figures (medians over seeds): `ratio` LRL's
+    control rate over the oracle's and `sat` its saturation fraction per axis, `red` the paired median reduction on x
+    and y, `lost` the rollouts lost or diverged."""
+    bounds = all(ratio[a] <= GOAL_RATE and sat[a] <= GOAL_SATURATION for a in AXES)
+    tracking = all(red[a] >= GOAL_REDUCTION for a in red)
+    return {"rate_over_oracle": ratio, "saturation_fraction": sat, "reduction_median": red, "meets_bounds": bounds,
+            "meets_reduction": tracking, "feasible": bounds and tracking, "lost": lost}
+
+
+def goal_score(v: dict) -> tuple:
+    """The choice's order on a `goal_check` (highest wins): meeting all of the goal, then the reduction; then the
+    fewest lost rollouts; then the highest mean x, y reduction (feasible) or the lowest worst-axis rate ratio."""
+    return (v["feasible"], v["meets_reduction"], -v["lost"],
+            float(np.mean(list(v["reduction_median"].values()))) if v["feasible"]
+            else -max(v["rate_over_oracle"].values()))
+
+
 def parse(argv) -> argparse.Namespace:
     """Command-line options."""
     p = argparse.ArgumentParser(prog="python experiments/smoothness.py", description=__doc__.splitlines()[0])
@@ -130,18 +148,11 @@ def main(argv=None) -> int:
                  for a in AXES}
         sat = {a: float(np.median([e["LRL"]["saturation_fraction"][a] for _, e in evals])) for a in AXES}
         red = {a: float(np.median([e["paired"]["reduction_median"][a] for _, e in evals])) for a in ("x", "y")}
-        bounds = all(ratio[a] <= GOAL_RATE and sat[a] <= GOAL_SATURATION for a in AXES)
-        tracking = all(red[a] >= GOAL_REDUCTION for a in red)
-        return {"rate_over_oracle": ratio, "saturation_fraction": sat, "reduction_median": red,
-                "meets_bounds": bounds, "meets_reduction": tracking, "feasible": bounds and tracking,
-                "lost": float(np.median([e["LRL"]["outcomes"]["diverged"] + e["LRL"]["outcomes"]["heading_lost"]
-                                         for _, e in evals]))}
+        return goal_check(ratio, sat, red, float(np.median([e["LRL"]["outcomes"]["diverged"]
+                                                             + e["LRL"]["outcomes"]["heading_lost"] for _, e in evals])))
 
     validation = [validation_row(i) for i in range(len(grid))]
-    score = lambda v: (v["feasible"], v["meets_reduction"], -v["lost"],
-                       float(np.mean(list(v["reduction_median"].values()))) if v["feasible"]
-                       else -max(v["rate_over_oracle"].values()))
-    chosen = max(range(len(grid)), key=lambda i: score(validation[i]))
+    chosen = max(range(len(grid)), key=lambda i: goal_score(validation[i]))
 
     # test: every setting, pooled over seeds, paired with L, the oracle and the retuned law on the same scenarios
     programs: dict = {}

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from auvjax.evaluation import eval_sim
+from auvjax.evaluation import eval_sim, oracle_sim
 from auvjax.plant import nominal_params
 from auvjax.rollout import make_rollout
 from auvjax.streams import stream_key
@@ -70,3 +70,49 @@ def test_a_bad_run_folder_is_one_line_and_exit_2(tmp_path, checkpoint):
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "--run" in lines[0], proc.stderr
+
+
+def test_needed_correction_is_the_disturbance_without_model_error():
+    """With the true model equal to the nominal one, the correction from the nominal law to the oracle is -d at the
+    sample's midpoint, exactly what the oracle feeds forward. Fails if the sign is flipped, if the nominal law is
+    evaluated a sample late, if the oracle's law stands in for the nominal one, or if the model error is ignored
+    (the second half: with model error the correction is no longer -d). (The integral z is not checked: without
+    model error both laws carry the same z terms, which cancel.)"""
+    cfg = preset_config("tiny")
+    sim = eval_sim(cfg.env, 3.0).replace(plant=cfg.env.sim.plant.replace(eps_mass=0.0, eps_damp=0.0))
+    key, n = stream_key(4, "validation"), 3
+    _, _, oracle = make_rollout(oracle_sim(sim), n, trajectory=True)(key)
+    correction = control_rate_split.needed_correction(sim, key, n, jax.device_get(oracle))
+    t = np.asarray(oracle.t[:, 0], np.float64) + 0.5 * sim.dt
+    d = np.stack([200 * np.sin(t), 600 * np.cos(t), 10 * np.sin(t) + 10 * np.cos(t)], axis=1)[:, :, None]
+    np.testing.assert_allclose(correction, -np.broadcast_to(d, correction.shape), atol=2e-3 * 600)
+    erred = sim.replace(plant=cfg.env.sim.plant)  # the tiny preset's model error (10% mass, 25% damping)
+    _, _, oracle = make_rollout(oracle_sim(erred), n, trajectory=True)(key)
+    correction = control_rate_split.needed_correction(erred, key, n, jax.device_get(oracle))
+    assert np.abs(correction + d).max() > 10.0
+
+
+def test_needed_summary_counts_the_samples_over_the_scale():
+    """Fails if the share is taken against the scale instead of SATURATED_ACTION x scale, over the wrong axis, or
+    counts a rollout that is not kept."""
+    c = np.zeros((10, 3, 3))
+    c[:2, 1, 0] = -0.995 * 800  # rollout 0: 2 of 10 samples past 0.99 x 800 N in y
+    c[:, 1, 1] = 0.98 * 800  # rollout 1: under the threshold
+    c[:, 0, 2] = 1e4  # rollout 2: not kept
+    res = control_rate_split.needed_summary(c, np.array([True, True, False]), (300.0, 800.0, 40.0))
+    assert res["n"] == 2
+    assert res["share_over_scale"] == {"x": 0.0, "y": 0.1, "psi": 0.0}
+    assert res["peak_max"]["y"] == 0.995 * 800 and res["peak_max"]["x"] == 0.0
+
+
+def test_band_shares_put_a_tone_in_its_band_in_rad_per_s():
+    """Fails if the bands are read in Hz instead of rad/s (5 rad/s is 0.8 Hz: it would land in the 0.8-1.2 band),
+    if the shares are not normalised per axis, or if the rollout axis is mixed into the frequency axis."""
+    dt, steps = 0.1, 2000
+    t = dt * np.arange(steps)[:, None, None]
+    x = np.concatenate([np.sin(1.0 * t), np.sin(5.0 * t), 3.0 * np.sin(9.0 * t)], axis=1)  # (steps, 3, 1)
+    x = np.repeat(x, 2, axis=2) * np.array([1.0, 2.0])  # two rollouts, one twice the other
+    shares = control_rate_split.band_shares(x, dt)
+    np.testing.assert_allclose(shares.sum(axis=1), 1.0)
+    for axis, band in enumerate((1, 3, 4)):  # 0.8-1.2, 3-6 and 6-12 rad/s
+        assert shares[axis, band] > 0.95, shares[axis]
