@@ -24,7 +24,9 @@ compensator's output.
 law's tau at the same state is the correction that turns the nominal law into the oracle; per axis, its peak |.|
 (median and largest over the rollouts) and the share of samples where it exceeds SATURATED_ACTION x action_scale
 (the saturation fraction a compensator flying the oracle's path would show: the floor of the goal's saturation
-bound at this action scale). Computed for simulations without sensor noise (the trace holds the true state).
+bound at this action scale). `gains`: the Jacobians d tau / d nu of the compensator and of the nominal law along
+LRL's path (how hard each pushes back on the velocity, and across the axes: the nominal law's d N / d u is the Munk
+moment's (M_y - M_x) v). Both computed for simulations without sensor noise (the trace holds the true state).
 
 Writes <name>.md and <name>.json to --out.
 """
@@ -124,24 +126,60 @@ def split(trace: Trace, dt: float, model=None, steady_t0: float = 0.0) -> dict:
             "nu": dict(zip(NU, map(float, rate(pick(trace.nu), dt)))), "nu_bands": bands(trace.nu, NU)}
 
 
+def recorded_states(sim: cl.SimConfig, key, n: int, trace: Trace):
+    """The loop states of a recorded rollout batch, rebuilt: (scenarios, initial state, z and the previous
+    compensation per step), for the n scenarios `key` draws; the integral z by the loop's own update z <- z + T e,
+    in its order, so it matches the flown one bit for bit."""
+    if sim.sensors.sensor_noise:
+        raise ValueError("recorded states are rebuilt for simulations without sensor noise")
+    scen, state0, _ = draw_batch(key, sim, n)
+    _, z = jax.lax.scan(lambda z, e: (z + sim.dt * e, z), state0.z, trace.e)
+    prev = jax.numpy.concatenate([state0.tau_extra[None], trace.tau_extra[:-1]])
+    return scen, state0, z, prev
+
+
+def measurement_at(sim: cl.SimConfig, scen, state0, eta, nu, z, prev, t) -> cl.Measurement:
+    """What the loop measured at one recorded step (batch last), from the rebuilt state."""
+    state = state0.replace(plant=PlantState(eta, nu, state0.plant.tau), z=z, tau_extra=prev)
+    return cl.measure(sim, scen, state, t)
+
+
 def needed_correction(sim: cl.SimConfig, key, n: int, oracle: Trace) -> np.ndarray:
     """The oracle's recorded tau minus the nominal law's tau at the same recorded states (steps, 3, n), for the n
     scenarios `key` draws (those the oracle flew); `sim` is the simulation under the nominal law."""
-    if sim.sensors.sensor_noise:
-        raise ValueError("the needed correction is defined for simulations without sensor noise")
-    scen, state0, _ = draw_batch(key, sim, n)
-
-    def integral(z, e):  # the loop's own update z <- z + T e, in its order, so z matches the oracle's bit for bit
-        return z + sim.dt * e, z
-
-    _, z = jax.lax.scan(integral, state0.z, oracle.e)
-
-    def nominal_tau(eta, nu, z_k, t):
-        state = state0.replace(plant=PlantState(eta, nu, state0.plant.tau), z=z_k)
-        return cl.measure(sim, scen, state, t).tau_nominal
-
-    law = jax.jit(jax.vmap(nominal_tau))(oracle.eta, oracle.nu, z, oracle.t[:, 0])  # t: (steps, n), one time per step
+    scen, state0, z, prev = recorded_states(sim, key, n, oracle)
+    law = jax.jit(jax.vmap(lambda *a: measurement_at(sim, scen, state0, *a).tau_nominal))(
+        oracle.eta, oracle.nu, z, prev, oracle.t[:, 0])  # t: (steps, n), one time per step
     return np.asarray(oracle.tau_nominal, np.float64) - np.asarray(law, np.float64)
+
+
+def velocity_jacobians(sim: cl.SimConfig, key, n: int, trace: Trace, compensator):
+    """Per recorded step and rollout (batch last): the compensation rebuilt from the recorded state, and the
+    Jacobians d tau_extra / d nu of `compensator` and d tau_nominal / d nu of the nominal law (shape (steps, 3, 3,
+    n): rows x, y, psi; columns u, v, r), through everything the measurement derives from nu."""
+    scen, state0, z, prev = recorded_states(sim, key, n, trace)
+
+    def one(scen_i, s0_i, eta, nu, z_k, prev_k, t):  # one rollout at one step: unbatched arrays
+        meas = lambda v: measurement_at(sim, scen_i, s0_i, eta, v, z_k, prev_k, t)
+        return (compensator(meas(nu)), jax.jacfwd(lambda v: compensator(meas(v)))(nu),
+                jax.jacfwd(lambda v: meas(v).tau_nominal)(nu))
+
+    batch = lambda tree: jax.tree.map(lambda x: -1 if x.ndim else None, tree)  # the shared time stays unbatched
+    over_rollouts = jax.vmap(one, in_axes=(batch(scen), batch(state0), -1, -1, -1, -1, None), out_axes=-1)
+    return jax.device_get(jax.jit(jax.vmap(lambda *a: over_rollouts(scen, state0, *a)))(
+        trace.eta, trace.nu, z, prev, trace.t[:, 0]))
+
+
+def feedback_gains(sim: cl.SimConfig, key, n: int, trace: Trace, compensator, steady) -> dict:
+    """How hard the compensator and the nominal law push back on the velocity along the recorded path: the medians
+    of `velocity_jacobians` over the `steady` steps and the kept rollouts, and the largest gap between the
+    compensation rebuilt from the recorded states and the one flown (the rebuild's check)."""
+    rebuilt, comp, law = velocity_jacobians(sim, key, n, trace, compensator)
+    kept, steady = ~np.asarray(trace.diverged[-1]), np.asarray(steady)
+    pick = lambda x: np.asarray(x, np.float64)[steady][..., kept]
+    median = lambda x: {a: dict(zip(NU, map(float, row))) for a, row in zip(AXES, np.median(pick(x), axis=(0, 3)))}
+    gap = float(np.abs(pick(rebuilt) - pick(trace.tau_extra)).max())
+    return {"compensator": median(comp), "nominal": median(law), "rebuild_max_gap": gap}
 
 
 def needed_summary(correction: np.ndarray, kept: np.ndarray, action_scale) -> dict:
@@ -170,6 +208,8 @@ def one_run(policy, seed: int, stream: str, n: int, tiny: bool) -> dict:
     if not sim.sensors.sensor_noise:
         res["needed"] = needed_summary(needed_correction(sim, key, n, floor), ~np.asarray(floor.diverged[-1]),
                                        cfg.env.action_scale)
+        steady = np.asarray(lrl.t)[:, 0] >= t0
+        res["gains"] = feedback_gains(sim, key, n, lrl, policy.compensator, steady)
     return res
 
 
@@ -201,6 +241,16 @@ def markdown(res: dict) -> str:
         rows += [(f"LRL: compensator {k}", v) for k, v in lrl["compensator_bands"].items()]
         rows += [(f"oracle: {k}", v) for k, v in oracle["nu_bands"].items()]
         lines += [f"| {label} | " + " | ".join(f"{x:.2f}" for x in v) + " |" for label, v in rows]
+        if "gains" in r:
+            gains = r["gains"]
+            lines += ["", "How hard each pushes back on the velocity: d tau / d nu, median over the steps from "
+                      f"{r['bands_from_s']:g} s on (x, y rows in N per m/s or N per rad/s; psi in N m per m/s or "
+                      "N m per rad/s). The rebuilt compensation matches the flown one to "
+                      f"{gains['rebuild_max_gap']:.2g} N.", "",
+                      "| d tau / d nu | " + " | ".join(f"compensator d/d{k}" for k in NU) + " | "
+                      + " | ".join(f"nominal law d/d{k}" for k in NU) + " |", "|---|" + "---|" * 6]
+            lines += [f"| {a} | " + " | ".join(f"{gains['compensator'][a][k]:.3g}" for k in NU) + " | "
+                      + " | ".join(f"{gains['nominal'][a][k]:.3g}" for k in NU) + " |" for a in AXES]
         if "needed" in r:
             need = r["needed"]
             lines += ["", f"What the task needs of a compensator (the oracle's tau minus the nominal law's on the "

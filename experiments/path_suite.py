@@ -34,7 +34,7 @@ import jax  # noqa: E402
 from common import check_report_args, command_line, pct, write_json  # noqa: E402
 
 from auvjax import cli, files  # noqa: E402
-from auvjax.checkpoint import load_policy  # noqa: E402
+from auvjax.checkpoint import load_policy, load_run  # noqa: E402
 from auvjax.config import config_to_dict  # noqa: E402
 from auvjax.evaluation import comparison, eval_sim, learned_rollout  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
@@ -221,8 +221,8 @@ def main(argv=None) -> int:
     seed = args.seed
     if seed is None:
         try:
-            seed = files.read_json(Path(args.run[0]) / "run.json")["seed"]
-        except (OSError, files.FileFormatError, KeyError, TypeError) as err:
+            seed = load_run(Path(args.run[0]))["seed"]
+        except files.FileFormatError as err:
             cli.fail(PROG, f"argument --run: {args.run[0]} has no run.json with its seed ({err}); pass --seed")
     key = stream_key(seed, args.stream)
     head = policies[0][1].config

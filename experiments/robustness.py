@@ -39,7 +39,7 @@ from common import (METRICS, check_runs, command_line, grid_rollouts, ratio_str,
 
 from auvjax import cli, files, sharding  # noqa: E402
 
-from auvjax.checkpoint import load_policy  # noqa: E402
+from auvjax.checkpoint import RUN, load_policy, load_run  # noqa: E402
 from auvjax.evaluation import compensator, eval_sim  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
 from auvjax.outcomes import OUTCOMES  # noqa: E402
@@ -282,13 +282,12 @@ def load_or_train(args) -> tuple[Path, object, int]:
     """The policy to test: --run, or one trained here with auvjax.train.run."""
     if args.run:
         run_dir = Path(args.run)
-        meta = run_dir / "run.json"
         seed = args.seed
-        if seed is None and meta.exists():
+        if seed is None and (run_dir / RUN).exists():
             try:
-                seed = files.read_json(meta)["seed"]
-            except (files.FileFormatError, KeyError, TypeError) as err:
-                cli.fail(PROG, f"argument --run: {meta} has no seed ({err}); pass --seed")
+                seed = load_run(run_dir)["seed"]
+            except files.FileFormatError as err:
+                cli.fail(PROG, f"argument --run: {err}; pass --seed")
         return run_dir, load_policy(run_dir), 0 if seed is None else seed
     from auvjax.train import preset_config, run
 

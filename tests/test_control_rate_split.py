@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -116,3 +117,33 @@ def test_band_shares_put_a_tone_in_its_band_in_rad_per_s():
     np.testing.assert_allclose(shares.sum(axis=1), 1.0)
     for axis, band in enumerate((1, 3, 4)):  # 0.8-1.2, 3-6 and 6-12 rad/s
         assert shares[axis, band] > 0.95, shares[axis]
+
+
+def test_velocity_jacobians_are_exact_and_the_rebuild_matches_the_flight():
+    """With a linear compensator K nu, its Jacobian is K itself: fails if rows and columns are swapped or a rollout
+    is read as another's; the nominal law's d N / d u is the Munk moment's (M_y - M_x) v at every sample: fails
+    for a wrong sign or mass index or a derivative through the wrong input; and the compensation rebuilt from the
+    recorded states is the one flown: fails if the previous compensation, the integral z or the time are rebuilt
+    wrong (the compensator below reads all three)."""
+    cfg = preset_config("tiny")
+    sim = eval_sim(cfg.env, 3.0)
+    key, n = stream_key(5, "validation"), 3
+    gain = np.array([[-4.0, 0.3, 0.7], [0.1, -9.0, -0.2], [0.05, 0.4, -0.6]], np.float32)
+
+    def linear(meas):
+        extra = 0.3 * meas.tau_extra_prev + 5.0 * meas.z + 2.0 * jnp.sin(meas.t) + meas.trk.e
+        return jnp.asarray(gain) @ meas.nu + extra
+
+    _, _, trace = make_rollout(sim, n, trajectory=True, compensator=linear)(key)
+    trace = jax.device_get(trace)
+    assert not np.asarray(trace.diverged).any()  # a frozen rollout's recorded state is not the one it flew from
+    rebuilt, comp, law = control_rate_split.velocity_jacobians(sim, key, n, trace, linear)
+    np.testing.assert_allclose(comp, np.broadcast_to(gain[None, :, :, None], comp.shape), rtol=1e-5, atol=1e-4)
+    mass = np.asarray(nominal_params(sim.plant, np.float32).mass, np.float64)
+    v = np.asarray(trace.nu, np.float64)[:, 1]
+    np.testing.assert_allclose(law[:, 2, 0], (mass[1] - mass[0]) * v, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(rebuilt, trace.tau_extra, rtol=1e-5, atol=1e-3)
+    steady = np.ones(trace.t.shape[0], bool)
+    gains = control_rate_split.feedback_gains(sim, key, n, trace, linear, steady)
+    assert gains["compensator"]["x"]["r"] == pytest.approx(0.7, rel=1e-5)
+    assert gains["rebuild_max_gap"] < 1e-3
