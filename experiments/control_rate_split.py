@@ -40,6 +40,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import check_report_args, command_line, write_json  # noqa: E402
@@ -129,12 +130,12 @@ def split(trace: Trace, dt: float, model=None, steady_t0: float = 0.0) -> dict:
 def recorded_states(sim: cl.SimConfig, key, n: int, trace: Trace):
     """The loop states of a recorded rollout batch, rebuilt: (scenarios, initial state, z and the previous
     compensation per step), for the n scenarios `key` draws; the integral z by the loop's own update z <- z + T e,
-    in its order, so it matches the flown one bit for bit."""
+    in its order."""
     if sim.sensors.sensor_noise:
         raise ValueError("recorded states are rebuilt for simulations without sensor noise")
     scen, state0, _ = draw_batch(key, sim, n)
     _, z = jax.lax.scan(lambda z, e: (z + sim.dt * e, z), state0.z, trace.e)
-    prev = jax.numpy.concatenate([state0.tau_extra[None], trace.tau_extra[:-1]])
+    prev = jnp.concatenate([state0.tau_extra[None], trace.tau_extra[:-1]])
     return scen, state0, z, prev
 
 

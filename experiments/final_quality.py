@@ -103,7 +103,8 @@ def flag_text(v) -> str:
 
 def sweep_command(study: Study, overrides: dict, seeds: list[int], out: Path, overwrite: bool) -> list[str]:
     """The `python -m auvjax.sweep` command line of one candidate."""
-    flags = [x for k, v in study_overrides(study, overrides).items() for x in ("--" + k.replace("_", "-"), flag_text(v))]
+    flags = [x for k, v in study_overrides(study, overrides).items()
+             for x in ("--" + k.replace("_", "-"), flag_text(v))]
     return [sys.executable, "-m", "auvjax.sweep", "--preset", PRESET, *flags, "--seeds", ",".join(map(str, seeds)),
             "--out", str(out), "--no-plot", "--no-progress", *(["--overwrite"] if overwrite else [])]
 
@@ -145,7 +146,8 @@ def goal_standing(row: dict) -> dict:
     """A candidate's `smoothness.goal_check` from the medians over its seeds."""
     median = lambda k: float(np.median([p[k] for p in row["per_seed"]]))
     return goal_check({a: median(f"rate_over_oracle_{a}") for a in AXES},
-                      {a: median(f"LRL_saturation_{a}") for a in AXES}, {a: median(f"red_median_{a}") for a in ("x", "y")},
+                      {a: median(f"LRL_saturation_{a}") for a in AXES},
+                      {a: median(f"red_median_{a}") for a in ("x", "y")},
                       float(np.median([p["LRL_diverged"] + p["LRL_heading_lost"] for p in row["per_seed"]])))
 
 
@@ -181,7 +183,8 @@ def format_markdown(res: dict) -> str:
              "over seeds), in percentage points. `rate / oracle` is LRL's control rate over the oracle's on the same "
              "scenarios and `sat` its compensator's saturation fraction (|a| > 0.99), per axis x / y / psi, means "
              "over seeds (chatter costs what it buys; issue 12 asks for at most 2 and 0.05).", "",
-             "| candidate | change | reduction x / y / psi | vs base x | vs base y | vs base psi | rate / oracle | sat | "
+             "| candidate | change | reduction x / y / psi | vs base x | vs base y | vs base psi | rate / oracle | "
+             "sat | "
              "LRL lost / diverged (all seeds) | train s per member |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["candidates"]:
         m = r["mean"]
@@ -195,9 +198,9 @@ def format_markdown(res: dict) -> str:
         lines.append(f"| {r['name']} | {change} | {red} | {' | '.join(vs)} | {rate} | {sat} | {lost} / {div} | "
                      f"{m['train_seconds_per_member']:.0f} |")
     if "chosen" in res:
-        lines += ["", f"Choice, by issue 12's goal (LRL control rate at most {GOAL_RATE:g}x the oracle's and saturation "
-                  f"at most {GOAL_SATURATION:g} on every axis, paired median reduction at least {GOAL_REDUCTION:.0%} "
-                  "on x and y; medians over seeds) and the rule of `experiments/smoothness.py` (all of the goal "
+        lines += ["", f"Choice, by issue 12's goal (LRL control rate at most {GOAL_RATE:g}x the oracle's and "
+                  f"saturation at most {GOAL_SATURATION:g} on every axis, paired median reduction at least "
+                  f"{GOAL_REDUCTION:.0%} on x and y; medians over seeds) and the rule of `experiments/smoothness.py` (all of the goal "
                   "first, then the reduction; then the fewest lost rollouts; then the lowest worst-axis rate "
                   f"ratio): **{res['chosen']}**. Candidates meeting all of it: "
                   + (", ".join(r["name"] for r in res["candidates"] if r["goal"]["feasible"]) or "none") + "."]

@@ -148,8 +148,8 @@ def main(argv=None) -> int:
                  for a in AXES}
         sat = {a: float(np.median([e["LRL"]["saturation_fraction"][a] for _, e in evals])) for a in AXES}
         red = {a: float(np.median([e["paired"]["reduction_median"][a] for _, e in evals])) for a in ("x", "y")}
-        return goal_check(ratio, sat, red, float(np.median([e["LRL"]["outcomes"]["diverged"]
-                                                             + e["LRL"]["outcomes"]["heading_lost"] for _, e in evals])))
+        lost = [e["LRL"]["outcomes"]["diverged"] + e["LRL"]["outcomes"]["heading_lost"] for _, e in evals]
+        return goal_check(ratio, sat, red, float(np.median(lost)))
 
     validation = [validation_row(i) for i in range(len(grid))]
     chosen = max(range(len(grid)), key=lambda i: goal_score(validation[i]))
