@@ -26,13 +26,17 @@ class EnvConfig:
     sim: cl.SimConfig = cl.SimConfig(start="on-reference", horizon=20.0)
     action_scale: tuple = field((300.0, 800.0, 40.0), "force of a = +-1 per axis [N, N, N m]: the paper's d(t) "
                                 "amplitude (200, 600, 14) plus a margin; in sway the model error adds up to ~500 N on "
-                                "the paper's circle, so there the task needs more than 0.99 x 800 N on ~13% of the "
-                                "samples (experiments/control_rate_split.py, README)", low=0.0, high=1e6)
+                                "the paper's circle, so there the task needs more than 0.99 x 800 N on ~13 percent of "
+                                "the samples (experiments/control_rate_split.py, README)", low=0.0, high=1e6)
     observation: str = field("paper", "paper: {x_d, y_d, psi_d, x, y, psi, u, v, r} (angles as sin/cos); extended: "
                              "adds wrapped errors, nu - nu_c, the nominal tau and the previous action; relative: no "
                              "absolute position, heading or time: the errors and their integral in the body frame, "
                              "nu, nu - nu_c, the reference's velocity and acceleration in the body frame, the nominal "
                              "tau and the previous action", static=True, choices=OBSERVATIONS)
+    prev_action_obs: bool = field(True, "extended and relative observations end with the previous action; false "
+                                  "drops it (the compensator then keeps no memory of its own output, where "
+                                  "control_rate_split.py finds the closed loop's least damped fast mode; README)",
+                                  static=True)
     q_weight: tuple = field((1.0, 1.0, 1.0), "Q: reward weight on the squared errors (x, y, psi)", low=0.0)
     r_weight: tuple = field((0.01, 0.01, 0.01), "R: reward weight on the squared normalised action", low=0.0)
     rate_weight: float = field(0.0, "reward weight on the squared change of the applied compensation per step, "
@@ -73,7 +77,8 @@ class EnvState:
 
 def obs_dim(cfg: EnvConfig) -> int:
     """Length of the observation vector (3 more with the disturbance estimate)."""
-    return {"paper": 11, "extended": 23, "relative": 24}[cfg.observation] + (3 if with_estimate(cfg) else 0)
+    prev = 3 if cfg.observation != "paper" and not cfg.prev_action_obs else 0  # the dropped previous action
+    return {"paper": 11, "extended": 23, "relative": 24}[cfg.observation] - prev + (3 if with_estimate(cfg) else 0)
 
 
 def with_estimate(cfg: EnvConfig) -> bool:
@@ -102,14 +107,19 @@ def _observe(cfg: EnvConfig, meas: cl.Measurement) -> jax.Array:
         body = lambda v: rotate_T(c, s, v)
         return jnp.concatenate([body(meas.trk.e) / err, body(meas.z) / (cfg.int_scale * err), meas.nu / vel,
                                 (meas.nu - meas.trk.nu_c) / vel, body(meas.eta_d_dot) / vel,
-                                body(meas.eta_d_ddot) / acc, meas.tau_nominal / scale, meas.tau_extra_prev / scale])
+                                body(meas.eta_d_ddot) / acc, meas.tau_nominal / scale, *prev_action(cfg, meas)])
     angle = lambda a: jnp.stack(cos_sin(a)[::-1])
     parts = [meas.eta_d[:2] / cfg.pos_scale, angle(meas.eta_d[2]), meas.eta[:2] / cfg.pos_scale, angle(meas.eta[2]),
              meas.nu / vel]
     if cfg.observation == "extended":
         parts += [meas.trk.e / err, (meas.nu - meas.trk.nu_c) / vel, meas.tau_nominal / scale,
-                  meas.tau_extra_prev / scale]
+                  *prev_action(cfg, meas)]
     return jnp.concatenate(parts)
+
+
+def prev_action(cfg: EnvConfig, meas: cl.Measurement) -> list:
+    """The observation's previous-action part: [tau_extra_prev / scale], or nothing with prev_action_obs off."""
+    return [meas.tau_extra_prev / jnp.asarray(cfg.action_scale, meas.nu.dtype)] if cfg.prev_action_obs else []
 
 
 def reset(key, cfg: EnvConfig):

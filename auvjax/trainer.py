@@ -127,6 +127,9 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.env.sim.estimate_disturbance and cfg.env.observation == "paper":
         raise ValueError("argument --estimate-disturbance: needs --observation extended or relative (the paper's "
                          "state has no room for the estimate)")
+    if cfg.env.rate_weight > 0 and not cfg.env.prev_action_obs and cfg.env.observation != "paper":
+        raise ValueError("argument --rate-weight: needs --prev-action-obs true (the penalty on the action's change "
+                         "depends on the previous action, which the observation would then not carry)")
     for flag, widths in (("--actor-hidden", cfg.td3.actor_hidden), ("--critic-hidden", cfg.td3.critic_hidden)):
         if not widths:
             raise ValueError(f"argument {flag}: expected at least one hidden layer width (1 to 4096), got none")

@@ -26,7 +26,9 @@ law's tau at the same state is the correction that turns the nominal law into th
 (the saturation fraction a compensator flying the oracle's path would show: the floor of the goal's saturation
 bound at this action scale). `gains`: the Jacobians d tau / d nu of the compensator and of the nominal law along
 LRL's path (how hard each pushes back on the velocity, and across the axes: the nominal law's d N / d u is the Munk
-moment's (M_y - M_x) v). Both computed for simulations without sensor noise (the trace holds the true state).
+moment's (M_y - M_x) v). `modes`: the closed loop of LRL linearised at a few steady steps, its least damped
+oscillatory mode and where it lives. All three computed for simulations without sensor noise (the trace holds the
+true state).
 
 Writes <name>.md and <name>.json to --out.
 """
@@ -60,6 +62,9 @@ NU = ("u", "v", "r")
 TERMS = ("mass", "coriolis", "damping")
 TINY_ROLLOUTS, TINY_HORIZON = 4, 2.0
 BANDS = (0.0, 0.8, 1.2, 3.0, 6.0, 12.0, float("inf"))  # rad/s: around the paper's 1 rad/s disturbance, then up
+MODE_MIN_W = 4.0  # rad/s: closed-loop modes turning faster than this (the paper's disturbance is at 1 rad/s)
+MODE_GROUPS = {"eta": slice(0, 3), "nu": slice(3, 6), "z": slice(6, 9), "previous compensation": slice(9, 12)}
+MODE_STEPS = 4  # steady steps per rollout at which the closed loop is linearised
 
 
 def parse(argv) -> argparse.Namespace:
@@ -183,6 +188,50 @@ def feedback_gains(sim: cl.SimConfig, key, n: int, trace: Trace, compensator, st
     return {"compensator": median(comp), "nominal": median(law), "rebuild_max_gap": gap}
 
 
+def closed_loop_step(sim: cl.SimConfig, scen, state0, compensator, scale, t):
+    """x_k -> x_k+1, one sample of one rollout's closed loop (unbatched) from mission step time t, the state
+    x = [eta, nu, z, previous compensation / scale] (the compensation in action units, so that the states are of
+    comparable size)."""
+
+    def step(x):
+        eta, nu, z, prev = x[0:3], x[3:6], x[6:9], x[9:12] * scale
+        state = state0.replace(plant=PlantState(eta, nu, state0.plant.tau), z=z, tau_extra=prev)
+        meas = cl.measure(sim, scen, state, t)
+        nxt = cl.advance(sim, scen, state, meas, cl.compensation(sim, state, compensator(meas)), jax.random.key(0))
+        return jnp.concatenate([nxt.plant.eta, nxt.plant.nu, nxt.z, nxt.tau_extra / scale])
+
+    return step
+
+
+def oscillatory_modes(sim: cl.SimConfig, key, n: int, trace: Trace, compensator, action_scale, steps) -> dict:
+    """The closed loop's least damped oscillatory mode above MODE_MIN_W rad/s at each of `steps` (recorded step
+    indices) of each kept rollout: the eigenvalue of the Jacobian of `closed_loop_step` with the largest modulus
+    |lambda| (per sample time; 1 is undamped) among those turning faster than MODE_MIN_W, its frequency, and where
+    its eigenvector lives (the share of |v|^2 in eta, nu, z and the previous compensation); medians over the
+    samples."""
+    scen, state0, z, prev = recorded_states(sim, key, n, trace)
+    scale = jnp.asarray(action_scale, trace.nu.dtype)
+    kept = np.flatnonzero(~np.asarray(trace.diverged[-1]))
+    take = lambda tree, i: jax.tree.map(lambda x: x[..., i] if x.ndim else x, tree)
+    jac = jax.jit(lambda sc, s0, x, t: jax.jacfwd(closed_loop_step(sim, sc, s0, compensator, scale, t))(x))
+    found = []
+    for k in steps:
+        for i in kept:
+            x = jnp.concatenate([trace.eta[k][:, i], trace.nu[k][:, i], z[k][:, i], prev[k][:, i] / scale])
+            w, v = np.linalg.eig(np.asarray(jac(take(scen, i), take(state0, i), x, trace.t[k, 0]), np.float64))
+            freq = np.abs(np.angle(w)) / sim.dt
+            fast = np.flatnonzero(freq > MODE_MIN_W)
+            if fast.size:
+                j = fast[np.argmax(np.abs(w[fast]))]
+                share = np.abs(v[:, j]) ** 2 / np.sum(np.abs(v[:, j]) ** 2)
+                found.append([np.abs(w[j]), freq[j], *[share[g].sum() for g in MODE_GROUPS.values()]])
+    if not found:
+        return {"samples": 0}
+    med = np.median(np.asarray(found), axis=0)
+    return {"samples": len(found), "modulus": float(med[0]), "frequency": float(med[1]),
+            "share": dict(zip(MODE_GROUPS, map(float, med[2:])))}
+
+
 def needed_summary(correction: np.ndarray, kept: np.ndarray, action_scale) -> dict:
     """Per axis over the kept rollouts: the median and largest peak |correction| and the share of samples with
     |correction| > SATURATED_ACTION x action_scale."""
@@ -211,6 +260,8 @@ def one_run(policy, seed: int, stream: str, n: int, tiny: bool) -> dict:
                                        cfg.env.action_scale)
         steady = np.asarray(lrl.t)[:, 0] >= t0
         res["gains"] = feedback_gains(sim, key, n, lrl, policy.compensator, steady)
+        at = np.linspace(np.flatnonzero(steady)[0], len(steady) - 1, MODE_STEPS).astype(int)
+        res["modes"] = oscillatory_modes(sim, key, n, lrl, policy.compensator, cfg.env.action_scale, at)
     return res
 
 
@@ -252,6 +303,14 @@ def markdown(res: dict) -> str:
                       + " | ".join(f"nominal law d/d{k}" for k in NU) + " |", "|---|" + "---|" * 6]
             lines += [f"| {a} | " + " | ".join(f"{gains['compensator'][a][k]:.3g}" for k in NU) + " | "
                       + " | ".join(f"{gains['nominal'][a][k]:.3g}" for k in NU) + " |" for a in AXES]
+        if r.get("modes", {}).get("samples"):
+            modes = r["modes"]
+            lines += ["", f"The closed loop linearised (d x_k+1 / d x_k, x = eta, nu, z and the previous compensation "
+                      f"in action units) at {MODE_STEPS} steady steps of each kept rollout: its least damped mode "
+                      f"turning faster than {MODE_MIN_W:g} rad/s, medians over {modes['samples']} samples: modulus "
+                      f"{modes['modulus']:.3f} per sample time (1: undamped), {modes['frequency']:.1f} rad/s; "
+                      "its eigenvector's share in " + ", ".join(f"{g} {v:.2f}" for g, v in modes["share"].items())
+                      + "."]
         if "needed" in r:
             need = r["needed"]
             lines += ["", f"What the task needs of a compensator (the oracle's tau minus the nominal law's on the "

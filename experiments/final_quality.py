@@ -14,7 +14,9 @@ Two studies, each a list of candidates paired against its first (`base`):
   it tracks like the oracle. Candidates: the old 800 N, 1,200 N (the 600 N sway disturbance plus 25% of the
   ~2.1 kN sway damping at the circle's 2 m/s), and 1,200 N with the whole-command rate penalty; and, for the heading
   rate (the Munk moment's answer to surge jitter, `control_rate_split.py`), the low-pass on the compensator's output
-  (0.2 s) and CAPS's spatial perturbation 4x wider (sigma 0.2). Out: experiments/results/final_quality/authority.
+  (0.2 s), CAPS's spatial perturbation 4x wider (sigma 0.2), and the observation without the previous action (the
+  closed loop's lightly damped 6-10 rad/s modes live in the compensator's memory of its own output). Out:
+  experiments/results/final_quality/authority.
 
 Each candidate is trained by `python -m auvjax.sweep`: one static point, its seeds as the population, into
 OUT/<name>/. A folder whose sweep has the same resolved config (its config.json) and seeds is read, not retrained,
@@ -40,6 +42,7 @@ from smoothness import GOAL_RATE, GOAL_REDUCTION, GOAL_SATURATION, goal_check, g
 
 from auvjax import cli, files  # noqa: E402
 from auvjax.bench import _seed_list, environment  # noqa: E402
+from auvjax.checkpoint import load_config  # noqa: E402
 from auvjax.config import config_to_dict, json_value  # noqa: E402
 from auvjax.evaluation import eval_sim, oracle_sim  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
@@ -48,6 +51,7 @@ from auvjax.streams import stream_key  # noqa: E402
 from auvjax.stats import mean_ci  # noqa: E402
 from auvjax.sweep.spec import Fields, format_value  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
+from auvjax.trainer import TrainConfig  # noqa: E402
 
 PROG = "python experiments/final_quality.py"
 PRESET = "paper"
@@ -87,6 +91,7 @@ STUDIES = {
         "scale-y-1200-command-rate-0.1": {"action_scale": NEW_SCALE, "rate_weight": 0.1, "nominal_rate_weight": 0.1},
         "lowpass-0.2": {"comp_lowpass": 0.2},
         "caps-sigma-0.2": {"caps_sigma": 0.2},
+        "no-previous-action": {"prev_action_obs": False},
     }, (880, 881, 882), "experiments/results/final_quality/authority", choose_by_goal=True),
 }
 
@@ -110,13 +115,16 @@ def sweep_command(study: Study, overrides: dict, seeds: list[int], out: Path, ov
 
 
 def finished(study: Study, folder: Path, overrides: dict, seeds: list[int]) -> bool:
-    """Whether `folder` holds the finished sweep of this candidate's resolved config and these seeds."""
+    """Whether `folder` holds the finished sweep of this candidate's resolved config and these seeds. A config.json
+    older than a field was trained with that field's default (what the code did before it existed): it is read
+    with the defaults filled in, so adding a field does not retrain a study."""
     try:
-        sweep, trained = files.read_json(folder / "sweep.json"), files.read_json(folder / "config.json")
+        sweep, trained = files.read_json(folder / "sweep.json"), load_config(folder, TrainConfig())
     except files.FileFormatError:
         return False
     wanted = config_to_dict(FIELDS.apply(FIELDS.base, study_overrides(study, overrides)))
-    return trained == wanted and sweep.get("seeds") == list(seeds) and (folder / "members.json").is_file()
+    return (config_to_dict(trained) == wanted and sweep.get("seeds") == list(seeds)
+            and (folder / "members.json").is_file())
 
 
 def oracle_rates(study: Study, seeds: list[int], rollouts: int) -> dict[int, dict]:
@@ -200,9 +208,9 @@ def format_markdown(res: dict) -> str:
     if "chosen" in res:
         lines += ["", f"Choice, by issue 12's goal (LRL control rate at most {GOAL_RATE:g}x the oracle's and "
                   f"saturation at most {GOAL_SATURATION:g} on every axis, paired median reduction at least "
-                  f"{GOAL_REDUCTION:.0%} on x and y; medians over seeds) and the rule of `experiments/smoothness.py` (all of the goal "
-                  "first, then the reduction; then the fewest lost rollouts; then the lowest worst-axis rate "
-                  f"ratio): **{res['chosen']}**. Candidates meeting all of it: "
+                  f"{GOAL_REDUCTION:.0%} on x and y; medians over seeds) and the rule of `experiments/smoothness.py` "
+                  "(all of the goal first, then the reduction; then the fewest lost rollouts; then the lowest "
+                  f"worst-axis rate ratio): **{res['chosen']}**. Candidates meeting all of it: "
                   + (", ".join(r["name"] for r in res["candidates"] if r["goal"]["feasible"]) or "none") + "."]
     return "\n".join(lines) + "\n"
 

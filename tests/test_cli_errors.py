@@ -380,3 +380,14 @@ def test_cold_warm_failure_is_one_line(capsys):
         bench.cold_warm_time_to_quality([], "prog", run=lambda cmd, **_: subprocess.CompletedProcess(cmd, 3))
     assert exc.value.code == 1
     assert "cold time-to-quality run" in _one_error_line(capsys, "exited with 3")
+
+
+@pytest.mark.parametrize("module", ["auvjax.train", "auvjax.sweep.cli", "auvjax.rollout", "auvjax.evaluate"])
+def test_every_help_text_prints(module, capsys):
+    """`--help` formats every flag's help with argparse's %-expansion: fails if a field's help text carries a bare
+    '%' (a '13% of' reads as the format '%o' and --help ends in a TypeError traceback)."""
+    import importlib
+    with pytest.raises(SystemExit) as exit_info:
+        importlib.import_module(module).main(["--help"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.startswith("usage:")

@@ -147,3 +147,32 @@ def test_velocity_jacobians_are_exact_and_the_rebuild_matches_the_flight():
     gains = control_rate_split.feedback_gains(sim, key, n, trace, linear, steady)
     assert gains["compensator"]["x"]["r"] == pytest.approx(0.7, rel=1e-5)
     assert gains["rebuild_max_gap"] < 1e-3
+
+
+def test_the_linearised_loop_is_the_flown_one_and_finds_a_known_mode():
+    """The closed-loop step from a recorded state gives the next recorded state (fails if the step is not the
+    loop's: the compensation not scaled back, the integral or the time wrong); a compensator that answers its own
+    previous output with -0.9 of it has a mode at lambda = -0.9, at the Nyquist rate pi / T, living in that memory
+    (fails if the frequency is read in Hz or per step, the modulus or the eigenvector's share misread)."""
+    cfg = preset_config("tiny")
+    sim = eval_sim(cfg.env, 3.0)
+    key, n = stream_key(6, "validation"), 2
+    scale = np.asarray(cfg.env.action_scale, np.float32)
+    memory = lambda meas: -0.9 * meas.tau_extra_prev + 5.0 * jnp.tanh(meas.trk.e)
+    _, _, trace = make_rollout(sim, n, trajectory=True, compensator=memory)(key)
+    trace = jax.device_get(trace)
+    assert not np.asarray(trace.diverged).any()
+    scen, state0, z, prev = control_rate_split.recorded_states(sim, key, n, trace)
+    take = lambda tree, i: jax.tree.map(lambda x: x[..., i] if x.ndim else x, tree)
+    k, i = 12, 1
+    step = control_rate_split.closed_loop_step(sim, take(scen, i), take(state0, i), memory, jnp.asarray(scale),
+                                               trace.t[k, 0])
+    x = jnp.concatenate([trace.eta[k][:, i], trace.nu[k][:, i], z[k][:, i], prev[k][:, i] / scale])
+    want = np.concatenate([trace.eta[k + 1][:, i], trace.nu[k + 1][:, i], z[k + 1][:, i],
+                           trace.tau_extra[k][:, i] / scale])
+    np.testing.assert_allclose(step(x), want, rtol=1e-5, atol=1e-5)
+    modes = control_rate_split.oscillatory_modes(sim, key, n, trace, memory, cfg.env.action_scale, [10, 20])
+    assert modes["samples"] == 4
+    assert modes["modulus"] == pytest.approx(0.9, abs=0.02)
+    assert modes["frequency"] == pytest.approx(np.pi / sim.dt, rel=1e-3)
+    assert modes["share"]["previous compensation"] > 0.9

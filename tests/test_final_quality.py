@@ -41,6 +41,15 @@ def test_a_folder_is_reused_only_for_the_same_resolved_config_and_seeds(tmp_path
     assert fq.finished(SBX, sbx, SBX.candidates["sbx-like"], seeds) and not fq.finished(SBX, sbx, {}, seeds)
     authority = fq.STUDIES["authority"]  # the same candidate name in another study is another config
     assert not fq.finished(authority, base, {}, seeds)
+    older = tmp_path / "older"  # a config.json from before a field existed: trained with the field's default
+    older.mkdir()
+    for name in ("sweep.json", "members.json"):
+        (older / name).write_text((base / name).read_text())
+    cfg = json.loads((base / "config.json").read_text())
+    del cfg["env"]["prev_action_obs"]
+    (older / "config.json").write_text(json.dumps(cfg))
+    assert fq.finished(SBX, older, {}, seeds)
+    assert not fq.finished(SBX, older, {"prev_action_obs": False}, seeds)
 
 
 def test_a_tuple_override_reaches_its_flag_as_the_flag_reads_it():

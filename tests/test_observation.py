@@ -83,12 +83,39 @@ def test_a_vmapped_batch_mixes_families_and_trains():
     assert np.isfinite(float(metrics["reward"])) and ts.obs.shape == (16, 24)
 
 
+@pytest.mark.parametrize("prev_action_obs", [True, False])
 @pytest.mark.parametrize("observation", envlib.OBSERVATIONS)
-def test_obs_dim_matches_observe(observation):
-    """Fails if obs_dim and observe disagree (the networks would be built for the wrong input width)."""
-    cfg = _env(observation).replace(sim=cl.SimConfig(reference=ReferenceConfig(reference="mix", random_path=True)))
+def test_obs_dim_matches_observe(observation, prev_action_obs):
+    """Fails if obs_dim and observe disagree (the networks would be built for the wrong input width), with the
+    previous action in the observation or dropped."""
+    cfg = _env(observation).replace(sim=cl.SimConfig(reference=ReferenceConfig(reference="mix", random_path=True)),
+                                    prev_action_obs=prev_action_obs)
     obs, _ = envlib.reset(jax.random.key(0), cfg)
     assert obs.shape == (envlib.obs_dim(cfg),)
+
+
+@pytest.mark.parametrize("observation", ["extended", "relative"])
+def test_dropping_the_previous_action_drops_exactly_it(observation):
+    """With prev_action_obs off the observation is the same less its previous-action part: fails if another part
+    is dropped, if the previous action stays, or if the option is ignored."""
+    cfg = _env(observation)
+    cfg = cfg.replace(sim=cfg.sim.replace(dtype="float32"))
+    _, state = envlib.reset(jax.random.key(3), cfg)
+    meas = state.meas.replace(tau_extra_prev=jnp.asarray([30.0, -80.0, 4.0]))  # 0.1 / -0.1 / 0.1 of the scale
+    full = np.asarray(envlib.observe(cfg, meas))
+    short = np.asarray(envlib.observe(cfg.replace(prev_action_obs=False), meas))
+    np.testing.assert_array_equal(short, full[:-3])
+    np.testing.assert_allclose(full[-3:], [0.1, -0.1, 0.1], rtol=1e-6)
+
+
+def test_a_rate_penalty_without_the_previous_action_is_refused():
+    """The action-rate penalty depends on the previous action: fails if training accepts it without that action in
+    the observation (a reward the critic cannot see the cause of), or names another flag."""
+    from auvjax.trainer import validate
+    cfg = preset_config("tiny")
+    validate(cfg.replace(env=cfg.env.replace(observation="extended", rate_weight=0.1)))
+    with pytest.raises(ValueError, match="--rate-weight.*--prev-action-obs"):
+        validate(cfg.replace(env=cfg.env.replace(observation="extended", rate_weight=0.1, prev_action_obs=False)))
 
 
 def test_disturbance_estimate_rides_beside_the_law_and_tracks_the_disturbance():
