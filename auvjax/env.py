@@ -47,6 +47,9 @@ class EnvConfig:
                                        "- tau_nominal_k) / scale)^2): with rate_weight, the rate of the whole "
                                        "command (the nominal law reacts to the jitter a compensator causes)",
                                        low=0.0, high=1e6)
+    nominal_rate_axes: tuple = field((1.0, 1.0, 1.0), "per-axis weights (x, y, psi) inside the nominal-rate penalty: "
+                                     "0, 0, 1 penalises only the nominal law's heading moment (its Munk reaction to "
+                                     "surge jitter)", low=0.0, high=1e6)
     random_phase: bool = field(True, "start each episode at a random point of the reference (mission time "
                                "t0 ~ U(0, 2 pi / omega))", static=True)
     offset_std: tuple = field((0.5, 0.5, 0.1), "std of the random start offset of eta [m, m, rad]", low=0.0)
@@ -140,7 +143,8 @@ def reset(key, cfg: EnvConfig):
 def step(key, state: EnvState, action, cfg: EnvConfig):
     """Apply tau_nominal + a * scale (low-passed if configured) for one sample; returns (obs, state, reward,
     terminated, truncated, info). The cost is e'Qe + a'Ra + rate_weight * |change of the applied compensation|^2
-    + nominal_rate_weight * |change of the nominal tau from this sample to the next|^2 (both in action units).
+    + nominal_rate_weight * |change of the nominal tau from this sample to the next|^2 (both in action units; the
+    second weighted per axis by nominal_rate_axes).
 
     `info["valid"]` is False for transitions of a rollout that had already diverged (never store those);
     `info["sq_err"]` is the squared tracking error after the step, per axis; the per-step cost is capped at
@@ -160,7 +164,8 @@ def step(key, state: EnvState, action, cfg: EnvConfig):
     rate = (tau_extra - state.loop.tau_extra) / unit
     nominal_rate = (meas.tau_nominal - state.meas.tau_nominal) / unit
     cost = jnp.sum(jnp.asarray(cfg.q_weight, dtype) * e * e) + jnp.sum(jnp.asarray(cfg.r_weight, dtype) * action**2) \
-        + cfg.rate_weight * jnp.sum(rate * rate) + cfg.nominal_rate_weight * jnp.sum(nominal_rate * nominal_rate)
+        + cfg.rate_weight * jnp.sum(rate * rate) \
+        + cfg.nominal_rate_weight * jnp.sum(jnp.asarray(cfg.nominal_rate_axes, dtype) * nominal_rate * nominal_rate)
     cost = jnp.minimum(cost, cfg.diverge_penalty) + jnp.where(terminated, cfg.diverge_penalty, 0.0)
     truncated = k >= cfg.episode_steps
     obs = observe(cfg, meas)

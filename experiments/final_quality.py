@@ -14,9 +14,10 @@ Two studies, each a list of candidates paired against its first (`base`):
   it tracks like the oracle. Candidates: the old 800 N, 1,200 N (the 600 N sway disturbance plus 25% of the
   ~2.1 kN sway damping at the circle's 2 m/s), and 1,200 N with the whole-command rate penalty; and, for the heading
   rate (the Munk moment's answer to surge jitter, `control_rate_split.py`), the low-pass on the compensator's output
-  (0.2 s), CAPS's spatial perturbation 4x wider (sigma 0.2), and the observation without the previous action (the
-  closed loop's lightly damped 6-10 rad/s modes live in the compensator's memory of its own output). Out:
-  experiments/results/final_quality/authority.
+  (0.2 s), CAPS's spatial perturbation 4x wider (sigma 0.2), the observation without the previous action (the
+  closed loop's lightly damped 6-10 rad/s modes live in the compensator's memory of its own output), and a penalty
+  on the nominal law's heading moment's rate alone (weights 1 and 10: the Munk reaction the psi rate is made of).
+  Out: experiments/results/final_quality/authority.
 
 Each candidate is trained by `python -m auvjax.sweep`: one static point, its seeds as the population, into
 OUT/<name>/. A folder whose sweep has the same resolved config (its config.json) and seeds is read, not retrained,
@@ -92,6 +93,8 @@ STUDIES = {
         "lowpass-0.2": {"comp_lowpass": 0.2},
         "caps-sigma-0.2": {"caps_sigma": 0.2},
         "no-previous-action": {"prev_action_obs": False},
+        "heading-moment-rate-1": {"nominal_rate_weight": 1.0, "nominal_rate_axes": (0.0, 0.0, 1.0)},
+        "heading-moment-rate-10": {"nominal_rate_weight": 10.0, "nominal_rate_axes": (0.0, 0.0, 1.0)},
     }, (880, 881, 882), "experiments/results/final_quality/authority", choose_by_goal=True),
 }
 

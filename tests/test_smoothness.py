@@ -127,7 +127,7 @@ def test_rate_penalty_is_the_squared_change_of_the_applied_compensation():
 
 def test_nominal_rate_penalty_is_the_squared_change_of_the_nominal_tau_the_step_causes():
     """Fails if the penalty reads the wrong pair of nominal taus (the same sample twice, or the one before), drops
-    the action scale, or forgets the square."""
+    the action scale, forgets the square, or ignores its per-axis weights (or applies them to the wrong axis)."""
     action = jnp.asarray([0.5, -0.2, 0.1], jnp.float32)
     _, state = envlib.reset(jax.random.key(1), ENV)
     step = jax.jit(envlib.step)
@@ -136,6 +136,9 @@ def test_nominal_rate_penalty_is_the_squared_change_of_the_nominal_tau_the_step_
     change = (np.asarray(nxt.meas.tau_nominal) - np.asarray(state.meas.tau_nominal)) / np.asarray(ENV.action_scale)
     assert np.abs(change).max() > 1e-3  # the step moves the nominal law's tau
     assert float(plain - penalised) == pytest.approx(0.7 * float(np.sum(change**2)), rel=1e-4)
+    _, _, heading, *_ = step(jax.random.key(2), state, action,
+                             ENV.replace(nominal_rate_weight=0.7, nominal_rate_axes=(0.0, 0.0, 2.0)))
+    assert float(plain - heading) == pytest.approx(0.7 * 2.0 * float(change[2] ** 2), rel=1e-4)  # psi alone, x2
 
 
 SMALL = TD3Config(actor_hidden=(16, 16), critic_hidden=(16, 16), batch_size=32, policy_delay=1)
