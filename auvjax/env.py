@@ -80,8 +80,13 @@ class EnvState:
 
 def obs_dim(cfg: EnvConfig) -> int:
     """Length of the observation vector (3 more with the disturbance estimate)."""
-    prev = 3 if cfg.observation != "paper" and not cfg.prev_action_obs else 0  # the dropped previous action
+    prev = 3 if drops_previous_action(cfg) else 0
     return {"paper": 11, "extended": 23, "relative": 24}[cfg.observation] - prev + (3 if with_estimate(cfg) else 0)
+
+
+def drops_previous_action(cfg: EnvConfig) -> bool:
+    """Whether an observation that would carry the previous action (extended, relative) is told not to."""
+    return cfg.observation != "paper" and not cfg.prev_action_obs
 
 
 def with_estimate(cfg: EnvConfig) -> bool:

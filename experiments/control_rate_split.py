@@ -144,10 +144,15 @@ def recorded_states(sim: cl.SimConfig, key, n: int, trace: Trace):
     return scen, state0, z, prev
 
 
+def state_at(state0, eta, nu, z, prev) -> cl.LoopState:
+    """The loop state at one recorded step: the initial state with the recorded pose, velocity, integral and
+    previous compensation."""
+    return state0.replace(plant=PlantState(eta, nu, state0.plant.tau), z=z, tau_extra=prev)
+
+
 def measurement_at(sim: cl.SimConfig, scen, state0, eta, nu, z, prev, t) -> cl.Measurement:
     """What the loop measured at one recorded step (batch last), from the rebuilt state."""
-    state = state0.replace(plant=PlantState(eta, nu, state0.plant.tau), z=z, tau_extra=prev)
-    return cl.measure(sim, scen, state, t)
+    return cl.measure(sim, scen, state_at(state0, eta, nu, z, prev), t)
 
 
 def needed_correction(sim: cl.SimConfig, key, n: int, oracle: Trace) -> np.ndarray:
@@ -194,8 +199,7 @@ def closed_loop_step(sim: cl.SimConfig, scen, state0, compensator, scale, t):
     comparable size)."""
 
     def step(x):
-        eta, nu, z, prev = x[0:3], x[3:6], x[6:9], x[9:12] * scale
-        state = state0.replace(plant=PlantState(eta, nu, state0.plant.tau), z=z, tau_extra=prev)
+        state = state_at(state0, x[0:3], x[3:6], x[6:9], x[9:12] * scale)
         meas = cl.measure(sim, scen, state, t)
         nxt = cl.advance(sim, scen, state, meas, cl.compensation(sim, state, compensator(meas)), jax.random.key(0))
         return jnp.concatenate([nxt.plant.eta, nxt.plant.nu, nxt.z, nxt.tau_extra / scale])
