@@ -173,7 +173,8 @@ def q1_apply(config: TD3Config, critic_params, obs, action) -> jax.Array:
 def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Config) -> tuple[TD3State, dict]:
     """One TD3 step: a twin-critic update, then every `policy_delay`-th step the actor and all target updates.
 
-    Critic target y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', smoothed a'); loss = MSE(Q1, y) + MSE(Q2, y).
+    Critic target y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', smoothed a') (gamma^m for an m-step batch:
+    `batch.discount`); loss = MSE(Q1, y) + MSE(Q2, y).
     When (step + 1) % policy_delay == 0 (a `lax.cond`), the actor takes a step on -mean Q(s, pi(s)) with Q = Q1 or
     min(Q1, Q2) (`actor_q`; plus the CAPS smoothness terms, `caps_penalty`, with the key folded with 1) using the
     just-updated critic, and the target actor and target twin critic are soft-updated; otherwise actor params,
@@ -193,7 +194,8 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     critic = _critic(config)
     next_action = smoothed_target_action(key, config, state.target_actor_params, batch.next_obs)
     tq1, tq2 = critic.apply(state.target_critic_params, batch.next_obs, next_action)
-    y = jax.lax.stop_gradient(batch.reward + config.gamma * (1.0 - batch.terminal) * jnp.minimum(tq1, tq2))
+    discount = config.gamma if batch.discount is None else batch.discount
+    y = jax.lax.stop_gradient(batch.reward + discount * (1.0 - batch.terminal) * jnp.minimum(tq1, tq2))
 
     def critic_loss_fn(params):
         q1, q2 = critic.apply(params, batch.obs, batch.action)
@@ -211,6 +213,8 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     critic_target = soft_update(state.target_critic_params, critic_params, config.xi) if every_step \
         else state.target_critic_params
 
+    step_next_obs = batch.next_obs if batch.step_next_obs is None else batch.step_next_obs  # CAPS: one step on
+
     def actor_and_targets(_):
         actor = _actor(config, state.actor_params)
 
@@ -218,7 +222,7 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
             apply = lambda obs: actor.apply(params, obs)
             # the CAPS passes only when a CAPS weight is on (a real branch for one config; a select in a sweep)
             a, penalty = jax.lax.cond((config.caps_temporal > 0) | (config.caps_spatial > 0),
-                                      lambda: caps_actions(config, apply, batch.obs, batch.next_obs,
+                                      lambda: caps_actions(config, apply, batch.obs, step_next_obs,
                                                            jax.random.fold_in(key, 1)),
                                       lambda: (apply(batch.obs), jnp.zeros((), batch.obs.dtype)))
             if config.actor_q == "q1":

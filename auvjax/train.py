@@ -57,8 +57,12 @@ PRESETS: dict[str, dict] = {
 # The default: paper-td3 with minibatches of 128 and target rate xi 0.02, chosen on validation by
 # experiments/sample_efficiency.py (README, sample efficiency): the paper's reductions in fewer vector steps, each
 # cheaper; and the actor ascending min(Q1, Q2) (as sbx does), chosen on validation by experiments/final_quality.py
-# (README, final quality): the best of sbx's differences after the full budget, and fewer median steps to reach.
-PRESETS["paper"] = {**PRESETS["paper-td3"], "batch_size": 128, "xi": 0.02, "actor_q": "min"}
+# (README, final quality): the best of sbx's differences after the full budget, and fewer median steps to reach;
+# and the actor's learning rate 3e-4 (the paper's 5e-3 in paper-td3), chosen on validation by
+# `experiments/final_quality.py --study authority` (README, smooth compensation) by the smoothing issue's rule: of
+# its 16 changes only 3e-4 and 1e-4 meet the goal on validation (heading rate within 2x the oracle's, saturation
+# under 5%), and 3e-4 tracks x and y better.
+PRESETS["paper"] = {**PRESETS["paper-td3"], "batch_size": 128, "xi": 0.02, "actor_q": "min", "actor_lr": 3e-4}
 # The paper preset in the realistic scenario: sensor noise, thrust limits and lag, a current (auvjax/scenarios.py).
 PRESETS["realistic"] = {**PRESETS["paper-td3"], **SCENARIOS["realistic"]}
 DEFAULT_PRESET = "paper"

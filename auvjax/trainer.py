@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from auvjax import env as envlib
+from auvjax import nstep
 from auvjax.buffer import ReplayBuffer, buffer_add, buffer_init, buffer_sample
 from auvjax.config import field
 from auvjax.td3 import TD3Config, TD3State, explore, td3_init, td3_update
@@ -37,6 +38,8 @@ class TrainConfig:
                                "nominal law) or uniform (U[-1, 1] per axis, as sbx and SB3 fill learning_starts)",
                                static=True, choices=("noise", "uniform"))
     updates_per_step: int = field(1, "TD3 updates per vector step", static=True, low=1, high=1000)
+    n_step: int = field(1, "n-step returns: each stored transition sums n discounted rewards (fewer at an episode's "
+                        "end) and bootstraps with gamma^n; 1 is TD3 as published", static=True, low=1, high=100)
     reset_diverged: bool = field(False, "reset a diverged environment at once with a fresh scenario (as SB3-style "
                                  "vector environments do) instead of freezing it until the common reset",
                                  static=True)
@@ -78,7 +81,8 @@ class Stats:
 
 @struct.dataclass
 class TrainState:
-    """Everything that evolves: agent, buffer, environments, running returns, RNG key and vector-step count."""
+    """Everything that evolves: agent, buffer, environments, running returns, RNG key, vector-step count and, for
+    n-step returns, the window of pending steps (else None)."""
 
     agent: TD3State
     buffer: ReplayBuffer
@@ -87,6 +91,7 @@ class TrainState:
     ep_return: jax.Array
     key: jax.Array
     step: jax.Array
+    window: nstep.Window | None = None
 
 
 class Trainer(NamedTuple):
@@ -119,8 +124,8 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.total_steps % cfg.num_chunks:
         raise ValueError(f"argument --num-chunks: must divide the {cfg.total_steps} vector steps "
                          f"(--episodes x episode steps)")
-    if cfg.num_envs > cfg.buffer_size:
-        raise ValueError("argument --buffer-size: must be at least --num-envs")
+    if cfg.num_envs * cfg.n_step > cfg.buffer_size:
+        raise ValueError("argument --buffer-size: must be at least --num-envs x --n-step")
     if cfg.eval_horizon < cfg.env.sim.dt:
         raise ValueError(f"argument --eval-horizon: must be at least one sample time --dt ({cfg.env.sim.dt:g} s), "
                          f"got {cfg.eval_horizon:g}")
@@ -154,9 +159,10 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         k_agent, k_env, k_run = jax.random.split(key, 3)
         shapes = jax.eval_shape(v_reset, jax.random.split(k_env, n_envs), c.env)
         obs, env_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-        buf = buffer_init(cfg.buffer_size, obs_dim, ACT_DIM, obs.dtype)
+        buf = buffer_init(cfg.buffer_size, obs_dim, ACT_DIM, obs.dtype, n_step=cfg.n_step > 1)
+        window = nstep.window_init(cfg.n_step, n_envs, obs_dim, ACT_DIM, obs.dtype) if cfg.n_step > 1 else None
         return TrainState(td3_init(k_agent, c.td3, obs_dim, ACT_DIM), buf, env_state, obs,
-                          jnp.zeros(n_envs, obs.dtype), k_run, jnp.zeros((), jnp.int32))
+                          jnp.zeros(n_envs, obs.dtype), k_run, jnp.zeros((), jnp.int32), window)
 
     def reset_where(mask, obs, env_state, key, c_env):
         """Environments where `mask` holds replaced by fresh ones (a `lax.cond`: no reset work when none is set)."""
@@ -201,7 +207,15 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
                                                                           action, c.env)
         finite = lambda x: jnp.all(jnp.isfinite(x), axis=-1)
         valid = info["valid"] & finite(obs) & finite(action) & finite(next_obs) & jnp.isfinite(reward)
-        buf = buffer_add(ts.buffer, obs, action, reward, next_obs, terminated.astype(obs.dtype), valid)
+        done = (ts.step + 1) % ep_steps == 0  # the common reset follows
+        window = ts.window
+        if cfg.n_step == 1:
+            buf = buffer_add(ts.buffer, obs, action, reward, next_obs, terminated.astype(obs.dtype), valid)
+        else:
+            window, rows, leave = nstep.window_push(window, obs, action, reward, next_obs, terminated,
+                                                    terminated | truncated | done, valid, c.td3.gamma)
+            *rows, discount, step_next_obs = rows
+            buf = buffer_add(ts.buffer, *rows, leave, discount=discount, step_next_obs=step_next_obs)
         agent, (c_loss, a_loss, q, skipped, a_steps) = jax.lax.cond(ts.step >= warmup, updates, no_updates, ts.agent,
                                                                     buf, k_upd, c.td3)
         if cfg.reset_diverged:  # the stored transition keeps its own next_obs; the next step starts afresh
@@ -210,7 +224,6 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         vf = valid.astype(jnp.float32)
         f32 = lambda x: x.astype(jnp.float32)  # the chunk statistics stay float32 whatever the simulation dtype
         ep_return = ep_return + jnp.where(valid, reward, 0.0)
-        done = (ts.step + 1) % ep_steps == 0
         stats = Stats(
             reward=stats.reward + f32(jnp.sum(jnp.where(valid, reward, 0.0))),
             sq_err=stats.sq_err + f32(jnp.sum(jnp.where(valid[:, None], info["sq_err"], 0.0), axis=0)),
@@ -225,7 +238,7 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
             actor_updates=stats.actor_updates + a_steps,
             skipped=stats.skipped + skipped,
         )
-        ts = TrainState(agent, buf, env_state, next_obs, ep_return, key, ts.step + 1)
+        ts = TrainState(agent, buf, env_state, next_obs, ep_return, key, ts.step + 1, window)
         return (ts, stats), None
 
     def chunk(ts: TrainState, c: TrainConfig):

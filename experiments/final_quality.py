@@ -6,8 +6,8 @@
 Two studies, each a list of candidates paired against its first (`base`):
 - `sbx` (issue 15): `experiments/bench_peers.py` found sbx's TD3 ending 2-4x lower in per-scenario MSE than
   auvjax's after the same budget, and lists the differences between the two setups; each candidate is the preset as
-  it was when the study ran (the actor on Q1, the action scale 300 / 800 / 40) with one of those differences, or all
-  of them. Out: experiments/results/final_quality.
+  it was when the study ran (the actor on Q1, the action scale 300 / 800 / 40, the actor's learning rate 5e-3) with
+  one of those differences, or all of them. Out: experiments/results/final_quality.
 - `authority` (issue 12): the compensator's force per unit action in sway. `control_rate_split.py` measures what
   the task needs of a compensator (the oracle's tau minus the nominal law's on the oracle's path): in sway more than
   0.99 x 800 N on 13% of the samples, so a compensator with the old action scale saturates at least that often if
@@ -16,7 +16,11 @@ Two studies, each a list of candidates paired against its first (`base`):
   rate (the Munk moment's answer to surge jitter, `control_rate_split.py`), the low-pass on the compensator's output
   (0.2 s), CAPS's spatial perturbation 4x wider (sigma 0.2), the observation without the previous action (the
   closed loop's lightly damped 6-10 rad/s modes live in the compensator's memory of its own output), and a penalty
-  on the nominal law's heading moment's rate alone (weights 1 and 10: the Munk reaction the psi rate is made of).
+  on the nominal law's heading moment's rate alone (weights 1 and 10: the Munk reaction the psi rate is made of);
+  the disturbance observer's estimate d_hat in the observation (alone, with 1,200 N, and with 1,200 N and no
+  previous action: the disturbance handed to a compensator without memory); and, for how well the compensator is
+  learned at all, the actor's learning rate 1e-3, 3e-4 and 1e-4 (not the paper's 5e-3; 1e-3 also with 1,200 N), 128x128
+  networks, and twice the budget.
   Out: experiments/results/final_quality/authority.
 
 Each candidate is trained by `python -m auvjax.sweep`: one static point, its seeds as the population, into
@@ -60,6 +64,8 @@ FIELDS = Fields(preset_config(PRESET))
 SBX = {"actor_init": "default", "warmup_action": "uniform", "target_update": "critic-every-step", "actor_q": "min",
        "reset_diverged": True}
 OLD_SCALE, NEW_SCALE = (300.0, 800.0, 40.0), (300.0, 1200.0, 40.0)
+OLD_LR = 5e-3  # the actor's learning rate of the preset when both studies ran (the paper's)
+ESTIMATE = {"estimate_disturbance": True, "dob_bandwidth": (10.0, 10.0, 10.0)}  # the paths preset's d_hat
 
 
 @dataclass(frozen=True)
@@ -76,7 +82,7 @@ class Study:
 
 
 STUDIES = {
-    "sbx": Study("sbx's differences, one at a time", {"actor_q": "q1", "action_scale": OLD_SCALE}, {
+    "sbx": Study("sbx's differences, one at a time", {"actor_q": "q1", "action_scale": OLD_SCALE, "actor_lr": OLD_LR}, {
         "base": {},
         "actor-default-init": {"actor_init": "default"},
         "uniform-warmup": {"warmup_action": "uniform"},
@@ -86,7 +92,8 @@ STUDIES = {
         "sbx-like": SBX,
         "sbx-like-no-caps": {**SBX, "caps_temporal": 0.0, "caps_spatial": 0.0},
     }, (860, 861, 862, 863), "experiments/results/final_quality"),
-    "authority": Study("the compensator's authority in sway, and the heading rate", {"action_scale": OLD_SCALE}, {
+    "authority": Study("the compensator's authority in sway, and the heading rate",
+                       {"action_scale": OLD_SCALE, "actor_lr": OLD_LR}, {
         "base": {},
         "scale-y-1200": {"action_scale": NEW_SCALE},
         "scale-y-1200-command-rate-0.1": {"action_scale": NEW_SCALE, "rate_weight": 0.1, "nominal_rate_weight": 0.1},
@@ -95,6 +102,15 @@ STUDIES = {
         "no-previous-action": {"prev_action_obs": False},
         "heading-moment-rate-1": {"nominal_rate_weight": 1.0, "nominal_rate_axes": (0.0, 0.0, 1.0)},
         "heading-moment-rate-10": {"nominal_rate_weight": 10.0, "nominal_rate_axes": (0.0, 0.0, 1.0)},
+        "estimate": ESTIMATE,
+        "estimate-scale-y-1200": {**ESTIMATE, "action_scale": NEW_SCALE},
+        "estimate-scale-y-1200-no-previous-action": {**ESTIMATE, "action_scale": NEW_SCALE, "prev_action_obs": False},
+        "actor-lr-1e-3": {"actor_lr": 1e-3},
+        "actor-lr-3e-4": {"actor_lr": 3e-4},
+        "actor-lr-1e-4": {"actor_lr": 1e-4},
+        "actor-lr-1e-3-scale-y-1200": {"actor_lr": 1e-3, "action_scale": NEW_SCALE},
+        "networks-128": {"actor_hidden": (128, 128), "critic_hidden": (128, 128)},
+        "episodes-200": {"episodes": 200},
     }, (880, 881, 882), "experiments/results/final_quality/authority", choose_by_goal=True),
 }
 

@@ -16,6 +16,45 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1]
 # (file, original text, mutated text, the mistake, the test that must fail)
 MUT = [
+    ('experiments/fresh_seeds.py',
+     'cfg, key = policy.config, stream_key(seed, "test")',
+     'cfg, key = policy.config, stream_key(seed, "validation")',
+     'fresh seeds read off the validation stream', 'tests/test_fresh_seeds.py::test_rows_fly_the_runs_own_test_scenarios'),
+    ('experiments/fresh_seeds.py',
+     'sims = {"L": sim, "dob": sim.replace(controller=sim.controller.replace(**DOB)), "oracle": oracle_sim(sim)}',
+     'sims = {"L": sim, "dob": sim, "oracle": oracle_sim(sim)}',
+     'the baseline row flown by L',
+     'tests/test_fresh_seeds.py::test_the_baseline_is_the_tuned_dob_and_the_goal_reads_the_oracle'),
+    ('experiments/fresh_seeds.py',
+     'lrl["control_rate"][a] / oracle["control_rate"][a]',
+     'lrl["control_rate"][a] / rows["L"]["control_rate"][a]',
+     'the goal\'s rate ratio against L, not the oracle',
+     'tests/test_fresh_seeds.py::test_the_baseline_is_the_tuned_dob_and_the_goal_reads_the_oracle'),
+    ('auvjax/nstep.py',
+     'emit = live_all & ((age == n)[:, None] | ended[None])',
+     'emit = live_all & (age == n)[:, None]',
+     'n-step window not flushed at an episode\'s end', 'tests/test_nstep.py::test_the_window_emits_exactly_the_reference_transitions'),
+    ('auvjax/nstep.py',
+     'live_all[:-1] & ~ended[None]',
+     'live_all[:-1]',
+     'n-step rows carried into the next episode', 'tests/test_nstep.py::test_the_window_emits_exactly_the_reference_transitions'),
+    ('auvjax/nstep.py',
+     'powers = jnp.asarray(gamma, win.ret.dtype) ** age.astype(win.ret.dtype)',
+     'powers = jnp.asarray(gamma, win.ret.dtype) ** (age - 1).astype(win.ret.dtype)',
+     'n-step discount gamma^(m-1) for gamma^m', 'tests/test_nstep.py::test_the_window_emits_exactly_the_reference_transitions'),
+    ('auvjax/trainer.py',
+     'terminated | truncated | done, valid, c.td3.gamma)',
+     'terminated, valid, c.td3.gamma)',
+     'n-step window flushed at terminations only',
+     'tests/test_nstep.py::test_the_trainer_stores_the_n_step_sums_of_its_one_step_transitions'),
+    ('auvjax/td3.py',
+     'step_next_obs = batch.next_obs if batch.step_next_obs is None else batch.step_next_obs',
+     'step_next_obs = batch.next_obs',
+     'CAPS handed the n-step next observation', 'tests/test_nstep.py::test_caps_temporal_term_reads_the_one_step_next_observation'),
+    ('auvjax/td3.py',
+     'discount = config.gamma if batch.discount is None else batch.discount',
+     'discount = config.gamma',
+     'the n-step batch discount ignored', 'tests/test_nstep.py::test_the_critic_target_uses_the_batch_discount'),
     ('auvjax/trainer.py',
      'warm_action = jax.random.uniform(k_warm, policy_action.shape, policy_action.dtype, -1.0, 1.0)',
      'warm_action = jax.random.uniform(k_warm, policy_action.shape, policy_action.dtype)',
@@ -127,27 +166,34 @@ MUT = [
      '',
      'resumed config not validated', 'tests/test_resume.py::test_a_broken_run_folder_is_one_line_and_exit_2'),
     ('auvjax/trainer.py',
-     'jax.random.normal(k_warm, policy_action.shape, policy_action.dtype)',
+     'jax.random.normal(k_warm, policy_action.shape,\n                                                                        policy_action.dtype)',
      'jax.random.normal(k_warm, policy_action.shape)',
      'untyped warm-up noise', 'tests/test_resume.py::test_training_with_x64_enabled'),
 ]
 
-only = sys.argv[1:]
-results = []
-for i, (path, old, new, name, test) in enumerate(MUT):
-    if only and str(i) not in only:
-        continue
-    dst = Path(tempfile.mkdtemp(prefix="auvjax-mutant-")) / "tree"
-    shutil.copytree(SRC, dst, ignore=shutil.ignore_patterns(".venv", "runs", ".git", "*.egg-info", "__pycache__"))
-    text = (dst / path).read_text()
-    if old not in text:
-        raise SystemExit(f"mutation {i} ({name}): {old!r} is no longer in {path}; update MUT")
-    (dst / path).write_text(text.replace(old, new))
-    env = {**os.environ, "PYTHONPATH": str(dst)}
-    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test],
-                       cwd=dst, env=env, capture_output=True, text=True)
-    caught = r.returncode != 0
-    shutil.rmtree(dst.parent, ignore_errors=True)
-    results.append((name, caught))
-    print(f"{'CAUGHT' if caught else 'MISSED'}  {name}  ({test})", flush=True)
-print(sum(c for _, c in results), "of", len(results), "caught")
+
+def main(only: list[str]) -> int:
+    """Apply the mutations (all, or those whose index is in `only`); 1 if any was missed."""
+    results = []
+    for i, (path, old, new, name, test) in enumerate(MUT):
+        if only and str(i) not in only:
+            continue
+        dst = Path(tempfile.mkdtemp(prefix="auvjax-mutant-")) / "tree"
+        shutil.copytree(SRC, dst, ignore=shutil.ignore_patterns(".venv", "runs", ".git", "*.egg-info", "__pycache__"))
+        text = (dst / path).read_text()
+        if old not in text:
+            raise SystemExit(f"mutation {i} ({name}): {old!r} is no longer in {path}; update MUT")
+        (dst / path).write_text(text.replace(old, new))
+        env = {**os.environ, "PYTHONPATH": str(dst)}
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test],
+                           cwd=dst, env=env, capture_output=True, text=True)
+        caught = r.returncode != 0
+        shutil.rmtree(dst.parent, ignore_errors=True)
+        results.append((name, caught))
+        print(f"{'CAUGHT' if caught else 'MISSED'}  {name}  ({test})", flush=True)
+    print(sum(c for _, c in results), "of", len(results), "caught")
+    return int(not all(c for _, c in results))
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

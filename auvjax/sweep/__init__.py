@@ -48,9 +48,9 @@ batch, and the same holds for a vmapped member against that member trained alone
 amplifies that rounding like a change of seed: compare members only across runs on the same device count.
 
 Memory. Before allocating, the population's replay buffers (buffer_size * (2 obs_dim + act_dim + 2) * 4 bytes per
-member) and the rest of its train state (from `jax.eval_shape` of init) are compared with the memory available
-(host memory on CPU, `memory_stats()['bytes_limit']` less bytes in use per accelerator; `--max-memory-gb`
-overrides it); a population that does not fit is refused with exit 2 and a suggestion.
+member; n-step returns add obs_dim + 1 columns) and the rest of its train state (from `jax.eval_shape` of init) are
+compared with the memory available (host memory on CPU, `memory_stats()['bytes_limit']` less bytes in use per
+accelerator; `--max-memory-gb` overrides it); a population that does not fit is refused with exit 2 and a suggestion.
 
 Evaluation: three disjoint key streams per seed (`auvjax.streams`). Training draws come from the seed's train
 stream. Every member is evaluated on its seed's VALIDATION stream (`evaluation.compare`'s layout: the member's

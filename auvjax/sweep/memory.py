@@ -27,7 +27,8 @@ def member_memory(cfg: TrainConfig) -> dict:
     """Bytes one member holds: replay buffer (the formula) and the rest of the train state (from eval_shape)."""
     state = jax.eval_shape(make_trainer(cfg).init, jax.random.key(0), cfg)
     itemsize = state.buffer.obs.dtype.itemsize
-    buffer = cfg.buffer_size * (2 * obs_dim(cfg.env) + ACT_DIM + 2) * itemsize
+    columns = 2 * obs_dim(cfg.env) + ACT_DIM + 2 + (obs_dim(cfg.env) + 1 if cfg.n_step > 1 else 0)  # n-step columns
+    buffer = cfg.buffer_size * columns * itemsize
     rest = _nbytes(state.replace(buffer=None))
     return {"buffer": buffer, "state": rest, "total": buffer + rest}
 
