@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from auvjax.buffer import Transition
+
 
 @struct.dataclass
 class Window:
@@ -36,8 +38,9 @@ def window_init(n_step: int, n_envs: int, obs_dim: int, act_dim: int, dtype=jnp.
 
 
 def window_push(win: Window, obs, action, reward, next_obs, terminated, ended, valid, gamma):
-    """Add one vector step; return the new window and the n * N candidate n-step transitions as flat arrays
-    (obs, action, ret, next_obs, terminal, discount, step_next_obs) with the mask of those that leave the window now.
+    """Add one vector step; return the new window, the n * N candidate n-step transitions (a flat `Transition`:
+    reward the discounted sum, discount gamma^m, step_next_obs the one-step next observation) and the mask of those
+    that leave the window now.
 
     `terminated`: true termination (no bootstrap); `ended`: the episode ends after this step (terminated or
     truncated); `valid`: the step is stored (a step that is not clears the environment's pending rows)."""
@@ -53,9 +56,9 @@ def window_push(win: Window, obs, action, reward, next_obs, terminated, ended, v
     emit = live_all & ((age == n)[:, None] | ended[None])
     n_envs = reward.shape[0]
     flat = lambda x: x.reshape((n * n_envs,) + x.shape[2:])
-    rows = (flat(obs_all), flat(act_all), flat(ret_all),
-            flat(jnp.broadcast_to(next_obs[None], (n,) + next_obs.shape)),
-            flat(jnp.broadcast_to(terminated.astype(win.ret.dtype)[None], (n, n_envs))),
-            flat(jnp.broadcast_to(powers[:, None], (n, n_envs))), flat(step_next_all))
+    rows = Transition(obs=flat(obs_all), action=flat(act_all), reward=flat(ret_all),
+                      next_obs=flat(jnp.broadcast_to(next_obs[None], (n,) + next_obs.shape)),
+                      terminal=flat(jnp.broadcast_to(terminated.astype(win.ret.dtype)[None], (n, n_envs))),
+                      discount=flat(jnp.broadcast_to(powers[:, None], (n, n_envs))), step_next_obs=flat(step_next_all))
     new = Window(obs_all[:-1], step_next_all[:-1], act_all[:-1], ret_all[:-1], live_all[:-1] & ~ended[None])
     return new, rows, flat(emit)

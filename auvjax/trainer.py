@@ -212,10 +212,10 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         if cfg.n_step == 1:
             buf = buffer_add(ts.buffer, obs, action, reward, next_obs, terminated.astype(obs.dtype), valid)
         else:
-            window, rows, leave = nstep.window_push(window, obs, action, reward, next_obs, terminated,
-                                                    terminated | truncated | done, valid, c.td3.gamma)
-            *rows, discount, step_next_obs = rows
-            buf = buffer_add(ts.buffer, *rows, leave, discount=discount, step_next_obs=step_next_obs)
+            window, t, leave = nstep.window_push(window, obs, action, reward, next_obs, terminated,
+                                                 terminated | truncated | done, valid, c.td3.gamma)
+            buf = buffer_add(ts.buffer, t.obs, t.action, t.reward, t.next_obs, t.terminal, leave,
+                             discount=t.discount, step_next_obs=t.step_next_obs)
         agent, (c_loss, a_loss, q, skipped, a_steps) = jax.lax.cond(ts.step >= warmup, updates, no_updates, ts.agent,
                                                                     buf, k_upd, c.td3)
         if cfg.reset_diverged:  # the stored transition keeps its own next_obs; the next step starts afresh

@@ -18,7 +18,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
 
 from common import command_line, pct, write_json  # noqa: E402
 from smoothness import goal_check  # noqa: E402
@@ -28,7 +27,7 @@ from auvjax.bench import environment  # noqa: E402
 from auvjax.evaluation import eval_sim, learned_rollout, oracle_sim  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
 from auvjax.rollout import make_rollout  # noqa: E402
-from auvjax.stats import paired  # noqa: E402
+from auvjax.stats import paired, summarize  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 
 PROG = "python experiments/fresh_seeds.py"
@@ -54,14 +53,15 @@ def run_row(run: Path, seed: int, runs: dict) -> dict:
     pair = paired(runs, base="L")
     rows = {}
     for name in ROWS:
-        s, div = pair["summaries"][name], np.asarray(runs[name][1], bool)
-        rows[name] = {"diverged_all": int(div.sum()), "mse_median": s["mse_median"], "control_rate": s["control_rate"],
+        s, outcomes = pair["summaries"][name], summarize(*runs[name])["outcomes"]  # outcomes over all scenarios
+        rows[name] = {"outcomes_all": outcomes, "mse_median": s["mse_median"], "control_rate": s["control_rate"],
                       "saturation_fraction": s["saturation_fraction"],
                       "reduction_median": None if name == "L" else pair["vs_base"][name]["reduction_median"]}
     lrl, oracle = rows["LRL"], rows["oracle"]
+    lost = lrl["outcomes_all"]  # as the studies count it: heading lost or diverged
     goal = goal_check({a: lrl["control_rate"][a] / oracle["control_rate"][a] for a in AXES},
                       lrl["saturation_fraction"], {a: lrl["reduction_median"][a] for a in ("x", "y")},
-                      float(np.asarray(runs["LRL"][1], bool).sum()))
+                      float(lost["diverged"] + lost["heading_lost"]))
     return {"run": str(run), "seed": seed, "paired_n": pair["n"], "excluded": pair["excluded"], "rows": rows,
             "goal": goal}
 
@@ -77,11 +77,12 @@ def format_markdown(res: dict) -> str:
     for r in res["runs"]:
         g = r["goal"]
         lines += [f"## `{r['run']}` (seed {r['seed']}; kept {r['paired_n']}, left out {r['excluded']})", "",
-                  "| row | diverged (all scenarios) | median MSE x / y / psi | reduction vs L x / y / psi | control rate "
+                  "| row | heading lost / diverged (all scenarios) | median MSE x / y / psi | reduction vs L x / y / psi | control rate "
                   "x / y / psi | saturation y |", "|---|---|---|---|---|---|"]
         for name, row in r["rows"].items():
             red = "" if row["reduction_median"] is None else " / ".join(pct(row["reduction_median"][a]) for a in AXES)
-            lines.append(f"| {name} | {row['diverged_all']} | "
+            lost = row["outcomes_all"]
+            lines.append(f"| {name} | {lost['heading_lost']} / {lost['diverged']} | "
                          + " / ".join(f"{row['mse_median'][a]:.3g}" for a in AXES) + f" | {red} | "
                          + " / ".join(f"{row['control_rate'][a]:.4g}" for a in AXES)
                          + f" | {row['saturation_fraction']['y']:.3f} |")
@@ -113,7 +114,7 @@ def main(argv=None) -> int:
     """Evaluate every run on its test stream and write the tables."""
     args = parse(sys.argv[1:] if argv is None else argv)
     cli.use_compile_cache(args.compile_cache, PROG)
-    stem = cli.output_file(PROG, "--out", args.out + ".json")
+    path = cli.output_file(PROG, "--out", args.out + ".json")
     rows = []
     for run in map(Path, args.run):
         try:
@@ -122,9 +123,9 @@ def main(argv=None) -> int:
             cli.fail(PROG, f"argument --run: {err}")
         rows.append(run_row(run, seed, runs))
     res = {"command": command_line(), "environment": environment(), "stream": "test", "dob": DOB, "runs": rows}
-    with cli.writing(PROG, "--out", stem):
-        write_json(stem, res)
-        files.write_text(stem.with_suffix(".md"), format_markdown(res))
+    with cli.writing(PROG, "--out", path):
+        write_json(path, res)
+        files.write_text(path.with_suffix(".md"), format_markdown(res))
     print(format_markdown(res))
     return 0
 

@@ -29,7 +29,8 @@ def report(tiny_cfg, tmp_path_factory):
 
 def test_rows_fly_the_runs_own_test_scenarios(report):
     """With nothing diverged, L and LRL over the kept scenarios are eval.json's L and LRL (the train CLI's test
-    stream): catches LRL or L flown on another stream or key, or another run's actor."""
+    stream), and the goal's lost count is LRL's heading-lost plus diverged rollouts: catches LRL or L flown on
+    another stream or key, another run's actor, and heading-lost rollouts left out of the count."""
     folder, res = report
     (r,) = res["runs"]
     ev = files.read_json(folder / "run" / "eval.json")
@@ -39,6 +40,9 @@ def test_rows_fly_the_runs_own_test_scenarios(report):
             assert r["rows"][name]["mse_median"][a] == pytest.approx(ev[name]["mse_median"][a], rel=1e-6)
             assert r["rows"][name]["control_rate"][a] == pytest.approx(ev[name]["control_rate"][a], rel=1e-6)
     assert r["rows"]["LRL"]["reduction_median"] == pytest.approx(ev["paired"]["reduction_median"], rel=1e-6)
+    for name in ("L", "LRL"):
+        assert r["rows"][name]["outcomes_all"] == ev[name]["outcomes"]
+    assert r["goal"]["lost"] == ev["LRL"]["outcomes"]["diverged"] + ev["LRL"]["outcomes"]["heading_lost"]
 
 
 def test_the_baseline_is_the_tuned_dob_and_the_goal_reads_the_oracle(report):

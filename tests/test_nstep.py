@@ -52,15 +52,16 @@ def test_the_window_emits_exactly_the_reference_transitions(n):
     for t in range(steps):
         obs = np.full((envs, 1), float(t))  # the start step
         action = np.arange(envs, dtype=float)[:, None]  # the environment
-        win, (o, a, ret, nxt, term, disc, step_next), leave = window_push(
+        win, rows, leave = window_push(
             win, jnp.asarray(obs, win.obs.dtype), jnp.asarray(action, win.obs.dtype), jnp.asarray(rewards[t]),
             jnp.full((envs, 1), float(t), win.obs.dtype), jnp.asarray(terminated[t]), jnp.asarray(ended[t]),
             jnp.asarray(valid[t]), gamma)
         for i in np.flatnonzero(np.asarray(leave)):
-            key = (int(o[i, 0]), int(a[i, 0]))
+            key = (int(rows.obs[i, 0]), int(rows.action[i, 0]))
             assert key not in got, f"{key} emitted twice"
-            got[key] = (float(ret[i]), int(nxt[i, 0]), float(disc[i]), float(term[i]))
-            assert int(step_next[i, 0]) == key[0]  # the one-step next observation: next_obs of the start step
+            got[key] = (float(rows.reward[i]), int(rows.next_obs[i, 0]), float(rows.discount[i]),
+                        float(rows.terminal[i]))
+            assert int(rows.step_next_obs[i, 0]) == key[0]  # the one-step next observation: next_obs of the start
     want = _reference(rewards, ended, valid, terminated, n, gamma)
     assert got.keys() == want.keys()
     for k in want:

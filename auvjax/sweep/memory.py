@@ -10,9 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import cli, sharding
-from auvjax.env import obs_dim
 from auvjax.sweep.members import Member, programs
-from auvjax.trainer import ACT_DIM, TrainConfig, make_trainer
+from auvjax.trainer import TrainConfig, make_trainer
 
 
 def _nbytes(shape) -> int:
@@ -24,11 +23,9 @@ def _nbytes(shape) -> int:
 
 
 def member_memory(cfg: TrainConfig) -> dict:
-    """Bytes one member holds: replay buffer (the formula) and the rest of the train state (from eval_shape)."""
+    """Bytes one member holds: its replay buffer's rows and the rest of the train state (both from eval_shape)."""
     state = jax.eval_shape(make_trainer(cfg).init, jax.random.key(0), cfg)
-    itemsize = state.buffer.obs.dtype.itemsize
-    columns = 2 * obs_dim(cfg.env) + ACT_DIM + 2 + (obs_dim(cfg.env) + 1 if cfg.n_step > 1 else 0)  # n-step columns
-    buffer = cfg.buffer_size * columns * itemsize
+    buffer = _nbytes(state.buffer.replace(ptr=None, size=None))  # the rows; the two counters count as state
     rest = _nbytes(state.replace(buffer=None))
     return {"buffer": buffer, "state": rest, "total": buffer + rest}
 
