@@ -451,9 +451,21 @@ def bench_train(args) -> int:
     print(f"wrote {out}")
     if ttq_out is not None:
         with cli.writing(prog, "--ttq-out", ttq_out):
-            files.write_json(ttq_out, time_to_quality_report(q, report["environment"], args.command_line))
-        print(f"wrote {ttq_out}")
+            kept = write_time_to_quality(ttq_out, time_to_quality_report(q, report["environment"], args.command_line))
+        print(f"wrote {ttq_out}" + (" (its `peers` object, experiments/bench_peers.py's part, kept)" if kept else ""))
     return 0
+
+
+def write_time_to_quality(path: Path | str, report: dict) -> bool:
+    """Write the time-to-quality JSON, keeping the `peers` object of the file it replaces (written by
+    experiments/bench_peers.py, which in turn keeps the rest); returns whether there was one to keep. An existing
+    file that does not parse is replaced whole."""
+    try:
+        peers = files.read_json(path).get("peers") if Path(path).exists() else None
+    except (files.FileFormatError, AttributeError):
+        peers = None
+    files.write_json(path, report if peers is None else {**report, "peers": peers})
+    return peers is not None
 
 
 def ttq_rollouts(args) -> tuple[int, int]:
@@ -480,7 +492,8 @@ def run_ttq(args) -> int:
 COLD_WARM = ("cold_s: train_s at the stop (reached_s when the seed reached the criterion, else after the last "
              "chunk) of a fresh process (`python -m auvjax.bench ttq`) whose compilation cache was an empty "
              "temporary folder (every program compiled); warm_s: the same of a second fresh process on that folder, "
-             "filled by the first (the init and chunk programs loaded from it); the rest of the row is the cold run's")
+             "filled by the first (the init and chunk programs loaded from it whole: `warm_compiled_programs`, what that run "
+             "compiled, is empty); the rest of the row is the cold run's")
 
 
 def cold_warm_time_to_quality(flags: list[str], prog: str, run=subprocess.run) -> dict:
@@ -488,7 +501,8 @@ def cold_warm_time_to_quality(flags: list[str], prog: str, run=subprocess.run) -
     cache: first with the cache empty (cold), then with it filled by the first run (warm). The cold run's block is
     returned, each `per_seed` row with `cold_s` (its train_s at the stop: reached_s when reached, else after the
     last chunk), `warm_s` (the same of the warm run, for that seed) and `warm_chunk`, and the block with
-    `warm_compile_s`.
+    `warm_compile_s` and `warm_compiled_programs` (what the warm run compiled: nothing, when the executable cache
+    held both programs).
 
     A fresh process is what measures the cache: within one process JAX's in-memory jit cache would hide it.
     `run` is `subprocess.run` (a test passes its own).
@@ -515,6 +529,7 @@ def cold_warm_time_to_quality(flags: list[str], prog: str, run=subprocess.run) -
     cold.pop("environment", None)
     cold.pop("command", None)
     cold["warm_compile_s"] = warm["compile_s"]
+    cold["warm_compiled_programs"] = warm["compiled_programs"]
     cold["cold_warm"] = COLD_WARM
     return cold
 
@@ -558,7 +573,7 @@ def time_to_quality(cfg, seeds: list[int], n_validation: int, n_test: int) -> di
     from auvjax.evaluation import comparison, eval_sim, learned_rollout
     from auvjax.rollout import make_rollout
     from auvjax.streams import stream_key
-    from auvjax.trainer import make_trainer
+    from auvjax.trainer import compile_trainer, make_trainer
 
     sim = eval_sim(cfg.env, cfg.eval_horizon)
     programs = {stream: (make_rollout(sim, n), learned_rollout(cfg.env, cfg.td3, sim, n))
@@ -566,8 +581,7 @@ def time_to_quality(cfg, seeds: list[int], n_validation: int, n_test: int) -> di
     trainer = make_trainer(cfg)
     start = time.perf_counter()
     key = stream_key(seeds[0], "train")
-    init = jax.jit(trainer.init).lower(key, cfg).compile()
-    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(jax.eval_shape(trainer.init, key, cfg), cfg).compile()
+    init, chunk, compiled = compile_trainer(trainer, key, cfg)
     compile_s = time.perf_counter() - start
 
     def seed_run(seed: int) -> dict:
@@ -608,6 +622,7 @@ def time_to_quality(cfg, seeds: list[int], n_validation: int, n_test: int) -> di
     block = {"seeds": list(seeds), "stop_stream": "validation", "report_stream": "test", "criterion": CRITERION,
              "paper_reduction": PAPER_REDUCTION, "eval_rollouts": {"validation": n_validation, "test": n_test},
              "eval_horizon_s": cfg.eval_horizon, "steady_t0_s": cfg.env.sim.steady_t0, "compile_s": compile_s,
+             "compiled_programs": compiled,
              "clock": "train_s: wall seconds of init and chunks plus the one-off compile of both (measured once, "
                       "charged to every seed); evaluation timed apart (eval_s) and excluded",
              "per_seed": per_seed,

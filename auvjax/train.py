@@ -21,7 +21,7 @@ from auvjax.rollout import format_control, format_table
 from auvjax.scenarios import SCENARIOS
 from auvjax.streams import stream_key
 from auvjax.rollout import validate as validate_sim
-from auvjax.trainer import TrainConfig, make_trainer
+from auvjax.trainer import TrainConfig, compile_trainer, make_trainer
 from auvjax.trainer import validate as validate_train
 
 # Presets: field name -> value, applied on top of TrainConfig() (names are unique across the nested config).
@@ -201,7 +201,8 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
               file=sys.stderr)
         trainer = make_trainer(cfg)
         t_start = time.perf_counter()
-        state = jax.jit(trainer.init)(stream_key(seed, "train"), cfg)
+        init, chunk, _ = compile_trainer(trainer, stream_key(seed, "train"), cfg)
+        state = init(stream_key(seed, "train"), cfg)
         if resume:
             save_buffer = checkpoint.load_run(out)["save_buffer"]
             state = checkpoint.restore(out, state)
@@ -214,7 +215,6 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
                 (out / name).unlink(missing_ok=True)
         done = int(state.step) // cfg.chunk_steps
         _truncate_log(out / METRICS, done)
-        chunk = jax.jit(trainer.chunk, donate_argnums=0)
         bar = Progress(cfg.num_chunks, done, progress)
         warned = False
         saver = checkpoint.BackgroundSaver()

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from auvjax import env as envlib
-from auvjax import nstep
+from auvjax import nstep, programs
 from auvjax.buffer import ReplayBuffer, buffer_add, buffer_init, buffer_sample
 from auvjax.config import field
 from auvjax.td3 import TD3Config, TD3State, explore, td3_init, td3_update
@@ -251,6 +251,21 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         return jax.lax.scan(lambda s, _: chunk(s, c), ts, None, length=cfg.num_chunks)
 
     return Trainer(init, chunk, train)
+
+
+def compile_trainer(trainer: Trainer, key, cfg: TrainConfig):
+    """`trainer`'s init and chunk (its state donated) as compiled programs for `cfg`, loaded whole from the
+    executable cache when there (`auvjax.programs`), else compiled side by side and stored; also the names of the
+    programs that were compiled (empty on a full hit). On a hit the chunk's state shape is read off the loaded
+    init, so nothing is traced."""
+    init_program = programs.Program(trainer.init, (key, cfg))
+    init = programs.load("trainer-init", init_program)
+    state = init.out_info if init is not None else jax.eval_shape(trainer.init, key, cfg)
+    todo = {"trainer-chunk": programs.Program(trainer.chunk, (state, cfg), (0,))}
+    if init is None:
+        todo["trainer-init"] = init_program
+    got, compiled = programs.compile_programs(todo)
+    return got.get("trainer-init", init), got["trainer-chunk"], compiled
 
 
 def make_train(cfg: TrainConfig):

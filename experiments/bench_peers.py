@@ -94,7 +94,7 @@ from auvjax.rollout import make_rollout
 from auvjax.stats import paired
 from auvjax.streams import stream_key
 from auvjax.train import percent, preset_config
-from auvjax.trainer import ACT_DIM, TrainConfig, make_trainer
+from auvjax.trainer import ACT_DIM, TrainConfig, compile_trainer, make_trainer
 
 PROG = "python experiments/bench_peers.py"
 LIBRARIES = ("auvjax", "sbx")
@@ -386,15 +386,14 @@ class Evaluator:
 
 
 class AuvjaxRun:
-    """auvjax's own trainer (`make_trainer`), one chunk at a time; init and chunk are compiled when it is built."""
+    """auvjax's own trainer (`make_trainer`), one chunk at a time; init and chunk are compiled when it is built, as
+    the train CLI compiles them (`compile_trainer`: side by side, and from the executable cache when it is on)."""
 
     def __init__(self, cfg: TrainConfig, seed: int, **_):
         self.cfg, self.key = cfg, stream_key(seed, "train")
         trainer = make_trainer(cfg)
         t = time.perf_counter()
-        self._init = jax.jit(trainer.init).lower(self.key, cfg).compile()
-        self._chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(
-            jax.eval_shape(trainer.init, self.key, cfg), cfg).compile()
+        self._init, self._chunk, _ = compile_trainer(trainer, self.key, cfg)
         self.compile_s = time.perf_counter() - t
         self.state, self.sums = None, {"diverged": 0.0, "updates": 0.0, "skipped_updates": 0.0}
 

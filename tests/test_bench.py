@@ -9,7 +9,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from auvjax import bench, cli, config
+from auvjax import bench, cli, config, files
 from auvjax.evaluation import compare
 from auvjax.metrics import AXES
 from auvjax.streams import stream_key
@@ -115,6 +115,9 @@ def test_train_quick_writes_report(tmp_path):
     for row in standalone["per_seed"]:  # cold and warm time to quality, each from a fresh process
         assert row["cold_s"] == row["train_s"] > 0 and row["warm_s"] > 0 and row["warm_chunk"] == row["chunk"]
     assert standalone["warm_compile_s"] > 0 and "warm_s" in standalone["cold_warm"]
+    # the cold run compiled both programs, the warm one loaded both whole from the executable cache
+    assert sorted(standalone["compiled_programs"]) == ["trainer-chunk", "trainer-init"]
+    assert standalone["warm_compiled_programs"] == []
     assert standalone["stop_stream"] == "validation" and "--ttq-out" in standalone["command"]
     assert all(f"seed {seed}:" in proc.stdout for seed in bench.TTQ_SEEDS) and "median" in proc.stdout
 
@@ -234,3 +237,17 @@ def test_seeds_flag():
     bench.add_train_arguments(parser)
     assert parser.parse_args([]).seeds == [100, 101, 102]
     assert parser.parse_args(["--seeds", "5, 6,7"]).seeds == [5, 6, 7]
+
+
+def test_ttq_json_keeps_the_peer_benchmarks_part(tmp_path):
+    """Rewriting the time-to-quality JSON keeps the `peers` object bench_peers.py wrote into it, replaces the rest,
+    and writes no `peers` where there was none or the old file does not parse (catches `bench train` dropping
+    the peer figures, and keeping its own stale rows)."""
+    path = tmp_path / "ttq.json"
+    assert bench.write_time_to_quality(path, {"per_seed": [1]}) is False and "peers" not in _strict(path.read_text())
+    files.write_json(path, {"per_seed": [0], "stale": True, "peers": {"sbx": {"per_seed": [{"seed": 500}]}}})
+    assert bench.write_time_to_quality(path, {"per_seed": [2]}) is True
+    assert _strict(path.read_text()) == {"per_seed": [2], "peers": {"sbx": {"per_seed": [{"seed": 500}]}}}
+    path.write_text("{not json")
+    assert bench.write_time_to_quality(path, {"per_seed": [3]}) is False
+    assert _strict(path.read_text()) == {"per_seed": [3]}

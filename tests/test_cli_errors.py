@@ -352,7 +352,8 @@ def test_cold_warm_time_to_quality_runs_two_fresh_processes_on_one_cache():
         base = {"cold": 10.0, "warm": 2.0}[mode]
         rows = [{"seed": s, "reached_s": None if s == 102 else base + s - 100, "chunk": 3,
                  "train_s": 3 * base if s == 102 else base + s - 100} for s in (100, 101, 102)]
-        files.write_json(out, {"per_seed": rows, "compile_s": base, "environment": {}, "command": "x"})
+        files.write_json(out, {"per_seed": rows, "compile_s": base, "compiled_programs": [mode],
+                               "environment": {}, "command": "x"})
         return subprocess.CompletedProcess(cmd, 0)
 
     block = bench.cold_warm_time_to_quality(["--seeds", "100,101,102", "--quick"], "prog", run=fake_run)
@@ -367,6 +368,7 @@ def test_cold_warm_time_to_quality_runs_two_fresh_processes_on_one_cache():
     # never reached: reached_s stays None, cold_s and warm_s are the training time after the last chunk
     assert rows[102]["reached_s"] is None and (rows[102]["cold_s"], rows[102]["warm_s"]) == (30.0, 6.0)
     assert block["compile_s"] == 10.0 and block["warm_compile_s"] == 2.0 and "environment" not in block
+    assert block["compiled_programs"] == ["cold"] and block["warm_compiled_programs"] == ["warm"]
     axes = {"x": 0.5, "y": 0.5, "psi": 0.5}
     line = bench.format_seed({**rows[100], "vector_steps": 1, "test_reduction": axes, "test_reduction_median": axes,
                               "test_outcomes": {c: {"diverged": 0, "heading_lost": 0} for c in ("L", "LRL")}}, 8)

@@ -1,0 +1,172 @@
+"""Compiled programs kept whole between processes: the executable cache.
+
+JAX's persistent compilation cache (`cli.use_compile_cache`) skips XLA's compile, but a new process still traces
+and lowers every program to find its entry: about 3 s for the `paper` trainer's init and chunk on a 2-core CPU.
+This cache stores the compiled executable itself (`jax.experimental.serialize_executable`), keyed on what shapes
+the program without tracing it: a name, the arguments' tree structure (which holds every static config field) and
+abstract values, the donated arguments, the digest of this package's source files, the JAX and jaxlib versions,
+the backend and its first device, XLA_FLAGS and the JAX options that change a lowering. A hit loads the executable
+in about a second; a miss traces, lowers and compiles (the misses side by side in threads) and stores the result
+atomically. It lives in `executables/` inside the compilation cache folder and is on exactly when that cache is.
+
+A program may only depend on its arguments and this package's code (as the trainer's init and chunk do); it runs
+on the first device. Entries are Python pickles, like JAX's cache written by this user for this user; an entry
+that does not load (truncated, another build) is compiled again and replaced, with a note on stderr.
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import pickle
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import jax
+import jaxlib
+
+from auvjax import files
+
+FOLDER = "executables"
+# JAX options that change how a program lowers (or what it computes) without showing in its arguments
+LOWERING_OPTIONS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
+                    "jax_default_matmul_precision", "jax_numpy_rank_promotion")
+
+
+class Program(NamedTuple):
+    """A function, its (concrete or abstract) arguments and the positions it donates."""
+    fn: Callable
+    args: tuple
+    donate_argnums: tuple[int, ...] = ()
+
+
+def cache_folder() -> Path | None:
+    """The executable cache's folder: `executables/` in JAX's compilation cache folder, None when that is off."""
+    folder = jax.config.jax_compilation_cache_dir
+    if not jax.config.jax_enable_compilation_cache or not folder:
+        return None
+    return Path(folder) / FOLDER
+
+
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+    """SHA-256 of every Python file of the auvjax package (path and bytes): any code change misses the cache."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _abstract(leaf) -> str:
+    if isinstance(leaf, jax.ShapeDtypeStruct):
+        return f"{'~' if leaf.weak_type else ''}{leaf.dtype}{list(leaf.shape)}"
+    return str(jax.typeof(leaf))
+
+
+def program_key(name: str, program: Program) -> str:
+    """The cache key of `program` under `name` (hex SHA-256; see the module docstring for what goes in)."""
+    leaves, tree = jax.tree.flatten(program.args)
+    device = jax.devices()[0]
+    parts = [name, repr(tree), ",".join(map(_abstract, leaves)), repr(tuple(program.donate_argnums)),
+             source_digest(), jax.__version__, jaxlib.__version__,
+             device.platform, device.device_kind, device.client.platform_version, str(len(jax.devices())),
+             os.environ.get("XLA_FLAGS", "")] + [repr(getattr(jax.config, o, None)) for o in LOWERING_OPTIONS]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
+def entry_path(name: str, program: Program) -> Path | None:
+    """Where `program`'s entry lives (None with the cache off)."""
+    folder = cache_folder()
+    return None if folder is None else folder / f"{name}-{program_key(name, program)}.pkl"
+
+
+def load(name: str, program: Program):
+    """`program` loaded from the executable cache as a `jax.stages.Compiled`, or None (a miss, or the cache off)."""
+    return _load(entry_path(name, program))
+
+
+def _load(path: Path | None):
+    from jax.experimental import serialize_executable
+
+    if path is None:
+        return None
+    try:
+        blob, in_tree, out_tree = pickle.loads(path.read_bytes())
+        return serialize_executable.deserialize_and_load(blob, in_tree, out_tree,
+                                                         execution_devices=jax.devices()[:1])
+    except FileNotFoundError:
+        return None
+    except Exception as err:  # noqa: BLE001 - any unreadable entry is only a miss
+        print(f"auvjax: note: executable cache entry {path.name} did not load ({type(err).__name__}); "
+              "compiling again", file=sys.stderr)
+        return None
+
+
+def _store(path: Path, compiled) -> None:
+    from jax.experimental import serialize_executable
+
+    try:
+        blob, in_tree, out_tree = serialize_executable.serialize(compiled)
+        files.write_bytes(files.ensure_dir(path.parent) / path.name, pickle.dumps((blob, in_tree, out_tree)))
+    except (OSError, files.OutputError, ValueError) as err:  # a full disk or a program that cannot serialize
+        print(f"auvjax: note: executable cache entry {path.name} not written ({err})", file=sys.stderr)
+
+
+_served = threading.local()  # per compiling thread: did JAX's persistent cache serve the last compile?
+
+
+def _note_cache_hit(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _served.hit = True
+
+
+jax.monitoring.register_event_listener(_note_cache_hit)
+
+
+def _compile(lowered) -> tuple:
+    """(the compiled program, whether JAX's persistent cache served it rather than XLA compiling it)."""
+    _served.hit = False
+    compiled = lowered.compile()
+    return compiled, _served.hit
+
+
+def _named(fn: Callable, name: str) -> Callable:
+    """`fn` under another name: jit names its module after the function, and JAX's cache key hashes the module."""
+    def program(*args):
+        return fn(*args)
+
+    program.__name__ = program.__qualname__ = name
+    return program
+
+
+def compile_programs(programs: dict[str, Program]) -> tuple[dict, list[str]]:
+    """Each program as a `jax.stages.Compiled`, loaded from the executable cache or compiled (and stored there);
+    also the names that were compiled. The misses are traced and lowered in turn, then compiled in threads side
+    by side (XLA releases the interpreter while it compiles). With the cache off every program is compiled.
+
+    An executable that JAX's persistent cache loaded does not serialize whole on XLA:CPU (a later process would
+    fail with "Function ... not found"), so only executables XLA compiled here are stored. To keep JAX's cache
+    from serving them, each program's module is named after its entry's path (`<name>_<hash of the path>`, and
+    the path holds the key), so JAX holds one only after this cache stored it; if the entry is gone since, JAX's
+    copy is used, nothing is stored, and a note says so."""
+    paths = {n: entry_path(n, p) for n, p in programs.items()}
+    out = {n: _load(paths[n]) for n in programs}
+    missed = [n for n in programs if out[n] is None]
+    salt = {n: hashlib.sha256(f"{paths[n]}".encode()).hexdigest()[:16] for n in missed}
+    lowered = {n: jax.jit(_named(programs[n].fn, f"{n.replace('-', '_')}_{salt[n]}"),
+                          donate_argnums=programs[n].donate_argnums).lower(*programs[n].args) for n in missed}
+    with ThreadPoolExecutor(max(1, min(len(missed), os.cpu_count() or 1))) as pool:
+        for n, (compiled, served) in zip(missed, pool.map(lambda name: _compile(lowered[name]), missed)):
+            out[n] = compiled
+            if paths[n] is None:
+                continue
+            if served:
+                print(f"auvjax: note: {n} came from JAX's compilation cache, which cannot be kept whole; delete "
+                      f"{paths[n].parent.parent} to compile it once more and keep it", file=sys.stderr)
+            else:
+                _store(paths[n], compiled)
+    return out, missed

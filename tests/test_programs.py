@@ -1,0 +1,125 @@
+"""The executable cache (auvjax/programs.py): a hit loads the program whole, traces nothing and computes what the
+compiled program computes; the key tells apart what changes a program and only that; a bad entry is a miss."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from auvjax import programs
+from auvjax.trainer import Trainer, compile_trainer, make_trainer
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    """A private executable cache folder (JAX's own cache is left as it is)."""
+    folder = tmp_path / "executables"
+    monkeypatch.setattr(programs, "cache_folder", lambda: folder)
+    return folder
+
+
+def _counting(trainer: Trainer, counts: dict) -> Trainer:
+    """The trainer with init and chunk counting the times they are traced (a jitted function runs its Python once
+    per trace)."""
+    def counted(name, fn):
+        def wrapped(*args):
+            counts[name] += 1
+            return fn(*args)
+        return wrapped
+
+    return trainer._replace(init=counted("init", trainer.init), chunk=counted("chunk", trainer.chunk))
+
+
+def test_trainer_hit_traces_nothing_and_matches(cache, tiny_cfg):
+    """The second compile_trainer of one config loads both programs and traces neither, and the loaded chunk gives
+    the compiled one's state and metrics bit for bit (catches a hit path that traces init for the state shape, a
+    chunk keyed on shapes that differ between the two paths so it always misses, and entries swapped between
+    init and chunk)."""
+    key = jax.random.key(3)
+    counts = {"init": 0, "chunk": 0}
+    init, chunk, compiled = compile_trainer(_counting(make_trainer(tiny_cfg), counts), key, tiny_cfg)
+    assert sorted(compiled) == ["trainer-chunk", "trainer-init"] and counts["init"] >= 1 and counts["chunk"] == 1
+    assert len(list(cache.glob("trainer-*.pkl"))) == 2
+    first = chunk(init(key, tiny_cfg), tiny_cfg)
+
+    counts = {"init": 0, "chunk": 0}
+    init2, chunk2, compiled2 = compile_trainer(_counting(make_trainer(tiny_cfg), counts), key, tiny_cfg)
+    assert compiled2 == [] and counts == {"init": 0, "chunk": 0}
+    second = chunk2(init2(key, tiny_cfg), tiny_cfg)
+    assert jax.tree.structure(first) == jax.tree.structure(second)
+    for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(second)):
+        np.testing.assert_array_equal(_raw(a), _raw(b))
+
+
+def _raw(x) -> np.ndarray:
+    """An array's values (a PRNG key's data)."""
+    return np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+
+
+def test_key_follows_what_shapes_the_program(tiny_cfg, monkeypatch):
+    """A static field, the donated arguments, the package's source and XLA_FLAGS change the key; a traced value
+    does not (catches a key without the config's static fields, which would load another config's program, and a
+    key on traced values, which would compile every sweep member again)."""
+    trainer = make_trainer(tiny_cfg)
+    key = jax.random.key(0)
+    base = programs.program_key("p", programs.Program(trainer.init, (key, tiny_cfg)))
+    same = tiny_cfg.replace(td3=tiny_cfg.td3.replace(actor_lr=tiny_cfg.td3.actor_lr * 2))
+    assert programs.program_key("p", programs.Program(trainer.init, (key, same))) == base
+    assert programs.program_key("q", programs.Program(trainer.init, (key, tiny_cfg))) != base
+    other = tiny_cfg.replace(num_envs=tiny_cfg.num_envs * 2)
+    assert programs.program_key("p", programs.Program(trainer.init, (key, other))) != base
+    assert programs.program_key("p", programs.Program(trainer.init, (key, tiny_cfg), (0,))) != base
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=true")
+    assert programs.program_key("p", programs.Program(trainer.init, (key, tiny_cfg))) != base
+    monkeypatch.undo()
+    monkeypatch.setattr(programs, "source_digest", lambda: "edited")
+    assert programs.program_key("p", programs.Program(trainer.init, (key, tiny_cfg))) != base
+
+
+def _double(x):
+    return 2.0 * x
+
+
+def test_bad_entry_is_compiled_again(cache, capsys):
+    """A truncated entry is a miss with a note on stderr; it is compiled again and replaced, and then loads
+    (catches a bad entry that raises from deep inside pickle, and one that is never replaced)."""
+    program = programs.Program(_double, (jnp.arange(3.0),))
+    got, compiled = programs.compile_programs({"double": program})
+    path = programs.entry_path("double", program)
+    assert compiled == ["double"] and path.exists()
+    path.write_bytes(path.read_bytes()[:100])
+    got, compiled = programs.compile_programs({"double": program})
+    assert compiled == ["double"] and "did not load" in capsys.readouterr().err
+    loaded = programs.load("double", program)
+    assert loaded is not None
+    np.testing.assert_array_equal(np.asarray(loaded(jnp.arange(3.0))), [0.0, 2.0, 4.0])
+
+
+def test_off_with_the_compilation_cache(tmp_path):
+    """With JAX's compilation cache off there is no executable cache, and with it on the folder is inside JAX's
+    (catches an executable cache that ignores `--compile-cache off`)."""
+    before = jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+        jax.config.update("jax_enable_compilation_cache", True)
+        assert programs.cache_folder() == tmp_path / programs.FOLDER
+        jax.config.update("jax_enable_compilation_cache", False)
+        assert programs.cache_folder() is None
+        program = programs.Program(_double, (jnp.arange(2.0),))
+        got, compiled = programs.compile_programs({"double": program})
+        assert compiled == ["double"] and programs.load("double", program) is None
+        np.testing.assert_array_equal(np.asarray(got["double"](jnp.arange(2.0))), [0.0, 2.0])
+        assert not (tmp_path / programs.FOLDER).exists()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", before[0])
+        jax.config.update("jax_compilation_cache_dir", before[1])
+
+
+def test_a_program_jax_served_is_not_stored(cache, monkeypatch, capsys):
+    """An executable JAX's persistent cache loaded is used but never stored (on XLA:CPU it serializes without its
+    kernels, and the next process would fail with "Function ... not found"); catches storing it."""
+    monkeypatch.setattr(programs, "_compile", lambda lowered: (lowered.compile(), True))
+    program = programs.Program(_double, (jnp.arange(4.0),))
+    got, compiled = programs.compile_programs({"double": program})
+    assert compiled == ["double"] and not programs.entry_path("double", program).exists()
+    assert "JAX's compilation cache" in capsys.readouterr().err
+    np.testing.assert_array_equal(np.asarray(got["double"](jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
