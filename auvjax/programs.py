@@ -7,7 +7,8 @@ the program without tracing it: a name, the arguments' tree structure (which hol
 abstract values, the donated arguments, the digest of this package's source files, the JAX and jaxlib versions,
 the backend and its first device, XLA_FLAGS and the JAX options that change a lowering. A hit loads the executable
 in about a second; a miss traces, lowers and compiles (the misses side by side in threads) and stores the result
-atomically. It lives in `executables/` inside the compilation cache folder and is on exactly when that cache is.
+atomically, removing that program's entries from other source code. It lives in `executables/` inside the
+compilation cache folder and is on exactly when that cache is.
 
 A program may only depend on its arguments and this package's code (as the trainer's init and chunk do); it runs
 on the first device. Entries are Python pickles, like JAX's cache written by this user for this user; an entry
@@ -19,6 +20,7 @@ import functools
 import hashlib
 import os
 import pickle
+import secrets
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -31,6 +33,7 @@ import jaxlib
 from auvjax import files
 
 FOLDER = "executables"
+SOURCE_PREFIX = 12  # an entry's file name carries this much of the source digest, so older code's entries are known
 # JAX options that change how a program lowers (or what it computes) without showing in its arguments
 LOWERING_OPTIONS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
                     "jax_default_matmul_precision", "jax_numpy_rank_promotion")
@@ -81,7 +84,9 @@ def program_key(name: str, program: Program) -> str:
 def entry_path(name: str, program: Program) -> Path | None:
     """Where `program`'s entry lives (None with the cache off)."""
     folder = cache_folder()
-    return None if folder is None else folder / f"{name}-{program_key(name, program)}.pkl"
+    if folder is None:
+        return None
+    return folder / f"{name}-{source_digest()[:SOURCE_PREFIX]}-{program_key(name, program)}.pkl"
 
 
 def load(name: str, program: Program):
@@ -114,6 +119,17 @@ def _store(path: Path, compiled) -> None:
         files.write_bytes(files.ensure_dir(path.parent) / path.name, pickle.dumps((blob, in_tree, out_tree)))
     except (OSError, files.OutputError, ValueError) as err:  # a full disk or a program that cannot serialize
         print(f"auvjax: note: executable cache entry {path.name} not written ({err})", file=sys.stderr)
+        return
+    _prune(path)
+
+
+def _prune(path: Path) -> None:
+    """Remove the entries of `path`'s program stored by other source code (they can never load again)."""
+    name, source = path.name.rsplit("-", 2)[:2]
+    for other in path.parent.glob(f"{name}-*.pkl"):
+        parts = other.name.rsplit("-", 2)
+        if len(parts) == 3 and parts[0] == name and parts[1] != source:
+            other.unlink(missing_ok=True)
 
 
 _served = threading.local()  # per compiling thread: did JAX's persistent cache serve the last compile?
@@ -151,22 +167,28 @@ def compile_programs(programs: dict[str, Program]) -> tuple[dict, list[str]]:
     An executable that JAX's persistent cache loaded does not serialize whole on XLA:CPU (a later process would
     fail with "Function ... not found"), so only executables XLA compiled here are stored. To keep JAX's cache
     from serving them, each program's module is named after its entry's path (`<name>_<hash of the path>`, and
-    the path holds the key), so JAX holds one only after this cache stored it; if the entry is gone since, JAX's
-    copy is used, nothing is stored, and a note says so."""
+    the path holds the key), so JAX holds one only after this cache stored it. Where JAX still serves it (the
+    entry was removed or broken since), it is compiled once more under a name of its own and stored."""
     paths = {n: entry_path(n, p) for n, p in programs.items()}
     out = {n: _load(paths[n]) for n in programs}
     missed = [n for n in programs if out[n] is None]
-    salt = {n: hashlib.sha256(f"{paths[n]}".encode()).hexdigest()[:16] for n in missed}
-    lowered = {n: jax.jit(_named(programs[n].fn, f"{n.replace('-', '_')}_{salt[n]}"),
-                          donate_argnums=programs[n].donate_argnums).lower(*programs[n].args) for n in missed}
+
+    def lower(n: str, salt: str):
+        fn = _named(programs[n].fn, f"{n.replace('-', '_')}_{salt}")
+        return jax.jit(fn, donate_argnums=programs[n].donate_argnums).lower(*programs[n].args)
+
+    lowered = {n: lower(n, hashlib.sha256(str(paths[n]).encode()).hexdigest()[:16]) for n in missed}
     with ThreadPoolExecutor(max(1, min(len(missed), os.cpu_count() or 1))) as pool:
-        for n, (compiled, served) in zip(missed, pool.map(lambda name: _compile(lowered[name]), missed)):
-            out[n] = compiled
-            if paths[n] is None:
-                continue
+        results = dict(zip(missed, pool.map(lambda n: _compile(lowered[n]), missed)))
+    for n in missed:
+        compiled, served = results[n]
+        if paths[n] is not None and served:
+            compiled, served = _compile(lower(n, secrets.token_hex(8)))
+        out[n] = compiled
+        if paths[n] is not None:
             if served:
-                print(f"auvjax: note: {n} came from JAX's compilation cache, which cannot be kept whole; delete "
-                      f"{paths[n].parent.parent} to compile it once more and keep it", file=sys.stderr)
+                print(f"auvjax: note: {n} came from JAX's compilation cache, which cannot be kept whole: not "
+                      "stored", file=sys.stderr)
             else:
                 _store(paths[n], compiled)
     return out, missed

@@ -114,12 +114,47 @@ def test_off_with_the_compilation_cache(tmp_path):
         jax.config.update("jax_compilation_cache_dir", before[1])
 
 
-def test_a_program_jax_served_is_not_stored(cache, monkeypatch, capsys):
-    """An executable JAX's persistent cache loaded is used but never stored (on XLA:CPU it serializes without its
-    kernels, and the next process would fail with "Function ... not found"); catches storing it."""
-    monkeypatch.setattr(programs, "_compile", lambda lowered: (lowered.compile(), True))
+def test_a_program_jax_served_is_compiled_again_and_never_stored(cache, monkeypatch, capsys):
+    """An executable JAX's persistent cache loaded is never stored (on XLA:CPU it serializes without its kernels,
+    and the next process would fail with "Function ... not found"): the program is compiled once more under a new
+    name and that one is stored; if JAX served even that, it is used and not stored (catches storing a served
+    executable, and a cache left without an entry for good once JAX holds the program)."""
+    calls = []
+
+    def served_first(lowered):
+        calls.append(lowered)
+        return lowered.compile(), len(calls) == 1
+
+    monkeypatch.setattr(programs, "_compile", served_first)
     program = programs.Program(_double, (jnp.arange(4.0),))
     got, compiled = programs.compile_programs({"double": program})
-    assert compiled == ["double"] and not programs.entry_path("double", program).exists()
-    assert "JAX's compilation cache" in capsys.readouterr().err
+    assert compiled == ["double"] and len(calls) == 2 and programs.entry_path("double", program).exists()
+    assert calls[0].as_text() != calls[1].as_text()  # the second module under its own name
     np.testing.assert_array_equal(np.asarray(got["double"](jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
+
+    programs.entry_path("double", program).unlink()
+    monkeypatch.setattr(programs, "_compile", lambda lowered: (lowered.compile(), True))
+    got, compiled = programs.compile_programs({"double": program})
+    assert compiled == ["double"] and not programs.entry_path("double", program).exists()
+    assert "not stored" in capsys.readouterr().err
+    np.testing.assert_array_equal(np.asarray(got["double"](jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
+
+
+def _triple(x):
+    return 3.0 * x
+
+
+def test_entries_of_older_code_are_removed(cache, monkeypatch):
+    """Storing a program removes its entries from other source code and keeps its other entries and other
+    programs' (catches a cache that grows by one entry per code edit, and a prune that removes live entries)."""
+    program, wider = programs.Program(_double, (jnp.arange(3.0),)), programs.Program(_double, (jnp.arange(5.0),))
+    other = programs.Program(_triple, (jnp.arange(3.0),))
+    monkeypatch.setattr(programs, "source_digest", lambda: "a" * 64)
+    programs.compile_programs({"double": program, "triple": other})
+    old = programs.entry_path("double", program)
+    monkeypatch.setattr(programs, "source_digest", lambda: "b" * 64)
+    programs.compile_programs({"double": program})
+    programs.compile_programs({"double": wider})
+    kept = {p.name for p in cache.iterdir()}
+    assert old.name not in kept and programs.entry_path("double", program).name in kept
+    assert programs.entry_path("double", wider).name in kept and len(kept) == 3  # and the old triple, untouched
