@@ -16,6 +16,11 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1]
 # (file, original text, mutated text, the mistake, the test that must fail)
 MUT = [
+    ('auvjax/threefry.py',
+     '    mlir.register_lowering(primitive, rule, platform="cpu")\n',
+     '',
+     'the unrolled threefry never registered',
+     'tests/test_threefry.py::test_same_bits_as_the_rolled_loop'),
     ('auvjax/programs.py',
      '        return\n    _prune(path)\n',
      '        return\n',
