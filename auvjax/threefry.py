@@ -1,23 +1,26 @@
-"""JAX's threefry hash lowered unrolled on the CPU as well: the same random bits, fewer and faster kernels.
+"""JAX's threefry hash lowered unrolled on the CPU, on request: the same random bits in fewer, faster kernels.
 
 On XLA:CPU JAX lowers each threefry2x32 call (every `jax.random` draw, split and fold_in) as a while loop of five
 iterations, to save compile time; on GPU and TPU it emits the 20 rounds inline. The trainer's chunk draws
 dozens of times per vector step (exploration, target smoothing, the CAPS perturbation, buffer indices, resets),
-and the unrolled form lets XLA fuse each draw into fewer kernels (702 -> 472 in the `paper` chunk) and run the
-chunk faster (`experiments/bench_threefry.py` measures both side by side). The hash is the same function, so
-every draw, and every result, is bit for bit what the rolled loop gives (`tests/test_threefry.py` checks the
-Random123 known answer and a training chunk against the rolled loop's, in a fresh process).
+and the unrolled form lets XLA fuse each draw with its neighbours (702 -> 472 kernels in the `paper` chunk) and
+run the chunk faster (`experiments/bench_threefry.py` measures both side by side). The hash is the same function,
+so every random bit is what the rolled loop gives (`tests/test_threefry.py`: the Random123 known answer, and
+draws against the rolled loop's in a fresh process). The float work around the draws is fused differently,
+though, so results move at float rounding: 1.1e-5 relative in a 16-rollout batch's MSE at XLA's default
+optimisation level, and the 2-device split of `bench sim` drifted 5e-4 from one device at level 0. That is a
+change of every reported figure's last digits, so it is not the default.
 
 `use_unrolled_threefry()` registers JAX's own unrolled lowering rule for the CPU platform; importing auvjax calls
-it (unless $AUVJAX_THREEFRY is `rolled`), so it holds in every program compiled in this process, the caller's own
-included. It reaches into `jax._src`: where a JAX version no longer has the rule, it leaves JAX's lowering as it
-is and returns False.
+it when $AUVJAX_THREEFRY is `unrolled`, so it then holds in every program compiled in the process, the caller's
+own included. It reaches into `jax._src`: where a JAX version no longer has the rule, it leaves JAX's lowering
+as it is and returns False.
 """
 from __future__ import annotations
 
 import os
 
-ENV = "AUVJAX_THREEFRY"  # `rolled` keeps JAX's own CPU lowering (for the benchmark); anything else: unrolled
+ENV = "AUVJAX_THREEFRY"  # `unrolled`: the unrolled lowering; anything else (the default): JAX's own
 
 
 def use_unrolled_threefry() -> bool:
@@ -34,4 +37,4 @@ def use_unrolled_threefry() -> bool:
     return True
 
 
-UNROLLED = os.environ.get(ENV, "").strip().lower() != "rolled" and use_unrolled_threefry()
+UNROLLED = os.environ.get(ENV, "").strip().lower() == "unrolled" and use_unrolled_threefry()

@@ -1,5 +1,6 @@
-"""The unrolled threefry lowering on the CPU (auvjax/threefry.py): registered when auvjax is imported, the same
-hash (the Random123 known answer) and the same bits as JAX's own rolled loop, draw for draw."""
+"""The unrolled threefry lowering on the CPU (auvjax/threefry.py): off by default, registered by `import auvjax`
+when $AUVJAX_THREEFRY asks, the same hash (the Random123 known answer) and the same bits as JAX's own rolled loop,
+draw for draw."""
 import json
 import os
 import subprocess
@@ -16,12 +17,14 @@ from auvjax import threefry
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_registered_and_no_loop_left():
-    """Importing auvjax registers the rule under the pinned JAX, and a draw's module then has no while loop
-    (catches the registration dropped from the package's import, or a JAX version where it silently fails)."""
-    assert auvjax.threefry is threefry and threefry.UNROLLED
+def test_off_by_default():
+    """Without $AUVJAX_THREEFRY the lowering is JAX's own: a draw's module keeps its while loop (catches the unrolled
+    rule turned on by default, which moves every reported figure at float rounding)."""
+    assert auvjax.threefry is threefry
     text = jax.jit(lambda k: jax.random.normal(k, (5,))).lower(jax.random.key(0)).as_text()
-    assert "while" not in text  # the rolled lowering is a stablehlo.while of five iterations
+    assert threefry.UNROLLED == ("while" not in text)
+    if os.environ.get(threefry.ENV, "").strip().lower() != "unrolled":
+        assert not threefry.UNROLLED and "while" in text
 
 
 def test_random123_known_answer():
@@ -44,9 +47,9 @@ print(json.dumps({"draws": [np.asarray(x).astype(np.float64).ravel().tolist() fo
 
 
 def test_same_bits_as_the_rolled_loop():
-    """Normal, uniform, split, fold_in and vmapped randint draws equal, bit for bit, those of a fresh process that
-    keeps JAX's rolled loop ($AUVJAX_THREEFRY=rolled), and `import auvjax` alone is what unrolls it (catches a
-    lowering that changes any random stream, and the registration dropped from the package's import)."""
+    """Normal, uniform, split, fold_in and vmapped randint draws of a fresh process with $AUVJAX_THREEFRY=unrolled
+    equal, bit for bit, those of one with JAX's rolled loop, and `import auvjax` is what unrolls them (catches a
+    lowering that changes any random stream, and the registration never made)."""
     runs = {}
     for mode in ("rolled", "unrolled"):
         env = {**os.environ, threefry.ENV: mode, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -54,7 +57,7 @@ def test_same_bits_as_the_rolled_loop():
         assert proc.returncode == 0, proc.stderr
         runs[mode] = json.loads(proc.stdout)
     assert runs["rolled"]["draws"] == runs["unrolled"]["draws"]
-    # `import auvjax` alone registers the unrolled rule; $AUVJAX_THREEFRY=rolled keeps JAX's loop
+    # `import auvjax` registers the unrolled rule when asked; otherwise JAX's loop stays
     assert runs["rolled"]["loop"] and not runs["unrolled"]["loop"]
     here = jax.jit(lambda k: jax.random.normal(k, (4, 3)))(jax.random.key(7))
     np.testing.assert_array_equal(np.asarray(here, np.float64).ravel(), runs["rolled"]["draws"][0])
