@@ -492,8 +492,8 @@ def run_ttq(args) -> int:
 COLD_WARM = ("cold_s: train_s at the stop (reached_s when the seed reached the criterion, else after the last "
              "chunk) of a fresh process (`python -m auvjax.bench ttq`) whose compilation cache was an empty "
              "temporary folder (every program compiled); warm_s: the same of a second fresh process on that folder, "
-             "filled by the first (the init and chunk programs loaded from it whole: `warm_compiled_programs`, what that run "
-             "compiled, is empty); the rest of the row is the cold run's")
+             "filled by the first (the init and chunk programs loaded from it whole: `warm_compiled_programs`, what "
+             "that run compiled, is empty); the rest of the row is the cold run's")
 
 
 def cold_warm_time_to_quality(flags: list[str], prog: str, run=subprocess.run) -> dict:

@@ -52,7 +52,8 @@ def test_same_bits_as_the_rolled_loop():
     lowering that changes any random stream, and the registration never made)."""
     runs = {}
     for mode in ("rolled", "unrolled"):
-        env = {**os.environ, threefry.ENV: mode, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        path = str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")
+        env = {**os.environ, threefry.ENV: mode, "PYTHONPATH": path}
         proc = subprocess.run([sys.executable, "-c", DRAWS], env=env, capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr
         runs[mode] = json.loads(proc.stdout)
