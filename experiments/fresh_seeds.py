@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 
-from common import command_line, pct, write_json  # noqa: E402
+from common import check_runs, command_line, pct, write_json  # noqa: E402
 from smoothness import goal_check  # noqa: E402
 
 from auvjax import checkpoint, cli, files  # noqa: E402
@@ -104,9 +104,7 @@ def parse(argv) -> argparse.Namespace:
                    help="output stem: STEM.md and STEM.json [experiments/results/fresh_seeds]")
     cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
-    for run in args.run:
-        if not (Path(run) / checkpoint.CHECKPOINT).exists():
-            p.error(f"argument --run: no {checkpoint.CHECKPOINT} in {run}")
+    check_runs(p, args.run)
     return args
 
 
