@@ -49,6 +49,12 @@ class TD3Config:
                             choices=("near-zero", "default"))
     caps_sigma: float = field(0.05, "CAPS spatial perturbation std, in (normalised) observation units", low=0.0,
                               high=1e3)
+    lr_schedule: str = field("constant", "both learning rates over the training budget: constant (TD3 as "
+                             "published), or decayed from their values at the start to lr_final times them at the "
+                             "end, linearly or along a half cosine", static=True,
+                             choices=("constant", "linear", "cosine"))
+    lr_final: float = field(0.0, "the learning rates at the end of the budget, as a fraction of their values at the "
+                            "start (with a decaying lr_schedule)", low=0.0, high=1.0)
 
 
 @struct.dataclass
@@ -129,6 +135,25 @@ def soft_update(target, online, xi):
     return jax.tree.map(lambda t, o: xi * o + (1.0 - xi) * t, target, online)
 
 
+def lr_factor(config: TD3Config, progress) -> jax.Array:
+    """The schedule's multiplier of both learning rates at `progress` (the fraction of the training budget done,
+    0 to 1): 1 at the start, `lr_final` at the end; exactly 1 throughout for the constant schedule."""
+    p = jnp.clip(jnp.asarray(progress, jnp.float32), 0.0, 1.0)
+    if config.lr_schedule == "linear":
+        shape = 1.0 - p
+    elif config.lr_schedule == "cosine":
+        shape = 0.5 * (1.0 + jnp.cos(jnp.pi * p))
+    else:
+        return jnp.ones((), jnp.float32)
+    return config.lr_final + (1.0 - config.lr_final) * shape
+
+
+def scaled(updates, factor):
+    """An optimiser's updates times `factor`: Adam's step is linear in its learning rate, so this is the step at
+    `factor` times the rate, with the moment estimates unchanged."""
+    return jax.tree.map(lambda u: (factor * u).astype(u.dtype), updates)
+
+
 def clip_grads(grads, max_norm):
     """Scale grads by min(1, max_norm / global_norm); max_norm <= 0 leaves them untouched (traceable)."""
     norm = optax.tree.norm(grads)
@@ -170,7 +195,8 @@ def q1_apply(config: TD3Config, critic_params, obs, action) -> jax.Array:
     return QNetwork(config.critic_hidden, config.critic_layer_norm).apply(q1_params, obs, action)
 
 
-def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Config) -> tuple[TD3State, dict]:
+def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Config,
+               progress=0.0) -> tuple[TD3State, dict]:
     """One TD3 step: a twin-critic update, then every `policy_delay`-th step the actor and all target updates.
 
     Critic target y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', smoothed a') (gamma^m for an m-step batch:
@@ -180,6 +206,9 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     just-updated critic, and the target actor and target twin critic are soft-updated; otherwise actor params,
     actor optimiser state and targets are returned unchanged bit for bit. With `target_update` critic-every-step the
     target critic is soft-updated after every critic step instead (the target actor still moves with the actor).
+
+    Both steps are taken at the learning rates times `lr_factor(config, progress)` (`progress`: the fraction of
+    the training budget done; the constant schedule ignores it).
 
     A critic or actor step whose loss or gradient is not finite is skipped (`keep_if`): its parameters and
     optimiser state stay as they were, so one NaN batch cannot poison the networks.
@@ -192,6 +221,8 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     results, but vmap then turns the cond into a select that runs both branches.
     """
     critic = _critic(config)
+    decay = config.lr_schedule != "constant"  # static: the constant schedule's program has no multiply at all
+    factor = lr_factor(config, progress)
     next_action = smoothed_target_action(key, config, state.target_actor_params, batch.next_obs)
     tq1, tq2 = critic.apply(state.target_critic_params, batch.next_obs, next_action)
     discount = config.gamma if batch.discount is None else batch.discount
@@ -205,6 +236,7 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     critic_ok = all_finite(critic_loss, grads)
     grads = clip_grads(grads, config.max_grad_norm)
     updates, critic_opt_state = _adam(config.critic_lr).update(grads, state.critic_opt_state, state.critic_params)
+    updates = scaled(updates, factor) if decay else updates
     critic_params, critic_opt_state = keep_if(critic_ok, (optax.apply_updates(state.critic_params, updates),
                                                           critic_opt_state),
                                               (state.critic_params, state.critic_opt_state))
@@ -235,6 +267,7 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
         actor_ok = all_finite(actor_loss, a_grads)
         a_grads = clip_grads(a_grads, config.max_grad_norm)
         a_updates, actor_opt_state = _adam(config.actor_lr).update(a_grads, state.actor_opt_state, state.actor_params)
+        a_updates = scaled(a_updates, factor) if decay else a_updates
         actor_params, actor_opt_state = keep_if(actor_ok, (optax.apply_updates(state.actor_params, a_updates),
                                                            actor_opt_state),
                                                 (state.actor_params, state.actor_opt_state))

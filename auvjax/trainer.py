@@ -173,11 +173,11 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
 
         return jax.lax.cond(jnp.any(mask), fresh, lambda: (obs, env_state))
 
-    def updates(agent: TD3State, buf: ReplayBuffer, key, c: TD3Config):
+    def updates(agent: TD3State, buf: ReplayBuffer, key, c: TD3Config, progress):
         def one(carry, k):
             agent = carry
             k_sample, k_update = jax.random.split(k)
-            agent, m = td3_update(agent, buffer_sample(buf, k_sample, c.batch_size), k_update, c)
+            agent, m = td3_update(agent, buffer_sample(buf, k_sample, c.batch_size), k_update, c, progress)
             return agent, m
 
         agent, m = jax.lax.scan(one, agent, jax.random.split(key, n_upd))
@@ -185,7 +185,7 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         sums = [jnp.sum(m[k]).astype(jnp.float32) for k in ("critic_loss", "actor_loss", "q_mean", "skipped")]
         return agent, (*sums, actor_steps)
 
-    def no_updates(agent, buf, key, c):
+    def no_updates(agent, buf, key, c, progress):
         z = jnp.zeros((), jnp.float32)
         return agent, (z, z, z, z, z)
 
@@ -216,8 +216,9 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
                                                  terminated | truncated | done, valid, c.td3.gamma)
             buf = buffer_add(ts.buffer, t.obs, t.action, t.reward, t.next_obs, t.terminal, leave,
                              discount=t.discount, step_next_obs=t.step_next_obs)
+        progress = ts.step.astype(jnp.float32) / cfg.total_steps  # of the budget, for the learning-rate schedule
         agent, (c_loss, a_loss, q, skipped, a_steps) = jax.lax.cond(ts.step >= warmup, updates, no_updates, ts.agent,
-                                                                    buf, k_upd, c.td3)
+                                                                    buf, k_upd, c.td3, progress)
         if cfg.reset_diverged:  # the stored transition keeps its own next_obs; the next step starts afresh
             next_obs, env_state = reset_where(env_state.loop.diverged, next_obs, env_state,
                                               jax.random.fold_in(k_reset, 1), c.env)

@@ -1,6 +1,6 @@
 """Final quality: candidate changes to the `paper` preset, each trained for the full budget, read on validation.
 
-    python experiments/final_quality.py [--study sbx|authority] [--seeds S,S,...] [--candidates NAME,...]
+    python experiments/final_quality.py [--study sbx|authority|schedule] [--seeds S,S,...] [--candidates NAME,...]
                                         [--out DIR]
 
 Two studies, each a list of candidates paired against its first (`base`):
@@ -22,6 +22,10 @@ Two studies, each a list of candidates paired against its first (`base`):
   learned at all, the actor's learning rate 1e-3, 3e-4 and 1e-4 (not the paper's 5e-3; 1e-3 also with 1,200 N), 128x128
   networks, and twice the budget.
   Out: experiments/results/final_quality/authority.
+- `schedule` (issue 15's final quality: auvjax ends 1.5-1.7x above sbx in x and y MSE per scenario): today's preset
+  (the actor at 3e-4) with both learning rates decayed over the budget (`lr_schedule`), linearly or along a half
+  cosine to 0, and linearly to a tenth; chosen by issue 12's goal as `authority` is, so smoothness is not traded.
+  Out: experiments/results/final_quality/schedule.
 
 Each candidate is trained by `python -m auvjax.sweep`: one static point, its seeds as the population, into
 OUT/<name>/. A folder whose sweep has the same resolved config (its config.json) and seeds is read, not retrained,
@@ -112,6 +116,12 @@ STUDIES = {
         "networks-128": {"actor_hidden": (128, 128), "critic_hidden": (128, 128)},
         "episodes-200": {"episodes": 200},
     }, (880, 881, 882), "experiments/results/final_quality/authority", choose_by_goal=True),
+    "schedule": Study("both learning rates decayed over the budget", {}, {
+        "base": {},
+        "lr-linear": {"lr_schedule": "linear"},
+        "lr-cosine": {"lr_schedule": "cosine"},
+        "lr-linear-0.1": {"lr_schedule": "linear", "lr_final": 0.1},
+    }, (890, 891, 892), "experiments/results/final_quality/schedule", choose_by_goal=True),
 }
 
 
@@ -239,7 +249,8 @@ def parse(argv) -> argparse.Namespace:
     p = cli.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--study", choices=sorted(STUDIES), default="sbx", help="which study [sbx]")
     p.add_argument("--seeds", type=_seed_list, default=None, metavar="S,S,...",
-                   help="development seeds (never the headline's) [sbx: 860-863; authority: 880-882]")
+                   help="development seeds (never the headline's) [sbx: 860-863; authority: 880-882; schedule: "
+                        "890-892]")
     p.add_argument("--candidates", default=None, metavar="NAME,...",
                    help="candidates to train or read, 'base' always among them [all of the study's: "
                         + "; ".join(f"{k}: {','.join(v.candidates)}" for k, v in STUDIES.items()) + "]")

@@ -14,6 +14,7 @@ from auvjax.td3 import (
     TD3State,
     clip_grads,
     explore,
+    lr_factor,
     policy_apply,
     smoothed_target_action,
     soft_update,
@@ -378,3 +379,42 @@ def test_non_finite_updates_never_reach_the_parameters():
     assert all(np.all(np.isfinite(x)) for x in _np((new.target_actor_params, new.target_critic_params)))
     _, m = update(st, _batch(3), jax.random.key(1), cfg)
     assert float(m["skipped"]) == 0.0
+
+
+def test_lr_factor_schedules():
+    """1 at the start, lr_final at the end, the linear and cosine shapes between; the constant schedule is 1.
+
+    Catches a schedule run backwards (0 -> lr_final at the start), lr_final ignored, or linear and cosine swapped."""
+    factor = jax.jit(lr_factor)
+    for f in (0.0, 0.1):
+        lin, cos = SMALL.replace(lr_schedule="linear", lr_final=f), SMALL.replace(lr_schedule="cosine", lr_final=f)
+        for p, want_lin, want_cos in ((0.0, 1.0, 1.0), (0.25, 0.75, (1 + np.cos(np.pi / 4)) / 2), (0.5, 0.5, 0.5),
+                                      (1.0, 0.0, 0.0), (1.5, 0.0, 0.0)):
+            np.testing.assert_allclose(float(factor(lin, p)), f + (1 - f) * want_lin, rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(float(factor(cos, p)), f + (1 - f) * want_cos, rtol=1e-6, atol=1e-7)
+    assert float(factor(SMALL, 0.9)) == 1.0 and SMALL.lr_schedule == "constant"
+
+
+def test_lr_schedule_scales_both_steps_exactly():
+    """A decaying schedule moves the critic and the actor by lr_factor times the constant schedule's step, the Adam
+    moments untouched; at the end with lr_final 0 neither moves; at the start it is the constant step bit for bit.
+    (The actor is checked with the critic's rate at 0, so its gradient does not depend on the critic's step.)
+
+    Catches the factor applied to one network only, to the gradients (Adam would normalise it away) instead of the
+    step, or to the optimiser state."""
+    batch, key = _batch(4), jax.random.key(5)
+    for net, cfg in (("critic", SMALL.replace(policy_delay=1000)), ("actor", SMALL.replace(policy_delay=1,
+                                                                                          critic_lr=0.0))):
+        st = init(jax.random.key(0), cfg, OBS, ACT)
+        lin = cfg.replace(lr_schedule="linear")
+        const, _ = update(st, batch, key, cfg)
+        assert _differs_everywhere(getattr(const, f"{net}_params"), getattr(st, f"{net}_params"))
+        start, _ = update(st, batch, key, lin, 0.0)
+        assert _same(start, const)
+        for progress in (0.75, 1.0):
+            new, _ = update(st, batch, key, lin, progress)
+            assert _same(getattr(new, f"{net}_opt_state"), getattr(const, f"{net}_opt_state"))
+            for p0, p1, p in zip(_np(getattr(st, f"{net}_params")), _np(getattr(const, f"{net}_params")),
+                                 _np(getattr(new, f"{net}_params"))):
+                np.testing.assert_allclose(p - p0, (1.0 - progress) * (p1 - p0), rtol=1e-4, atol=1e-8)
+        assert _same(new.critic_params, st.critic_params) and _same(new.actor_params, st.actor_params)

@@ -274,3 +274,30 @@ def test_L_and_LRL_are_evaluated_on_the_same_scenarios(tiny_cfg, jitted):
     for a in ("x", "y", "psi"):
         assert result["LRL"]["mse"][a] == pytest.approx(result["L"]["mse"][a], rel=1e-6)
         assert abs(result["paired"]["reduction_median"][a]) < 1e-6
+
+
+def test_learning_rate_schedule_reaches_the_trainer(tiny_cfg, jitted):
+    """The trainer feeds the budget's progress to the schedule: linear to lr_final 1 is the constant schedule (to
+    rounding: two XLA programs), and linear to 0 takes much smaller actor steps than the constant schedule in the
+    last chunk.
+
+    Catches the progress never passed (a schedule stuck at its start), passed backwards, or not normalised by the
+    budget (a schedule that ends at its first chunk)."""
+    init, chunk, _ = jitted
+    linear = tiny_cfg.replace(td3=tiny_cfg.td3.replace(lr_schedule="linear"))
+    linear_chunk = jax.jit(make_trainer(linear).chunk)
+
+    def last_chunk_actor_step(step, cfg):
+        state = init(jax.random.key(4), cfg)
+        for _ in range(cfg.num_chunks - 1):
+            state, _ = step(state, cfg)
+        before = _leaves(state.agent.actor_params)
+        state, _ = step(state, cfg)
+        return state, max(np.abs(a - b).max() for a, b in zip(_leaves(state.agent.actor_params), before))
+
+    const_state, const_step = last_chunk_actor_step(chunk, tiny_cfg)
+    flat_state, _ = last_chunk_actor_step(linear_chunk, linear.replace(td3=linear.td3.replace(lr_final=1.0)))
+    for x, y in zip(_leaves(const_state), _leaves(flat_state)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+    _, decayed_step = last_chunk_actor_step(linear_chunk, linear)
+    assert 0 < decayed_step < 0.5 * const_step
