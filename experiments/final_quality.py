@@ -1,6 +1,6 @@
 """Final quality: candidate changes to the `paper` preset, each trained for the full budget, read on validation.
 
-    python experiments/final_quality.py [--study sbx|authority|schedule] [--seeds S,S,...] [--candidates NAME,...]
+    python experiments/final_quality.py [--study sbx|authority|schedule|caps] [--seeds S,S,...] [--candidates NAME,...]
                                         [--out DIR]
 
 Two studies, each a list of candidates paired against its first (`base`):
@@ -26,6 +26,10 @@ Two studies, each a list of candidates paired against its first (`base`):
   (the actor at 3e-4) with both learning rates decayed over the budget (`lr_schedule`), linearly or along a half
   cosine to 0, and linearly to a tenth; chosen by issue 12's goal as `authority` is, so smoothness is not traded.
   Out: experiments/results/final_quality/schedule.
+- `caps` (issue 15's final quality): the CAPS terms were chosen with the actor at 5e-3, and their price is x and y
+  tracking (the `sbx` study); with today's slower actor, do they still buy the smoothness? Today's preset with
+  both CAPS weights at 0, and also with 1,200 N in sway (CAPS off saturated sway 11% of the time at 800 N).
+  Chosen by issue 12's goal. Out: experiments/results/final_quality/caps.
 
 Each candidate is trained by `python -m auvjax.sweep`: one static point, its seeds as the population, into
 OUT/<name>/. A folder whose sweep has the same resolved config (its config.json) and seeds is read, not retrained,
@@ -122,6 +126,11 @@ STUDIES = {
         "lr-cosine": {"lr_schedule": "cosine"},
         "lr-linear-0.1": {"lr_schedule": "linear", "lr_final": 0.1},
     }, (890, 891, 892), "experiments/results/final_quality/schedule", choose_by_goal=True),
+    "caps": Study("the CAPS terms under the slower actor", {}, {
+        "base": {},
+        "caps-off": {"caps_temporal": 0.0, "caps_spatial": 0.0},
+        "caps-off-scale-y-1200": {"caps_temporal": 0.0, "caps_spatial": 0.0, "action_scale": NEW_SCALE},
+    }, (890, 891, 892), "experiments/results/final_quality/caps", choose_by_goal=True),
 }
 
 
@@ -249,8 +258,8 @@ def parse(argv) -> argparse.Namespace:
     p = cli.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--study", choices=sorted(STUDIES), default="sbx", help="which study [sbx]")
     p.add_argument("--seeds", type=_seed_list, default=None, metavar="S,S,...",
-                   help="development seeds (never the headline's) [sbx: 860-863; authority: 880-882; schedule: "
-                        "890-892]")
+                   help="development seeds (never the headline's) [sbx: 860-863; authority: 880-882; schedule and "
+                        "caps: 890-892]")
     p.add_argument("--candidates", default=None, metavar="NAME,...",
                    help="candidates to train or read, 'base' always among them [all of the study's: "
                         + "; ".join(f"{k}: {','.join(v.candidates)}" for k, v in STUDIES.items()) + "]")
