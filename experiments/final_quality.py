@@ -3,7 +3,7 @@
     python experiments/final_quality.py [--study sbx|authority|schedule|caps] [--seeds S,S,...] [--candidates NAME,...]
                                         [--out DIR]
 
-Two studies, each a list of candidates paired against its first (`base`):
+Four studies, each a list of candidates paired against its first (`base`):
 - `sbx` (issue 15): `experiments/bench_peers.py` found sbx's TD3 ending 2-4x lower in per-scenario MSE than
   auvjax's after the same budget, and lists the differences between the two setups; each candidate is the preset as
   it was when the study ran (the actor on Q1, the action scale 300 / 800 / 40, the actor's learning rate 5e-3) with
