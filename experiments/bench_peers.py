@@ -21,10 +21,12 @@ validation stream (`streams.stream_key(seed, "validation")`) with the clock paus
 wall time (compile included, evaluation excluded) at the first chunk where `bench.beats_paper` holds there, and
 the seed's test stream is evaluated once at that chunk (`test_reduction`; after the last chunk when never
 reached, as bench ttq does). Unlike bench ttq, training goes on to the full budget and the final policy is then
-evaluated on the test stream: the paired per-axis median MSE and the steady reductions. The two final policies are
-also compared with each other, paired on the same test scenarios: the per-rollout MSE ratio auvjax/sbx, median
-and quartiles per axis, a scenario that diverged under either left out (and counted). The evaluation programs are
-compiled once, ahead of time, and take the actor parameters as their argument.
+evaluated on the test stream: the paired per-axis median MSE and the steady reductions, and the control effort a
+thruster is asked for (control rate beside the oracle's on the same scenarios, saturation, peak |tau|; issue 12's
+measures), so a lower MSE bought with chatter shows as such. The two final policies are also compared with each
+other, paired on the same test scenarios: the per-rollout MSE ratio auvjax/sbx, median and quartiles per axis, a
+scenario that diverged under either left out (and counted). The evaluation programs are compiled once, ahead of
+time, and take the actor parameters as their argument.
 
 The clock. Before every (library, seed) training JAX's in-memory caches are cleared (`jax.clear_caches`) and by
 default the persistent compilation cache is off (`--compile-cache off`), so each seed compiles everything it runs,
@@ -87,7 +89,7 @@ import numpy as np
 from auvjax import bench, cli, files
 from auvjax import env as envlib
 from auvjax.config import config_to_dict
-from auvjax.evaluation import comparison, compensator, eval_sim
+from auvjax.evaluation import comparison, compensator, eval_sim, oracle_sim
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
 from auvjax.rollout import make_rollout
@@ -361,14 +363,15 @@ def example_params(lib: str, cfg: TrainConfig):
 
 
 class Evaluator:
-    """The held-out programs, compiled once ahead of time: L, and LRL of every library with its actor parameters
-    as the argument, on `n_validation` and `n_test` scenarios of a stream."""
+    """The held-out programs, compiled once ahead of time: L, the oracle (the floor of the control rate, test
+    only), and LRL of every library with its actor parameters as the argument, on `n_validation` and `n_test`
+    scenarios of a stream."""
 
     def __init__(self, cfg: TrainConfig, libraries, n_validation: int, n_test: int):
         sim = eval_sim(cfg.env, cfg.eval_horizon)
         key = stream_key(0, "validation")
         self.counts = {"validation": n_validation, "test": n_test}
-        self.programs = {}
+        self.programs = {("test", "oracle"): make_rollout(oracle_sim(sim), n_test).lower(key).compile()}
         for stream, n in self.counts.items():
             self.programs[stream, "L"] = make_rollout(sim, n).lower(key).compile()
             for lib in libraries:
@@ -376,9 +379,9 @@ class Evaluator:
                 run = make_rollout(sim, n, compensator=comp, action_scale=cfg.env.action_scale)
                 self.programs[stream, lib] = run.lower(key, example_params(lib, cfg)).compile()
 
-    def base(self, seed: int, stream: str) -> tuple:
-        """(per_rollout, diverged) of L on the seed's stream, on the host."""
-        return jax.device_get(self.programs[stream, "L"](stream_key(seed, stream))[:2])
+    def base(self, seed: int, stream: str, controller: str = "L") -> tuple:
+        """(per_rollout, diverged) of L (or the oracle, on test) on the seed's stream, on the host."""
+        return jax.device_get(self.programs[stream, controller](stream_key(seed, stream))[:2])
 
     def learned(self, lib: str, seed: int, stream: str, params) -> tuple:
         """(per_rollout, diverged) of LRL with `lib`'s actor `params` on the seed's stream, on the host."""
@@ -472,10 +475,17 @@ RUNS = {"auvjax": AuvjaxRun, "sbx": SbxRun}
 
 # --- one (library, seed): train, validate per chunk, test at the stop and at the end ------------------------------
 
+def control_effort(summary: dict) -> dict:
+    """A controller's control rate, saturation fraction and peak |tau| per axis, means over its non-diverged
+    rollouts (`stats.summarize`)."""
+    return {k: summary[k] for k in ("control_rate", "saturation_fraction", "peak_tau")}
+
+
 def _compact(result: dict) -> dict:
-    """The steady reductions, paired median MSE and outcomes of a `comparison` result."""
+    """The steady reductions, paired median MSE, outcomes and control effort of a `comparison` result."""
     pair = result["paired"]
-    return {"reduction_of_means": pair["steady"]["reduction_of_means"],
+    return {"control": {c: control_effort(result[c]) for c in ("L", "LRL", "oracle") if c in result},
+            "reduction_of_means": pair["steady"]["reduction_of_means"],
             "reduction_median": pair["steady"]["reduction_median"],
             "whole_horizon": {"reduction_of_means": pair["reduction_of_means"],
                               "reduction_median": pair["reduction_median"]},
@@ -518,7 +528,7 @@ def train_seed(lib: str, cfg: TrainConfig, seed: int, evaluator: Evaluator, base
             + (f" (first at chunk {reached['chunk'] + 1})" if reached else ""))
     t = time.perf_counter()
     final_run = evaluator.learned(lib, seed, "test", run.actor_params())
-    final = _compact(comparison(base["test"], final_run))
+    final = _compact(comparison(base["test"], final_run, base["oracle"]))
     eval_s += time.perf_counter() - t
     at = reached["test"] if reached else final
     row = {"seed": seed, "reached_s": reached["reached_s"] if reached else None,
@@ -626,6 +636,10 @@ def _axes(block, fmt=percent) -> str:
     return " / ".join("n/a" if block is None or block[a] is None else fmt(block[a]) for a in AXES)
 
 
+def _num(value) -> str:
+    return f"{value:.3g}"
+
+
 def _sci(value) -> str:
     return f"{value:.2e}"
 
@@ -676,6 +690,22 @@ def markdown(report: dict) -> str:
         med = "not reached" if s["median_reached_s"] is None else f"{s['median_reached_s']:.1f}"
         lines.append(f"| {lib} | {med} | {s['seeds_reached']} of {s['seeds']} | {_axes(s['median_test_reduction'])} | "
                      f"{_axes(s['median_final_test_reduction'])} | {s['median_train_s']:.1f} |")
+    lines += ["", "## Control effort of the final policies (test)", "",
+              "What a thruster is asked for (issue 12's measures): the LRL control rate mean |tau_k - tau_k-1| / T "
+              "and its ratio to the oracle's on the same scenarios (the oracle: the true model with the disturbance "
+              "fed forward, exactly the work the task needs; issue 12 asks for at most 2x), the compensator's "
+              "saturation fraction (|a| > 0.99; at most 0.05) and peak |tau|; means over each controller's "
+              "non-diverged rollouts, per axis x / y / psi.", "",
+              "| library | seed | LRL control rate [N/s, N/s, N m/s] | rate / oracle | saturation | peak abs(tau) "
+              "[N, N, N m] | L's rate | oracle's rate |", "|---|---|---|---|---|---|---|---|"]
+    for lib, block in report["libraries"].items():
+        for r in block["per_seed"]:
+            c = r["final"]["control"]
+            rate, floor = c["LRL"]["control_rate"], c["oracle"]["control_rate"]
+            over = {a: rate[a] / floor[a] if floor[a] else None for a in AXES}
+            lines.append(f"| {lib} | {r['seed']} | {_axes(rate, _num)} | {_axes(over, _num)} | "
+                         f"{_axes(c['LRL']['saturation_fraction'], _num)} | {_axes(c['LRL']['peak_tau'], _num)} | "
+                         f"{_axes(c['L']['control_rate'], _num)} | {_axes(floor, _num)} |")
     pair = report.get("paired_auvjax_vs_sbx")
     if pair:
         lines += ["", "## auvjax against sbx, paired on the same test scenarios", "",
@@ -829,6 +859,7 @@ def main(argv=None) -> int:
     finals: dict[str, list] = {lib: [] for lib in libs}
     for seed in seeds:
         base = {stream: evaluator.base(seed, stream) for stream in ("validation", "test")}
+        base["oracle"] = evaluator.base(seed, "test", "oracle")
         for lib in libs:
             row, final_run = train_seed(lib, cfg, seed, evaluator, base, grad_clip=not args.sbx_no_grad_clip)
             rows[lib].append(row)

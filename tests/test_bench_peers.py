@@ -140,6 +140,26 @@ def _fake_run(mse, diverged):
     return per, np.asarray(diverged)
 
 
+def test_final_control_effort_is_each_controllers_own():
+    """The final test block carries L's, LRL's and the oracle's control rate and saturation, each its own, over its
+    non-diverged rollouts. Catches LRL's effort read off L (or the oracle left out of the comparison), and a
+    diverged rollout's runaway rate entering the mean."""
+    from auvjax.evaluation import comparison
+
+    def run(rate, diverged):
+        per, div = _fake_run(np.ones((3, 4)), np.asarray(diverged))
+        per["control_rate"] = np.asarray([rate] * 3, float)
+        per["saturation_fraction"] = per["control_rate"] / 100.0
+        return per, div
+
+    base, learned, oracle = run([3.0] * 4, [0, 0, 0, 0]), run([2.0, 2.0, 2.0, 1e9], [0, 0, 0, 1]), \
+        run([1.0] * 4, [0, 0, 0, 0])
+    control = bp._compact(comparison(base, learned, oracle))["control"]
+    for name, want in (("L", 3.0), ("LRL", 2.0), ("oracle", 1.0)):
+        assert control[name]["control_rate"] == pytest.approx({"x": want, "y": want, "psi": want})
+        assert control[name]["saturation_fraction"]["y"] == pytest.approx(want / 100.0)
+
+
 def test_pair_libraries_ratio_is_auvjax_over_sbx_and_counts_what_it_leaves_out():
     # catches the ratio inverted (sbx / auvjax gives 2, not 0.5) and the left-out scenarios miscounted
     rng = np.random.default_rng(0)
