@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from auvjax import files
+from auvjax import files, threefry
 from auvjax.config import config_from_dict, config_to_dict
 from auvjax.td3 import policy_apply
 from auvjax.trainer import TrainConfig
@@ -192,7 +192,7 @@ def restore(directory: Path, template_state):
     saved); a checkpoint of another shape, or a corrupt one, is a one-line `FileFormatError`."""
     raw = _matched(directory, template_state)
     restored = serialization.from_state_dict(_unkey(template_state), raw)
-    return jax.tree.map(lambda t, r: jax.random.wrap_key_data(r) if _is_key(t) else jnp.asarray(r), template_state,
+    return jax.tree.map(lambda t, r: threefry.wrap_like(r, t) if _is_key(t) else jnp.asarray(r), template_state,
                         restored)
 
 

@@ -5,8 +5,8 @@ and lowers every program to find its entry: about 3 s for the `paper` trainer's 
 This cache stores the compiled executable itself (`jax.experimental.serialize_executable`), keyed on what shapes
 the program without tracing it: a name, the arguments' tree structure (which holds every static config field) and
 abstract values, the donated arguments, the digest of this package's source files, the JAX and jaxlib versions,
-the backend and its first device, XLA_FLAGS, the JAX options that change a lowering, and the threefry lowering
-(`auvjax.threefry`). A hit loads the executable in about a second; a miss traces, lowers and compiles (the misses
+the backend and its first device, XLA_FLAGS and the JAX options that change a lowering (the trainer's threefry
+choice is a static config field, so it is in the tree). A hit loads the executable in about a second; a miss traces, lowers and compiles (the misses
 side by side in threads) and stores the result atomically, removing that program's entries from other source
 code. It lives in `executables/` inside the compilation cache folder and is on exactly when that cache is.
 
@@ -30,7 +30,7 @@ from typing import Callable, NamedTuple
 import jax
 import jaxlib
 
-from auvjax import files, threefry
+from auvjax import files
 
 FOLDER = "executables"
 SOURCE_PREFIX = 12  # an entry's file name carries this much of the source digest, so older code's entries are known
@@ -77,7 +77,7 @@ def program_key(name: str, program: Program) -> str:
     parts = [name, repr(tree), ",".join(map(_abstract, leaves)), repr(tuple(program.donate_argnums)),
              source_digest(), jax.__version__, jaxlib.__version__,
              device.platform, device.device_kind, device.client.platform_version, str(len(jax.devices())),
-             os.environ.get("XLA_FLAGS", ""), f"threefry unrolled {threefry.UNROLLED}"] \
+             os.environ.get("XLA_FLAGS", "")] \
         + [repr(getattr(jax.config, o, None)) for o in LOWERING_OPTIONS]
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 

@@ -48,7 +48,7 @@ PRESETS: dict[str, dict] = {
     "paths": {"observation": "relative", "reference": "mix", "random_path": True, "estimate_disturbance": True,
               "dob_bandwidth": (10.0, 10.0, 10.0), "gamma": 0.95, "actor_hidden": (128, 128),
               "critic_hidden": (128, 128), "updates_per_step": 2, "episodes": 100, "num_chunks": 20,
-              "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1},
+              "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1, "threefry": "rolled"},
     # Seconds, for smoke tests.
     "tiny": {"num_envs": 4, "episodes": 2, "horizon": 1.0, "actor_hidden": (16, 16), "critic_hidden": (16, 16),
              "batch_size": 16, "warmup_steps": 5, "num_chunks": 2, "buffer_size": 1000, "eval_rollouts": 4,
@@ -64,7 +64,10 @@ PRESETS: dict[str, dict] = {
 # under 5%), and 3e-4 tracks x and y better.
 PRESETS["paper"] = {**PRESETS["paper-td3"], "batch_size": 128, "xi": 0.02, "actor_q": "min", "actor_lr": 3e-4}
 # The paper preset in the realistic scenario: sensor noise, thrust limits and lag, a current (auvjax/scenarios.py).
-PRESETS["realistic"] = {**PRESETS["paper-td3"], **SCENARIOS["realistic"]}
+PRESETS["realistic"] = {**PRESETS["paper-td3"], **SCENARIOS["realistic"], "threefry": "rolled"}
+# paths and realistic keep JAX's rolled threefry: the unrolled one (auvjax/threefry.py, the default elsewhere, the
+# same bits in the chunks of the other presets) moves their float results at rounding, so their committed runs
+# would no longer regenerate to the digit.
 DEFAULT_PRESET = "paper"
 METRICS = "metrics.jsonl"
 EVAL = "eval.json"

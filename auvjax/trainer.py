@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from auvjax import env as envlib
-from auvjax import nstep, programs
+from auvjax import nstep, programs, threefry
 from auvjax.buffer import ReplayBuffer, buffer_add, buffer_init, buffer_sample
 from auvjax.config import field
 from auvjax.td3 import TD3Config, TD3State, explore, td3_init, td3_update
@@ -43,6 +43,10 @@ class TrainConfig:
     reset_diverged: bool = field(False, "reset a diverged environment at once with a fresh scenario (as SB3-style "
                                  "vector environments do) instead of freezing it until the common reset",
                                  static=True)
+    threefry: str = field("unrolled", "the training stream's threefry hash: unrolled (auvjax/threefry.py: the same "
+                          "random bits as rolled, fewer and faster kernels on the CPU) or rolled (JAX's own loop); "
+                          "float results may move at rounding between the two (the paths and realistic presets "
+                          "keep rolled for that)", static=True, choices=threefry.LOWERINGS)
     buffer_size: int = field(200_000, "replay buffer capacity (transitions)", static=True, low=1, high=10**9)
     num_chunks: int = field(10, "chunks (one jitted scan each) between progress reports and checkpoints; "
                             "must divide the total vector steps", static=True, low=1, high=10**6)
@@ -156,7 +160,7 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     def init(key, c: TrainConfig) -> TrainState:
         # The first vector step resets every environment (each episode starts with a reset), so the environments
         # are only shaped here, as zeros: drawing them would be thrown away, and would double the reset's compile.
-        k_agent, k_env, k_run = jax.random.split(key, 3)
+        k_agent, k_env, k_run = jax.random.split(threefry.with_lowering(key, cfg.threefry), 3)
         shapes = jax.eval_shape(v_reset, jax.random.split(k_env, n_envs), c.env)
         obs, env_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
         buf = buffer_init(cfg.buffer_size, obs_dim, ACT_DIM, obs.dtype, n_step=cfg.n_step > 1)

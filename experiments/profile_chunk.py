@@ -3,9 +3,10 @@
     taskset -c 1 python experiments/profile_chunk.py [--out experiments/results] [--repeats 3] [--seed 0] [--tiny]
                                                      [--no-trace] [--no-prototypes] [--keep-trace DIR] [--rebuild]
 
-The chunk is `auvjax.trainer.make_trainer(cfg).chunk` of `preset_config("paper")` (64 environments, 2 TD3 updates
-per vector step, 64x64 networks, batch 256, CAPS temporal and spatial terms on), timed past the warm-up: every
-program starts from the state after one chunk from `init`. Two independent methods:
+The chunk is `auvjax.trainer.make_trainer(cfg).chunk` of `preset_config("paper")` with JAX's rolled threefry
+(`threefry` rolled; the preset's default is now the unrolled one, `experiments/bench_threefry.py`): 64
+environments, 2 TD3 updates per vector step, 64x64 networks, batch 256, CAPS temporal and spatial terms on, timed
+past the warm-up: every program starts from the state after one chunk from `init`. Two independent methods:
 
 1. Component timing. One jitted `lax.scan` per part, as long as a chunk (cfg.chunk_steps vector steps), with the
    trainer's shapes, dtypes and functions (`env.reset`/`env.step` vmapped over the environments, `buffer_add`,
@@ -1301,7 +1302,9 @@ def main(argv=None) -> int:
     affinity = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     if affinity is not None and len(affinity) > 1:
         print(f"{PROG}: note: not pinned to one core ({affinity}); run it under `taskset -c 1`", file=sys.stderr)
-    cfg = preset_config("tiny" if args.tiny else "paper")
+    # JAX's rolled threefry, the baseline its prototypes compare against (the presets' default since is the
+    # unrolled one, auvjax/threefry.py: prototype 3(a) in another form, measured by experiments/bench_threefry.py)
+    cfg = preset_config("tiny" if args.tiny else "paper").replace(threefry="rolled")
     log = lambda msg: print(msg, flush=True)
     log(f"profile of one `{'tiny' if args.tiny else 'paper'}` chunk on cores {affinity}")
     res = measure(cfg, args.repeats, args.seed, not args.no_trace, keep, not args.no_prototypes, log)
@@ -1310,7 +1313,7 @@ def main(argv=None) -> int:
                                 *(sys.argv[1:] if argv is None else argv)]),
            "environment": environment(load), "affinity": affinity, "repeats": args.repeats,
            "preset_note": "The `tiny` preset: a smoke test, the numbers mean nothing." if args.tiny else
-           "The `paper` preset (`preset_config(\"paper\")`).",
+           "The `paper` preset (`preset_config(\"paper\")`) with JAX's rolled threefry (`threefry` rolled).",
            "config": {"preset": "tiny" if args.tiny else "paper", "num_envs": cfg.num_envs,
                       "updates_per_step": cfg.updates_per_step, "actor_hidden": list(td3.actor_hidden),
                       "critic_hidden": list(td3.critic_hidden), "batch_size": td3.batch_size,

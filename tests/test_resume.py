@@ -242,6 +242,24 @@ def test_a_checkpoint_older_than_an_optional_field_restores(uninterrupted, tmp_p
         checkpoint.restore(d, template)
 
 
+def test_restore_gives_the_key_its_implementation(uninterrupted):
+    """The restored train state's key is of the template's threefry implementation (the unrolled one by default),
+    with the saved data, from a concrete or an abstract template (catches a restore that makes JAX's default keys:
+    the chunk would retrace for them and run the slower rolled loop, silently)."""
+    import jax
+
+    from auvjax.streams import stream_key
+    from auvjax.trainer import TrainConfig, make_trainer
+
+    cfg = checkpoint.load_config(uninterrupted, TrainConfig())
+    init = make_trainer(cfg).init
+    saved = checkpoint.read_state_dict(uninterrupted / checkpoint.CHECKPOINT)["key"]
+    for template in (jax.jit(init)(stream_key(3, "train"), cfg), jax.eval_shape(init, stream_key(3, "train"), cfg)):
+        restored = checkpoint.restore(uninterrupted, template)
+        assert restored.key.dtype == template.key.dtype and "fry_u" in str(template.key.dtype)
+        np.testing.assert_array_equal(np.asarray(jax.random.key_data(restored.key)), np.asarray(saved))
+
+
 def test_evaluate_repeats_eval_json_on_test_and_differs_on_validation(uninterrupted, tmp_path, capsys):
     """`python -m auvjax.evaluate`: on the test stream it reproduces the run's eval.json (fails if it draws another
     seed's or stream's scenarios, or evaluates other parameters than the checkpoint's); on validation the scenarios

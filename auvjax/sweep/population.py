@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import sharding
+from auvjax import sharding, threefry
 from auvjax.evaluation import comparison, eval_sim, learned_rollout
 from auvjax.rollout import make_rollout
 from auvjax.streams import stream_key
@@ -116,7 +116,7 @@ class Program:
         template = self.state_shape.replace(buffer=None)
         mask = self.batched.replace(buffer=None)
         pick = jax.tree.map(lambda x, b: x[i] if b else x, host_state, mask)
-        return jax.tree.map(lambda t, x: jax.random.wrap_key_data(jnp.asarray(x)) if _is_key(t) else jnp.asarray(x),
+        return jax.tree.map(lambda t, x: threefry.wrap_like(jnp.asarray(x), t) if _is_key(t) else jnp.asarray(x),
                             template, pick)
 
 
