@@ -6,9 +6,10 @@ This cache stores the compiled executable itself (`jax.experimental.serialize_ex
 the program without tracing it: a name, the arguments' tree structure (which holds every static config field) and
 abstract values, the donated arguments, the digest of this package's source files, the JAX and jaxlib versions,
 the backend and its first device, XLA_FLAGS and the JAX options that change a lowering (the trainer's threefry
-choice is a static config field, so it is in the tree). A hit loads the executable in about a second; a miss traces, lowers and compiles (the misses
-side by side in threads) and stores the result atomically, removing that program's entries from other source
-code. It lives in `executables/` inside the compilation cache folder and is on exactly when that cache is.
+choice is a static config field, so it is in the tree). A hit loads the executable in about a second; a miss
+traces, lowers and compiles (the misses side by side in threads) and stores the result atomically, removing that
+program's entries from other source code. It lives in `executables/` inside the compilation cache folder and is
+on exactly when that cache is.
 
 A program may only depend on its arguments and this package's code (as the trainer's init and chunk do); it runs
 on the first device. Entries are Python pickles, like JAX's cache written by this user for this user; an entry
