@@ -25,7 +25,6 @@ import numpy as np
 from jax import lax
 from jax.extend import random as jex_random
 
-LOWERINGS = ("unrolled", "rolled")  # TrainConfig.threefry: this module's implementation, or JAX's own
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))  # threefry2x32's rotation schedule, alternating every 4 rounds
 _PARITY = np.uint32(0x1BD11BDA)  # the key schedule's constant (Threefish)
 
@@ -58,8 +57,13 @@ def _counters(shape: tuple[int, ...]):
     return jnp.zeros(shape, jnp.uint32), lax.iota(jnp.uint32, size).reshape(shape)
 
 
+def _hashed_counters(key, shape):
+    """The hash of `shape`'s counters under `key`: the two words split and random_bits are made of."""
+    return hash_2x32(key[0], key[1], *_counters(tuple(shape)))
+
+
 def _split(key, shape):
-    b1, b2 = hash_2x32(key[0], key[1], *_counters(tuple(shape)))
+    b1, b2 = _hashed_counters(key, shape)
     return jnp.stack([b1, b2], axis=b1.ndim)
 
 
@@ -70,7 +74,7 @@ def _fold_in(key, data):
 
 
 def _random_bits(key, bit_width: int, shape):
-    b1, b2 = hash_2x32(key[0], key[1], *_counters(tuple(shape)))
+    b1, b2 = _hashed_counters(key, shape)
     dtype = {8: jnp.uint8, 16: jnp.uint16, 32: jnp.uint32, 64: jnp.uint64}[bit_width]
     if bit_width == 64:
         return (b1.astype(dtype) << dtype(32)) | b2.astype(dtype)
@@ -81,21 +85,22 @@ UNROLLED = jex_random.define_prng_impl(key_shape=(2,), seed=jex_random.threefry_
                                        random_bits=_random_bits, fold_in=_fold_in, name="threefry2x32_unrolled",
                                        tag="fry_u")
 """The unrolled, fenced threefry2x32 as a PRNG implementation (`jax.random.key(seed, impl=UNROLLED)`)."""
+IMPLEMENTATIONS = {"unrolled": UNROLLED, "rolled": "threefry2x32"}  # TrainConfig.threefry -> the keys' implementation
+LOWERINGS = tuple(IMPLEMENTATIONS)
 
 
 def with_lowering(key: jax.Array, lowering: str) -> jax.Array:
     """`key`'s data as a key of the chosen threefry implementation: `UNROLLED`, or JAX's `threefry2x32` (rolled on
     the CPU); the same random bits either way."""
-    if lowering not in LOWERINGS:
+    if lowering not in IMPLEMENTATIONS:
         raise ValueError(f"threefry must be one of {LOWERINGS}, got {lowering!r}")
-    return jax.random.wrap_key_data(jax.random.key_data(key), impl=UNROLLED if lowering == "unrolled"
-                                    else "threefry2x32")
+    return jax.random.wrap_key_data(jax.random.key_data(key), impl=IMPLEMENTATIONS[lowering])
 
 
 def wrap_like(data, template) -> jax.Array:
     """Raw key data (uint32) as keys of `template`'s implementation, `UNROLLED` or JAX's threefry2x32 (`template`: a
     key array or its `jax.eval_shape`): how a saved train state gets its key back."""
-    for impl in (UNROLLED, "threefry2x32"):
+    for impl in IMPLEMENTATIONS.values():
         if jax.eval_shape(lambda: jax.random.key(0, impl=impl)).dtype == template.dtype:
             return jax.random.wrap_key_data(data, impl=impl)
     raise ValueError(f"keys of type {template.dtype} are of neither threefry implementation")

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from auvjax import bench, cli, files, threefry
+from auvjax import bench, cli, files
 
 PROG = "python experiments/bench_threefry.py"
 SEED = 500
