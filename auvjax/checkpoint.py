@@ -22,19 +22,6 @@ RUN = "run.json"
 MAGIC = b"AUVJAX-CHECKPOINT 1\n"  # then the payload's sha256 in hex and a newline, then the msgpack payload
 
 
-def _is_key(x) -> bool:
-    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
-def _unkey(tree):
-    """Typed PRNG keys as their raw uint32 data (abstract `jax.eval_shape` leaves as their abstract data)."""
-    def unkey(x):
-        if not _is_key(x):
-            return x
-        return jax.eval_shape(jax.random.key_data, x) if isinstance(x, jax.ShapeDtypeStruct) else jax.random.key_data(x)
-    return jax.tree.map(unkey, tree)
-
-
 def save(directory: Path, state, cfg, include_buffer: bool = True, seed: int | None = None) -> Path:
     """Write `config.json`, the checksummed train state (buffer contents optional) and, given `seed`, `run.json`.
 
@@ -49,7 +36,7 @@ def save(directory: Path, state, cfg, include_buffer: bool = True, seed: int | N
         files.write_text(config_path, config_text)
     if not include_buffer:
         state = state.replace(buffer=None)
-    state = jax.device_get(_unkey(state))
+    state = jax.device_get(threefry.keys_as_data(state))
     payload = serialization.to_bytes(serialization.to_state_dict(state))
     files.write_bytes(directory / CHECKPOINT, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
     if seed is not None:
@@ -62,7 +49,7 @@ def host_copy(state, include_buffer: bool = True):
     safe to write while the device buffers are donated to the next chunk."""
     if not include_buffer:
         state = state.replace(buffer=None)
-    return jax.tree.map(np.array, jax.device_get(_unkey(state)))
+    return jax.tree.map(np.array, jax.device_get(threefry.keys_as_data(state)))
 
 
 class BackgroundSaver:
@@ -174,7 +161,7 @@ def _matched(directory: Path, template_state) -> dict:
     """The checkpoint's raw state dict, checked leaf by leaf against `template_state` (concrete or abstract)."""
     path = Path(directory) / CHECKPOINT
     raw = read_state_dict(path)
-    template = serialization.to_state_dict(_unkey(template_state))
+    template = serialization.to_state_dict(threefry.keys_as_data(template_state))
     if raw.get("buffer") is None:
         raw["buffer"] = jax.device_get(template["buffer"])
     _check_like(template, raw, str(path))
@@ -191,9 +178,8 @@ def restore(directory: Path, template_state):
     """Load the saved train state into the structure of `template_state` (keeps the template's buffer if none was
     saved); a checkpoint of another shape, or a corrupt one, is a one-line `FileFormatError`."""
     raw = _matched(directory, template_state)
-    restored = serialization.from_state_dict(_unkey(template_state), raw)
-    return jax.tree.map(lambda t, r: threefry.wrap_like(r, t) if _is_key(t) else jnp.asarray(r), template_state,
-                        restored)
+    restored = serialization.from_state_dict(threefry.keys_as_data(template_state), raw)
+    return threefry.data_as_keys(restored, template_state)
 
 
 class Policy(NamedTuple):

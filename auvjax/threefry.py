@@ -35,16 +35,18 @@ def _rotl(v, r: int):
 
 def hash_2x32(k1, k2, x1, x2):
     """threefry2x32 (20 rounds) of the counter words (x1, x2) under the key words (k1, k2), all uint32: the pair of
-    output words, each behind an optimisation barrier."""
-    ks = (k1, k2, k1 ^ k2 ^ _PARITY)
-    x1, x2 = x1 + ks[0], x2 + ks[1]
-    for i in range(5):  # five groups of four rounds, each followed by a key injection
-        for r in _ROTATIONS[i % 2]:
-            x1 = x1 + x2
-            x2 = _rotl(x2, r) ^ x1
-        x1 = x1 + ks[(i + 1) % 3]
-        x2 = x2 + ks[(i + 2) % 3] + np.uint32(i + 1)
-    return lax.optimization_barrier((x1, x2))
+    output words, each behind an optimisation barrier. Its ops are named under `threefry2x32_unrolled` (so a
+    profile can tell the hash from the work around it)."""
+    with jax.named_scope("threefry2x32_unrolled"):
+        ks = (k1, k2, k1 ^ k2 ^ _PARITY)
+        x1, x2 = x1 + ks[0], x2 + ks[1]
+        for i in range(5):  # five groups of four rounds, each followed by a key injection
+            for r in _ROTATIONS[i % 2]:
+                x1 = x1 + x2
+                x2 = _rotl(x2, r) ^ x1
+            x1 = x1 + ks[(i + 1) % 3]
+            x2 = x2 + ks[(i + 2) % 3] + np.uint32(i + 1)
+        return lax.optimization_barrier((x1, x2))
 
 
 def _counters(shape: tuple[int, ...]):
@@ -95,6 +97,27 @@ def with_lowering(key: jax.Array, lowering: str) -> jax.Array:
     if lowering not in IMPLEMENTATIONS:
         raise ValueError(f"threefry must be one of {LOWERINGS}, got {lowering!r}")
     return jax.random.wrap_key_data(jax.random.key_data(key), impl=IMPLEMENTATIONS[lowering])
+
+
+def is_key(x) -> bool:
+    """True for a typed PRNG key array, or its `jax.eval_shape`, of any implementation."""
+    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def keys_as_data(tree):
+    """`tree` with every typed key as its raw uint32 key data (an abstract key as abstract data); other leaves as
+    they are: how a train state is saved, hashed or compared."""
+    def data(x):
+        if not is_key(x):
+            return x
+        return jax.eval_shape(jax.random.key_data, x) if isinstance(x, jax.ShapeDtypeStruct) else jax.random.key_data(x)
+    return jax.tree.map(data, tree)
+
+
+def data_as_keys(tree, template):
+    """`tree` (`keys_as_data` of a state shaped as `template`) as arrays, the leaves where `template` holds keys as
+    keys of the template's implementation (`wrap_like`): how a saved train state comes back."""
+    return jax.tree.map(lambda t, x: wrap_like(jnp.asarray(x), t) if is_key(t) else jnp.asarray(x), template, tree)
 
 
 def wrap_like(data, template) -> jax.Array:

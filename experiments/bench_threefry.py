@@ -70,6 +70,7 @@ def run_alternated(pickles: dict[str, str], rounds: int) -> dict:
     import jax
     from jax.experimental import serialize_executable
 
+    from auvjax import threefry
     from auvjax.streams import stream_key
 
     programs, states = {}, {}
@@ -86,8 +87,7 @@ def run_alternated(pickles: dict[str, str], rounds: int) -> dict:
             states[lowering] = jax.block_until_ready(programs[lowering][1](states[lowering], cfg)[0])
             if r > 0:  # the first chunk holds the warm-up steps without updates
                 ms[lowering].append(1000 * (time.perf_counter() - t) / cfg.chunk_steps)
-    raw = lambda s: [np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
-                     for x in jax.tree.leaves(s)]
+    raw = lambda s: [np.asarray(x) for x in jax.tree.leaves(threefry.keys_as_data(s))]
     same = all(np.array_equal(a, b) for a, b in zip(raw(states["unrolled"]), raw(states["rolled"])))
     ratios = [u / r for u, r in zip(ms["unrolled"], ms["rolled"])]
     return {"ms_per_vector_step": ms, "unrolled_over_rolled_per_round": ratios,

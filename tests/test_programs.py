@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import programs
+from auvjax import programs, threefry
 from auvjax.trainer import Trainer, compile_trainer, make_trainer
 
 
@@ -52,7 +52,7 @@ def test_trainer_hit_traces_nothing_and_matches(cache, tiny_cfg):
 
 def _raw(x) -> np.ndarray:
     """An array's values (a PRNG key's data)."""
-    return np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+    return np.asarray(threefry.keys_as_data(x))
 
 
 def test_key_follows_what_shapes_the_program(tiny_cfg, monkeypatch):

@@ -55,11 +55,13 @@ def test_draws_equal_jax_threefry():
 def test_the_hash_is_unrolled_and_fenced():
     """A draw from an UNROLLED key lowers without a loop and its hash ends in an optimisation barrier; a JAX key's
     keeps the CPU's loop (catches the fence dropped, which lets XLA fuse the float work into the integer hash and
-    move results at rounding, and a key that silently stays JAX's)."""
+    move results at rounding, and a key that silently stays JAX's). The hash's ops carry its name scope, which
+    `experiments/profile_chunk.py` files under RNG by."""
     draw = lambda k: jax.random.normal(k, (5,))
     unrolled = threefry.with_lowering(jax.random.key(1), "unrolled")
     text = jax.jit(draw).lower(unrolled).as_text()
     assert "optimization_barrier" in text and "while" not in text
+    assert "threefry2x32_unrolled" in jax.jit(draw).lower(unrolled).as_text(debug_info=True)
     if jax.devices()[0].platform == "cpu":
         assert "while" in jax.jit(draw).lower(threefry.with_lowering(unrolled, "rolled")).as_text()
     with pytest.raises(ValueError, match="threefry must be one of"):
@@ -78,6 +80,24 @@ def test_wrap_like_follows_the_template():
             np.testing.assert_array_equal(np.asarray(jax.random.key_data(got)), np.asarray(data))
 
 
+def test_key_data_round_trip_keeps_each_implementation():
+    """A tree with keys of both implementations and a plain array goes to key data and back: the same values, the
+    same key types, from a concrete or an abstract template (catches a key left typed in the saved data, or every
+    key coming back as JAX's default one)."""
+    tree = {"fry": threefry.with_lowering(jax.random.key(3), "unrolled"), "jax": jax.random.split(jax.random.key(4)),
+            "x": jnp.arange(3.0)}
+    data = threefry.keys_as_data(tree)
+    assert not any(threefry.is_key(v) for v in jax.tree.leaves(data))
+    np.testing.assert_array_equal(np.asarray(data["jax"]), np.asarray(jax.random.key_data(tree["jax"])))
+    abstract = jax.eval_shape(lambda: tree)
+    assert jax.tree.map(lambda x: x.dtype, threefry.keys_as_data(abstract)) == jax.tree.map(lambda x: x.dtype, data)
+    for template in (tree, abstract):
+        back = threefry.data_as_keys(jax.device_get(data), template)
+        assert jax.tree.map(lambda x: x.dtype, back) == jax.tree.map(lambda x: x.dtype, tree)
+        for a, b in zip(jax.tree.leaves(threefry.keys_as_data(back)), jax.tree.leaves(data)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 SAME_BITS = """
 import dataclasses, json, jax, numpy as np
 from auvjax import threefry
@@ -89,8 +109,7 @@ for lowering in threefry.LOWERINGS:
     cfg = dataclasses.replace(preset_config("tiny"), threefry=lowering)
     trainer = make_trainer(cfg)
     state = jax.jit(trainer.chunk)(jax.jit(trainer.init)(key, cfg), cfg)
-    states[lowering] = [np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
-                                   else x) for x in jax.tree.leaves(state)]
+    states[lowering] = [np.asarray(x) for x in jax.tree.leaves(threefry.keys_as_data(state))]
 print(json.dumps(all(np.array_equal(a, b) for a, b in zip(states["unrolled"], states["rolled"]))))
 """
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import checkpoint
+from auvjax import checkpoint, threefry
 from auvjax.checkpoint import load_policy
 from auvjax.env import observe
 from auvjax.td3 import policy_apply
@@ -24,8 +24,7 @@ def jitted(tiny_cfg):
 
 
 def _leaves(tree):
-    return [np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
-            for x in jax.tree.leaves(tree)]
+    return [np.asarray(x) for x in jax.tree.leaves(threefry.keys_as_data(tree))]
 
 
 def test_same_seed_same_params_different_seed_different(tiny_cfg, jitted):

@@ -6,10 +6,9 @@ chunk come on top.
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from auvjax import cli, sharding
+from auvjax import cli, sharding, threefry
 from auvjax.sweep.members import Member, programs
 from auvjax.trainer import TrainConfig, make_trainer
 
@@ -18,7 +17,7 @@ def _nbytes(shape) -> int:
     total = 0
     for x in jax.tree.leaves(shape):
         size = int(np.prod(x.shape)) if x.shape else 1
-        total += size * (8 if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x.dtype.itemsize)
+        total += size * (8 if threefry.is_key(x) else x.dtype.itemsize)
     return total
 
 

@@ -40,10 +40,6 @@ def unstack_config(stacked: TrainConfig, i: int) -> TrainConfig:
     return jax.tree.map(lambda x: _python_scalar(x[i]), stacked)
 
 
-def _is_key(x) -> bool:
-    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
 def _stream_key_data(seeds, stream: str) -> np.ndarray:
     return np.stack([np.asarray(jax.random.key_data(stream_key(int(s), stream))) for s in seeds])
 
@@ -109,15 +105,14 @@ class Program:
     def host_state(self, state):
         """The state without its replay buffer, keys as key data, gathered to numpy."""
         state = state.replace(buffer=None)
-        return sharding.to_host(jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, state))
+        return sharding.to_host(threefry.keys_as_data(state))
 
     def member_state(self, host_state, i: int):
         """Member i of `host_state` as a single-member TrainState (buffer None) for checkpoint.save."""
         template = self.state_shape.replace(buffer=None)
         mask = self.batched.replace(buffer=None)
         pick = jax.tree.map(lambda x, b: x[i] if b else x, host_state, mask)
-        return jax.tree.map(lambda t, x: threefry.wrap_like(jnp.asarray(x), t) if _is_key(t) else jnp.asarray(x),
-                            template, pick)
+        return threefry.data_as_keys(pick, template)
 
 
 def train_population(program: Program, members: list[Member], size: int | None = None,
