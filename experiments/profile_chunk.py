@@ -3,10 +3,11 @@
     taskset -c 1 python experiments/profile_chunk.py [--out experiments/results] [--repeats 3] [--seed 0] [--tiny]
                                                      [--no-trace] [--no-prototypes] [--keep-trace DIR] [--rebuild]
 
-The chunk is `auvjax.trainer.make_trainer(cfg).chunk` of `preset_config("paper")` with JAX's rolled threefry
-(`threefry` rolled; the preset's default is now the unrolled one, `experiments/bench_threefry.py`): 64
-environments, 2 TD3 updates per vector step, 64x64 networks, batch 256, CAPS temporal and spatial terms on, timed
-past the warm-up: every program starts from the state after one chunk from `init`. Two independent methods:
+The chunk is `auvjax.trainer.make_trainer(cfg).chunk` of `preset_config("paper")`, as the trainer runs it (its
+key of the unrolled threefry, `auvjax/threefry.py`): 64 environments, 2 TD3 updates per vector step, 64x64
+networks, the preset's batch, CAPS temporal and spatial terms on, timed past the warm-up: every program starts from
+the state after one chunk from `init`, and every key a program gets is of the trainer's threefry. Two independent
+methods:
 
 1. Component timing. One jitted `lax.scan` per part, as long as a chunk (cfg.chunk_steps vector steps), with the
    trainer's shapes, dtypes and functions (`env.reset`/`env.step` vmapped over the environments, `buffer_add`,
@@ -40,12 +41,12 @@ Variants timed side by side the same way. The actor loss: the pre-change formula
 one replica kept: the Q term's actor forward plus three separate CAPS forwards, both critics with Q2 dropped)
 against td3.py's own `caps_actions` (one batched actor pass over s, s' and s + sigma eps) with both critics, and
 with `q1_apply` (Q1 alone): the actor loss `td3_update` now computes (`actor_loss_after`; suggestions 1 and 2 of
-the first run, adopted). The chunk and the draws with JAX's unrolled threefry lowering on the CPU (the same bits;
-private JAX API), and the draws made in fewer calls (local prototypes: nothing under auvjax/ changes).
+the first run, adopted). The draws made in fewer calls, and the chunk with one packed replay row per transition
+(local prototypes: nothing under auvjax/ changes).
 
 Pin it to one core (other jobs share the machine): `taskset -c 1`. The report names the CPU
 (`auvjax.bench.environment`) and the cores the process could run on. The persistent compilation cache is off
-(compile times are measured). About 5 minutes on a 2-core AMD EPYC. Writes profile_chunk.md and profile_chunk.json
+(compile times are measured). About 2 to 5 minutes on a 2-core AMD EPYC. Writes profile_chunk.md and profile_chunk.json
 to --out (checked writable before any work; of the trace's per-op rows the JSON keeps the largest, `trim_ops`).
 --tiny: the `tiny` preset, a smoke test (its numbers mean nothing). --rebuild: measure nothing, rewrite both files
 from the JSON already in --out.
@@ -71,11 +72,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from flax import struct  # noqa: E402
 
-from auvjax import cli, files  # noqa: E402
+from auvjax import cli, files, threefry  # noqa: E402
+from auvjax import trainer as trainerlib  # noqa: E402
 from auvjax import env as envlib  # noqa: E402
 from auvjax.bench import environment  # noqa: E402
-from auvjax.buffer import Transition, buffer_add, buffer_sample  # noqa: E402
+from auvjax.buffer import ReplayBuffer, Transition, buffer_add, buffer_init, buffer_sample  # noqa: E402
 from auvjax.networks import DoubleCritic  # noqa: E402
 from auvjax.td3 import caps_actions, explore, policy_apply, q1_apply, td3_update  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
@@ -95,6 +98,7 @@ COMPONENTS = ("env_step", "env_reset", "exploration", "buffer_add", "buffer_samp
               "actor_targets", "caps", "trainer_glue", "no_source_info", "unattributed")
 RNG_MARKERS = ("threefry", "random_bits", "random_split", "random_fold_in", "jit(_uniform)", "jit(_normal",
                "jit(_randint)", "jit(_truncated_normal)", "random_wrap", "random_unwrap", "rng_bit_generator")
+UNROLLED_HASH = "threefry2x32_unrolled"  # the JAX name scope of auvjax/threefry.py's hash (fused into its consumers)
 MOVES = {"parameter", "constant", "copy", "transpose", "bitcast", "reshape", "broadcast", "slice", "concatenate",
          "pad", "tuple", "get-tuple-element", "iota", "reverse"}
 EXECUTOR = "ThunkExecutor::Execute"
@@ -243,9 +247,12 @@ def _fused_opcodes(index: HloIndex, comps: tuple, depth: int = 0) -> set:
 
 def op_category(index: HloIndex, ins: Instr) -> str:
     """The op category of one instruction: RNG by its JAX op name (or its caller's, for an op XLA inserted into a
-    threefry loop), then by opcode and fused computation."""
+    threefry loop), or for a fusion holding auvjax/threefry.py's unrolled hash (named UNROLLED_HASH), then by opcode
+    and fused computation."""
     src = index.source_of(ins)
-    if (src is not None and any(m in src.op_name for m in RNG_MARKERS)) or ins.opcode == "rng-bit-generator":
+    fused = (index.instrs[n] for c in (ins.calls if ins.opcode == "fusion" else ()) for n in index.members.get(c, ()))
+    if (src is not None and any(m in src.op_name for m in RNG_MARKERS)) or ins.opcode == "rng-bit-generator" \
+            or any(UNROLLED_HASH in i.op_name for i in fused):
         return "RNG (threefry)"
     if ins.opcode in ("while", "conditional", "call"):
         return "loop/cond/executor overhead"
@@ -623,6 +630,62 @@ def rng_program_fewer(cfg):
     return run
 
 
+# --- prototype: one packed replay row per transition ---------------------------------------------------------------
+
+@struct.dataclass
+class PackedBuffer:
+    """The replay buffer as one (C, 2 obs_dim + act_dim + 2) array, each row obs | action | reward | next_obs |
+    terminal, so a minibatch is one gather instead of five."""
+
+    rows: jax.Array
+    ptr: jax.Array
+    size: jax.Array
+    obs_dim: int = struct.field(pytree_node=False, default=0)
+
+
+def packed_init(capacity: int, obs_dim: int, act_dim: int, dtype=jnp.float32, n_step: bool = False) -> PackedBuffer:
+    """`buffer_init` packed: one zero row per transition (1-step returns only)."""
+    if n_step:
+        raise ValueError("the packed prototype holds 1-step transitions only")
+    empty = buffer_init(1, obs_dim, act_dim, dtype)
+    return PackedBuffer(jnp.zeros((capacity, 2 * obs_dim + act_dim + 2), dtype), empty.ptr, empty.size, obs_dim)
+
+
+def packed_add(buf: PackedBuffer, obs, action, reward, next_obs, terminal, valid=None) -> PackedBuffer:
+    """`buffer_add` packed: the rows concatenated and written by `buffer_add` itself, as the obs column of a buffer
+    whose other columns are empty or unused (XLA drops their writes)."""
+    rows = jnp.concatenate([obs, action, reward[:, None], next_obs, terminal[:, None]], axis=1)
+    capacity, n = buf.rows.shape[0], reward.shape[0]
+    none, unused = jnp.zeros((n, 0), rows.dtype), jnp.zeros(n, rows.dtype)
+    view = ReplayBuffer(buf.rows, jnp.zeros((capacity, 0), rows.dtype), jnp.zeros(capacity, rows.dtype),
+                        jnp.zeros((capacity, 0), rows.dtype), jnp.zeros(capacity, rows.dtype), buf.ptr, buf.size)
+    view = buffer_add(view, rows, none, unused, none, unused, valid)
+    return buf.replace(rows=view.obs, ptr=view.ptr, size=view.size)
+
+
+def packed_sample(buf: PackedBuffer, key, batch_size: int) -> Transition:
+    """`buffer_sample` packed: the same row indices (the same `randint`), one gather, the columns sliced apart."""
+    idx = jax.random.randint(key, (batch_size,), 0, buf.size)
+    r, o = buf.rows[idx], buf.obs_dim
+    return Transition(obs=r[:, :o], action=r[:, o:o + ACT_DIM], reward=r[:, o + ACT_DIM],
+                      next_obs=r[:, o + ACT_DIM + 1:2 * o + ACT_DIM + 1], terminal=r[:, 2 * o + ACT_DIM + 1])
+
+
+class packed_rows:
+    """Context: `auvjax.trainer` builds its programs with the packed buffer (its module's buffer functions swapped
+    while the context holds; trace and compile inside it)."""
+
+    def __enter__(self):
+        self._saved = trainerlib.buffer_init, trainerlib.buffer_add, trainerlib.buffer_sample
+        trainerlib.buffer_init, trainerlib.buffer_add, trainerlib.buffer_sample = packed_init, packed_add, \
+            packed_sample
+        return self
+
+    def __exit__(self, *exc):
+        trainerlib.buffer_init, trainerlib.buffer_add, trainerlib.buffer_sample = self._saved
+        return False
+
+
 # --- the actor loss before and after td3.py adopted suggestions 1 and 2 --------------------------------------------
 
 def _caps_on(c):
@@ -697,25 +760,6 @@ def max_rel_diff(a, b) -> float:
     return max(diffs)
 
 
-class unrolled_threefry:
-    """Context: lower `threefry2x32` on the CPU with its unrolled rule (the one GPUs and TPUs use) instead of the
-    5-trip rolled `fori_loop` JAX uses on CPUs; the random bits are the same. Private JAX API: a prototype only."""
-
-    def __enter__(self):
-        from jax._src.interpreters import mlir
-        from jax._src.random import threefry2x32 as tf
-        self._mlir, self._tf = mlir, tf
-        jax.clear_caches()  # no lowering cached with the other rule may be reused
-        mlir.register_lowering(tf.threefry2x32_p, tf._threefry2x32_lowering_rule, platform="cpu")
-        return self
-
-    def __exit__(self, *exc):
-        self._mlir.register_lowering(self._tf.threefry2x32_p, self._tf._threefry2x32_cpu_lowering_rule,
-                                     platform="cpu")
-        jax.clear_caches()
-        return False
-
-
 # --- timing ----------------------------------------------------------------------------------------------------
 
 def _ready(tree):
@@ -730,11 +774,6 @@ def copy_tree(tree):
 def same_bits(a, b) -> bool:
     """True when two pytrees have bit-identical leaves."""
     return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
-
-
-def count_threefry_loops(hlo_text: str) -> int:
-    """While loops in an HLO text that a threefry2x32 lowering made (the rolled 5-trip loop on CPUs)."""
-    return sum(1 for line in hlo_text.splitlines() if " while(" in line and "threefry" in line)
 
 
 @dataclass
@@ -832,31 +871,40 @@ def profile_one_chunk(chunk, ref, cfg, hlo_text: str, keep_trace: Path | None) -
                       "it stops at 1,000,000 events)"}
 
 
+def chunk_program(trainer, cfg, seed: int, name: str, log) -> tuple[Program, dict, tuple[float, float]]:
+    """`trainer.chunk` compiled (its state donated) and run once from `init` on `key(seed)` (the first chunk, with
+    the warm-up steps); every later run goes on from the last one's state (`holder["state"]`), and `holder` keeps
+    the agent after the next run (`first_agent`, to compare programs bit for bit). Also that first run's (wall s,
+    CPU s)."""
+    holder = {"state": jax.jit(trainer.init)(jax.random.key(seed), cfg), "first_agent": None}
+
+    def keep(out):
+        holder["state"] = out[0]
+        if holder["first_agent"] is None:
+            holder["first_agent"] = copy_tree(out[0].agent)
+
+    prog = compile_program(trainer.chunk, lambda: (holder["state"], cfg), cfg.chunk_steps, (0,), keep)
+    log(f"  compiled {name:<24} {prog.compile_s:5.1f} s")
+    first = run_once(prog)
+    holder["first_agent"] = None
+    return prog, holder, first
+
+
 def measure(cfg, repeats: int, seed: int, trace: bool, keep_trace: Path | None, prototypes: bool, log) -> dict:
     """Both methods on `cfg` (see the module docstring); returns the report's data."""
     res: dict = {}
     n_steps, n_envs, n_upd = cfg.chunk_steps, cfg.num_envs, cfg.updates_per_step
     batch, obs_dim = cfg.td3.batch_size, envlib.obs_dim(cfg.env)
     actor_updates = max(n_steps * n_upd // cfg.td3.policy_delay, 1)
-    trainer = make_trainer(cfg)
-    state = jax.jit(trainer.init)(jax.random.key(seed), cfg)
-    holder = {"state": state, "first_agent": None}
-
-    def keep_state(out):
-        holder["state"] = out[0]
-        if holder["first_agent"] is None:
-            holder["first_agent"] = copy_tree(out[0].agent)
-
-    progs = {"chunk": compile_program(trainer.chunk, lambda: (holder["state"], cfg), n_steps, (0,), keep_state)}
-    log(f"chunk compiled in {progs['chunk'].compile_s:.1f} s")
-    first_s = run_once(progs["chunk"])  # the first chunk from `init` holds the warm-up steps
+    chunk, holder, first_s = chunk_program(make_trainer(cfg), cfg, seed, "chunk", log)
+    progs = {"chunk": chunk}
     ref = copy_tree(holder["state"])  # past the warm-up: every later chunk and every component program start here
-    holder["state"], holder["first_agent"] = copy_tree(ref), None
     res["first_chunk"] = {"wall_s": first_s[0], "cpu_s": first_s[1]}
     hlo_text = progs["chunk"].compiled.as_text()
 
-    # method 1: the parts alone, from the state past the warm-up, on per-step inputs of the trainer's shapes
-    keys = iter(jax.random.split(jax.random.key(seed + 1), 16))
+    # method 1: the parts alone, from the state past the warm-up, on per-step inputs of the trainer's shapes, every
+    # key of the trainer's threefry
+    keys = iter(jax.random.split(threefry.with_lowering(jax.random.key(seed + 1), cfg.threefry), 16))
     normal = lambda *shape: jax.random.normal(next(keys), shape, jnp.float32)
     obs_seq, next_seq = normal(n_steps, n_envs, obs_dim), normal(n_steps, n_envs, obs_dim)
     act_seq = jnp.clip(0.3 * normal(n_steps, n_envs, ACT_DIM), -1, 1)
@@ -893,20 +941,11 @@ def measure(cfg, repeats: int, seed: int, trace: bool, keep_trace: Path | None, 
         progs["actor_loss_before_no_caps"] = Program(progs["actor_loss_before"].compiled, loss_args(td3_nocaps),
                                                      n_steps, None)
         add("rng_calls_fewer", rng_program_fewer(cfg), lambda: (rng_key, ref.buffer.size))
-        with unrolled_threefry():
-            add("rng_calls_unrolled", rng_program(cfg), lambda: (rng_key, ref.buffer.size))
-            holder_u = {"state": copy_tree(ref), "first_agent": None}
-
-            def keep_u(out):
-                holder_u["state"] = out[0]
-                if holder_u["first_agent"] is None:
-                    holder_u["first_agent"] = copy_tree(out[0].agent)
-
-            progs["chunk_unrolled_threefry"] = compile_program(
-                make_trainer(cfg).chunk, lambda: (holder_u["state"], cfg), n_steps, (0,), keep_u)
-            log(f"  compiled chunk_unrolled_threefry {progs['chunk_unrolled_threefry'].compile_s:5.1f} s")
+        with packed_rows():  # from its own init and first chunk: the same key, so the same state in packed rows
+            progs["chunk_packed_rows"], holder_p, _ = chunk_program(make_trainer(cfg), cfg, seed, "chunk_packed_rows",
+                                                                    log)
     # a program and its variants run back to back in every round, so that their per-round ratios are paired
-    order = ["chunk", "chunk_unrolled_threefry", "rng_calls", "rng_calls_unrolled", "rng_calls_fewer"]
+    order = ["chunk", "chunk_packed_rows", "rng_calls", "rng_calls_fewer"]
     progs = {k: progs[k] for k in order + [k for k in progs if k not in order] if k in progs}
     log(f"timing: a warm-up run each, then {repeats} rounds of every program in turn")
     rows = time_rounds(progs, repeats, log)
@@ -914,16 +953,8 @@ def measure(cfg, repeats: int, seed: int, trace: bool, keep_trace: Path | None, 
         log(f"  {name:<28} {row['ms_per_step']:8.3f} ms per vector step (CPU; wall {row['wall_ms_per_step']:.3f})")
     res["programs"] = rows
     if prototypes:
-        rows["rng_calls"]["threefry_loops"] = count_threefry_loops(progs["rng_calls"].compiled.as_text())
-        rows["rng_calls_unrolled"]["threefry_loops"] = count_threefry_loops(
-            progs["rng_calls_unrolled"].compiled.as_text())
-        res["rng_same_bits"] = same_bits(progs["rng_calls"].compiled(rng_key, ref.buffer.size),
-                                         progs["rng_calls_unrolled"].compiled(rng_key, ref.buffer.size))
-        # the unrolled chunk's warm-up run started from `ref`, as the baseline's: compare their agents bit for bit
-        rows["chunk_unrolled_threefry"].update(
-            same_bits=same_bits(holder_u["first_agent"], holder["first_agent"]),
-            threefry_loops_current=count_threefry_loops(hlo_text),
-            threefry_loops_unrolled=count_threefry_loops(progs["chunk_unrolled_threefry"].compiled.as_text()))
+        # both chunks' warm-up runs went on from the same state: compare their agents bit for bit
+        rows["chunk_packed_rows"]["same_bits"] = same_bits(holder_p["first_agent"], holder["first_agent"])
         b = _slice_batch(pool, 0, batch)
         grad = lambda fn: jax.jit(jax.value_and_grad(lambda p: fn(cfg.td3, p, ref.agent.critic_params, b,
                                                                  a_keys[0])))(ref.agent.actor_params)
@@ -934,7 +965,7 @@ def measure(cfg, repeats: int, seed: int, trace: bool, keep_trace: Path | None, 
                                    for name, fn in ACTOR_LOSSES.items() if name != "before"}
     if prototypes:
         res["paired"] = {f"{v} / {b}": paired(rows, b, v) for b, v in (
-            ("chunk", "chunk_unrolled_threefry"), ("rng_calls", "rng_calls_unrolled"), ("rng_calls", "rng_calls_fewer"),
+            ("chunk", "chunk_packed_rows"), ("rng_calls", "rng_calls_fewer"),
             ("actor_loss_before", "actor_loss_batched"), ("actor_loss_batched", "actor_loss_batched_q1"),
             ("actor_loss_before", "actor_loss_batched_q1"), ("actor_loss_before", "actor_loss_before_no_caps"))}
     res["actor_updates_per_chunk"] = actor_updates
@@ -1035,37 +1066,23 @@ def opportunities(res: dict) -> list:
         f"{both['median_ratio']:.3f}: {ms('actor_loss_before') * (1 - both['median_ratio']):.3f} ms per vector "
         f"step, {_pct(ms('actor_loss_before') * (1 - both['median_ratio']) / whole)} of the chunk)",
         f"same gradient as the pre-change loss {rel(chk['batched_q1']['grad_max_rel_diff'])} (relative)")
-    tf, fewer = pr["chunk_unrolled_threefry"], pair("rng_calls_fewer", "rng_calls")
-    rng_gain = ms("rng_calls") * (1 - pair("rng_calls_unrolled", "rng_calls")["median_ratio"])
-    chunk_gain = whole * (1 - pair("chunk_unrolled_threefry", "chunk")["median_ratio"])
-    row("cheaper random draws: threefry unrolled, or fewer calls",
-        "JAX lowers threefry2x32 on CPUs as a rolled 5-trip while loop (the loop, its carry copies and ~10 tiny thunks "
-        "per trip, for every split, normal and randint: ~880 of the chunk's ~1,490 thunks per vector step). (a) The "
-        "unrolled lowering (JAX's GPU/TPU rule) gives the same bits in a few fused ops: prototype `unrolled_threefry` "
-        "re-registers the CPU lowering (private JAX API: an experiment, or a JAX issue to file). (b) Without private "
-        "API: draw a vector step's randomness in fewer calls (one 5-way split, one `normal` for exploration, warm-up, "
-        "both updates' target noise and the CAPS eps, sliced apart; one `randint` for both minibatches: td3_update "
-        "would take its noise as an argument; other random streams, same distributions), local `rng_program_fewer`",
-        "chunk", "chunk_unrolled_threefry",
-        f"(a) whole chunk {whole:.3f} -> {tf['ms_per_step']:.3f} ms per vector step{{ratio}}, compile "
-        f"{pr['chunk']['compile_s']:.0f} -> {tf['compile_s']:.0f} s, threefry loops in its HLO "
-        f"{tf['threefry_loops_current']} -> {tf['threefry_loops_unrolled']}; the draws alone "
-        f"{ms('rng_calls'):.3f} -> {ms('rng_calls_unrolled'):.3f} ms. (b) the draws alone {ms('rng_calls'):.3f} -> "
-        f"{ms('rng_calls_fewer'):.3f} ms (median ratio {fewer['median_ratio']:.3f}, not measured in the chunk)",
-        f"(a) same bits as the current chunk: {tf['same_bits']}; it gains {chunk_gain:.3f} ms per vector step in "
-        f"the chunk, {rng_gain:.3f} ms on the draws alone")
-    if "trace" in res:
-        fixed = corrected(res["trace"])
-        gather = fixed["component_x_category"]["buffer_sample"].get("gather/dynamic-slice (reads)", 0.0)
-        share = gather / fixed["total_s"]
-        out.append({
-            "name": "one gather per minibatch (packed buffer rows)",
-            "change": "`buffer_sample` gathers 5 arrays (obs, action, reward, next_obs, terminal: ~7 cache lines per "
-                      "row, 256 random rows of a 40 MB buffer); one packed row of 2 obs_dim + act_dim + 2 floats per "
-                      "transition makes it one gather of ~4 lines per row",
-            "measured": f"estimated from the trace: the minibatch gathers are {100 * share:.1f}% of the chunk "
-                        f"({share * whole:.3f} ms per vector step); about half of that could go",
-            "gain_ms_per_step": 0.5 * share * whole, "gain_share": 0.5 * share, "check": "estimate, not measured"})
+    row("fewer random draws",
+        "the trainer's threefry is unrolled already (auvjax/threefry.py); what is left is the number of draws: one "
+        "5-way split, one `normal` for exploration, warm-up, both updates' target noise and the CAPS eps, sliced "
+        "apart, one `randint` for both minibatches (td3_update would take its noise as an argument; other random "
+        "streams, the same distributions), local `rng_program_fewer`",
+        "rng_calls", "rng_calls_fewer",
+        f"the draws alone {ms('rng_calls'):.3f} -> {ms('rng_calls_fewer'):.3f} ms per vector step",
+        "other random streams: not measured in the chunk")
+    packed = pr["chunk_packed_rows"]
+    row("one gather per minibatch (packed buffer rows)",
+        "`buffer_sample` gathers 5 arrays (obs, action, reward, next_obs, terminal) of the same random rows; one "
+        "packed row of 2 obs_dim + act_dim + 2 floats per transition makes it one gather, sliced apart (local "
+        "`packed_rows`: the trainer built with `PackedBuffer`)",
+        "chunk", "chunk_packed_rows",
+        f"whole chunk {whole:.3f} -> {packed['ms_per_step']:.3f} ms per vector step, compile "
+        f"{pr['chunk']['compile_s']:.1f} -> {packed['compile_s']:.1f} s",
+        f"same bits as the chunk: {packed['same_bits']}")
     return out
 
 
@@ -1206,9 +1223,9 @@ def markdown(rep: dict) -> str:
         lines.append(f"| {i} | **{o['name']}**: {o['change']} | {o['measured']} | {o['gain_ms_per_step']:.3f} ms | "
                      f"{_pct(o['gain_share'])} | {o['check']} |")
     lines += ["", "Each gain is the base's best time x (1 - the median over the rounds of variant / base, run back to "
-              "back). The rows touch different ops, so their gains add roughly (row 2 is measured on top of row 1). "
-              "Nothing under auvjax/ is changed by the script: the pre-change actor loss and row 3's variants are local "
-              "functions of experiments/profile_chunk.py.", ""]
+              "back); a negative gain is a loss. The rows touch different ops, so their gains add roughly (row 2 is "
+              "measured on top of row 1). Nothing under auvjax/ is changed by the script: the pre-change actor loss "
+              "and the variants of rows 3 and 4 are local functions of experiments/profile_chunk.py.", ""]
     return "\n".join(lines)
 
 
@@ -1236,8 +1253,8 @@ def findings(rep: dict) -> list:
            f"{_pct(share('caps'))}: CAPS costs {per['caps']:.3f} ms per actor update, "
            f"{per['caps'] / rest:.1f}x the rest of that branch ({rest:.3f} ms). A critic update's matmuls are "
            f"{critic_flops / 1e6:.1f} MFLOP (backward counted as twice the forward): "
-           f"{critic_flops / per['critic_update'] / 1e6:.0f} GFLOP/s achieved on one core, small K = 64 "
-           "matmuls with a batch of 256." if rest > 0 else
+           f"{critic_flops / per['critic_update'] / 1e6:.0f} GFLOP/s achieved on one core, small K = "
+           f"{cfgd['critic_hidden'][0]} matmuls with a batch of {cfgd['batch_size']}." if rest > 0 else
            f"The critic updates are {_pct(share('critic_update'))} of the chunk, CAPS {_pct(share('caps'))}.",
            f"The parts alone sum to {res['parts_sum_ms_per_step']:.2f} ms, {_pct(res['parts_sum_ms_per_step'] / whole)} "
            "of the whole chunk."]
@@ -1256,7 +1273,7 @@ def findings(rep: dict) -> list:
                    f"{_pct(top['exclusive_s'] / fixed['total_s'])} of the chunk); {n_dots} of the top 25 ops are "
                    "matmuls.")
         out.append(f"By op: matmuls {_pct(cat('dot (matmul)'))}, elementwise fusions {_pct(cat('elementwise fusion'))}, "
-                   f"RNG {_pct(cat('RNG (threefry)'))} (threefry, with its rolled loops' copies and overhead), "
+                   f"RNG {_pct(cat('RNG (threefry)'))} (the threefry hash and the draws' own arithmetic), "
                    f"loop/cond/executor overhead {_pct(cat('loop/cond/executor overhead'))}, copies "
                    f"{_pct(cat('copy/transpose/concat'))}, reductions {_pct(cat('reduction'))}, buffer reads "
                    f"{_pct(cat('gather/dynamic-slice (reads)'))} and writes {_pct(cat('scatter/DUS (buffer writes)'))}. "
@@ -1302,9 +1319,7 @@ def main(argv=None) -> int:
     affinity = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     if affinity is not None and len(affinity) > 1:
         print(f"{PROG}: note: not pinned to one core ({affinity}); run it under `taskset -c 1`", file=sys.stderr)
-    # JAX's rolled threefry, the baseline its prototypes compare against (the presets' default since is the
-    # unrolled one, auvjax/threefry.py: prototype 3(a) in another form, measured by experiments/bench_threefry.py)
-    cfg = preset_config("tiny" if args.tiny else "paper").replace(threefry="rolled")
+    cfg = preset_config("tiny" if args.tiny else "paper")
     log = lambda msg: print(msg, flush=True)
     log(f"profile of one `{'tiny' if args.tiny else 'paper'}` chunk on cores {affinity}")
     res = measure(cfg, args.repeats, args.seed, not args.no_trace, keep, not args.no_prototypes, log)
@@ -1313,7 +1328,7 @@ def main(argv=None) -> int:
                                 *(sys.argv[1:] if argv is None else argv)]),
            "environment": environment(load), "affinity": affinity, "repeats": args.repeats,
            "preset_note": "The `tiny` preset: a smoke test, the numbers mean nothing." if args.tiny else
-           "The `paper` preset (`preset_config(\"paper\")`) with JAX's rolled threefry (`threefry` rolled).",
+           "The `paper` preset (`preset_config(\"paper\")`), as the trainer runs it (`threefry` unrolled).",
            "config": {"preset": "tiny" if args.tiny else "paper", "num_envs": cfg.num_envs,
                       "updates_per_step": cfg.updates_per_step, "actor_hidden": list(td3.actor_hidden),
                       "critic_hidden": list(td3.critic_hidden), "batch_size": td3.batch_size,

@@ -140,6 +140,38 @@ def test_parser_groups_a_synthetic_trace(pc):
     _check(pc.aggregate(EVENTS, index))
 
 
+UNROLLED_HLO = """HloModule jit_chunk, is_scheduled=true
+
+%fused_computation.1 (param_0.1: u32[8]) -> u32[2,8] {
+  %param_0.1 = u32[8]{0} parameter(0)
+  %xor.1 = u32[8]{0} xor(%param_0.1, %param_0.1), metadata={op_name="jit(chunk)/while/body/threefry2x32_unrolled/xor"}
+  ROOT %stack.1 = u32[2,8]{1,0} concatenate(%xor.1, %param_0.1), dimensions={0}, metadata={op_name="jit(chunk)/while/body/stack"}
+}
+
+%fused_computation.2 (param_0.2: u32[8]) -> u32[2,8] {
+  %param_0.2 = u32[8]{0} parameter(0)
+  %xor.2 = u32[8]{0} xor(%param_0.2, %param_0.2), metadata={op_name="jit(chunk)/while/body/xor"}
+  ROOT %stack.2 = u32[2,8]{1,0} concatenate(%xor.2, %param_0.2), dimensions={0}, metadata={op_name="jit(chunk)/while/body/stack"}
+}
+
+ENTRY %main.1 (p.1: u32[8]) -> (u32[2,8], u32[2,8]) {
+  %p.1 = u32[8]{0} parameter(0)
+  %hash_fusion = u32[2,8]{1,0} fusion(%p.1), kind=kLoop, calls=%fused_computation.1, metadata={op_name="jit(chunk)/while/body/stack"}
+  %other_fusion = u32[2,8]{1,0} fusion(%p.1), kind=kLoop, calls=%fused_computation.2, metadata={op_name="jit(chunk)/while/body/stack"}
+  ROOT %tuple.1 = (u32[2,8]{1,0}, u32[2,8]{1,0}) tuple(%hash_fusion, %other_fusion)
+}
+"""
+
+
+def test_unrolled_hash_fused_into_its_consumer_is_rng(pc):
+    """A fusion named after its root (a stack of key words) is RNG when it holds ops of auvjax/threefry.py's named
+    hash, and only then (catches a profile that files the trainer's unrolled hash under elementwise work, as the
+    fusion's own name suggests)."""
+    index = pc.parse_hlo(UNROLLED_HLO)
+    assert pc.op_category(index, index.instrs["hash_fusion"]) == "RNG (threefry)"
+    assert pc.op_category(index, index.instrs["other_fusion"]) == "elementwise fusion"
+
+
 def test_components_recognise_td3_functions(pc):
     """Ops under td3.py's `caps_actions` (or the `caps_penalty` wrapper) count as CAPS, under `q1_apply` as the actor
     branch, whatever the frames around them."""
