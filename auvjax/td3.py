@@ -172,6 +172,18 @@ def keep_if(ok: jax.Array, new, old):
     return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
 
 
+def guarded_step(learning_rate, loss, grads, params, opt_state, config: TD3Config, factor=None):
+    """One Adam step of `params` on `grads`, clipped to `max_grad_norm` and times the schedule's `factor` (None: the
+    constant schedule, no multiply), kept only when the loss and every gradient are finite (`keep_if`; else the
+    parameters and optimiser state stay as they were): (params, opt_state, ok)."""
+    ok = all_finite(loss, grads)
+    grads = clip_grads(grads, config.max_grad_norm)
+    updates, new_opt_state = _adam(learning_rate).update(grads, opt_state, params)
+    updates = updates if factor is None else scaled(updates, factor)
+    new_params, new_opt_state = keep_if(ok, (optax.apply_updates(params, updates), new_opt_state), (params, opt_state))
+    return new_params, new_opt_state, ok
+
+
 def caps_actions(config: TD3Config, actor_apply, obs, next_obs, key) -> tuple[jax.Array, jax.Array]:
     """(pi(s), the CAPS penalty) from ONE actor pass over s, s' and s + caps_sigma * eps stacked (eps ~ N(0, I)
     from `key`): the penalty is caps_temporal * mean |pi(s) - pi(s')|^2 + caps_spatial * mean |pi(s) -
@@ -221,8 +233,8 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     results, but vmap then turns the cond into a select that runs both branches.
     """
     critic = _critic(config)
-    decay = config.lr_schedule != "constant"  # static: the constant schedule's program has no multiply at all
-    factor = lr_factor(config, progress)
+    # static: the constant schedule's program has no multiply at all
+    factor = None if config.lr_schedule == "constant" else lr_factor(config, progress)
     next_action = smoothed_target_action(key, config, state.target_actor_params, batch.next_obs)
     tq1, tq2 = critic.apply(state.target_critic_params, batch.next_obs, next_action)
     discount = config.gamma if batch.discount is None else batch.discount
@@ -233,13 +245,8 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
         return jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2), 0.5 * (jnp.mean(q1) + jnp.mean(q2))
 
     (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
-    critic_ok = all_finite(critic_loss, grads)
-    grads = clip_grads(grads, config.max_grad_norm)
-    updates, critic_opt_state = _adam(config.critic_lr).update(grads, state.critic_opt_state, state.critic_params)
-    updates = scaled(updates, factor) if decay else updates
-    critic_params, critic_opt_state = keep_if(critic_ok, (optax.apply_updates(state.critic_params, updates),
-                                                          critic_opt_state),
-                                              (state.critic_params, state.critic_opt_state))
+    critic_params, critic_opt_state, critic_ok = guarded_step(config.critic_lr, critic_loss, grads, state.critic_params,
+                                                              state.critic_opt_state, config, factor)
     step = state.step + 1
     every_step = config.target_update == "critic-every-step"
     critic_target = soft_update(state.target_critic_params, critic_params, config.xi) if every_step \
@@ -264,13 +271,9 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
             return -jnp.mean(q) + penalty.astype(q.dtype)
 
         actor_loss, a_grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
-        actor_ok = all_finite(actor_loss, a_grads)
-        a_grads = clip_grads(a_grads, config.max_grad_norm)
-        a_updates, actor_opt_state = _adam(config.actor_lr).update(a_grads, state.actor_opt_state, state.actor_params)
-        a_updates = scaled(a_updates, factor) if decay else a_updates
-        actor_params, actor_opt_state = keep_if(actor_ok, (optax.apply_updates(state.actor_params, a_updates),
-                                                           actor_opt_state),
-                                                (state.actor_params, state.actor_opt_state))
+        actor_params, actor_opt_state, actor_ok = guarded_step(config.actor_lr, actor_loss, a_grads,
+                                                               state.actor_params, state.actor_opt_state, config,
+                                                               factor)
         return (
             actor_params,
             actor_opt_state,
