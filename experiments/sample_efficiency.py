@@ -32,7 +32,7 @@ from auvjax.files import read_json, write_text  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 from auvjax.sweep.spec import Fields  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
-from auvjax.trainer import make_trainer  # noqa: E402
+from auvjax.trainer import compile_trainer, make_trainer  # noqa: E402
 
 PROG = "python experiments/sample_efficiency.py"
 # name -> field overrides on BASE_PRESET (one change each; "faithful" is the preset itself)
@@ -62,11 +62,11 @@ def candidate_config(overrides: dict):
 
 
 def step_seconds(cfg, repeats: int = 3) -> float:
-    """Best-of-`repeats` wall seconds per vector step of one compiled training chunk after warm-up (updates on)."""
-    trainer = make_trainer(cfg)
+    """Best-of-`repeats` wall seconds per vector step of one compiled training chunk after warm-up (updates on); the
+    programs the time-to-quality run just compiled, loaded from the executable cache when it is on."""
     key = stream_key(0, "train")
-    chunk = jax.jit(trainer.chunk, donate_argnums=0)
-    state = jax.block_until_ready(chunk(jax.jit(trainer.init)(key, cfg), cfg)[0])  # compiles; passes warm-up
+    init, chunk, _ = compile_trainer(make_trainer(cfg), key, cfg)
+    state = jax.block_until_ready(chunk(init(key, cfg), cfg)[0])  # passes the warm-up
     best = float("inf")
     for _ in range(repeats):
         t = time.perf_counter()
