@@ -13,7 +13,8 @@ can still shift with the loop gone, and a result then moves at rounding. The tra
 `paper-td3`, `paper-state` and `tiny` presets keeps its state bits. The `paths` and `realistic` presets' chunks do
 not: the drawn zig-zag's heading rate comes out one ulp apart at a reset. So the choice is a static training field
 (`TrainConfig.threefry`, `with_lowering`). It applies to the trainer's key only: the evaluation streams
-(`auvjax.streams`) stay JAX's threefry keys, whatever the field.
+(`auvjax.streams`) stay JAX's threefry keys, whatever the field. `keys_as_data` and `data_as_keys` carry a train
+state's keys, of either implementation, through a save (checkpoints, the sweep's host copies) and back.
 """
 from __future__ import annotations
 
