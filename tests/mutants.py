@@ -248,6 +248,16 @@ MUT = [
      'ts.step.astype(jnp.float32) / cfg.chunk_steps',
      'the schedule\'s progress measured in chunks, not the budget (it ends after the first chunk)',
      'tests/test_train.py::test_learning_rate_schedule_reaches_the_trainer'),
+    ('auvjax/threefry.py',
+     '        if not is_key(x):\n            return x\n',
+     '        if True:\n            return x\n',
+     'keys left typed in the data a state is saved as',
+     'tests/test_threefry.py::test_key_data_round_trip_keeps_each_implementation'),
+    ('experiments/profile_chunk.py',
+     '            or any(UNROLLED_HASH in i.op_name for i in fused):',
+     '            or False:',
+     "the profile filing the trainer's unrolled hash under elementwise work",
+     'tests/test_profile_chunk.py::test_unrolled_hash_fused_into_its_consumer_is_rng'),
 ]
 
 
