@@ -78,7 +78,7 @@ from auvjax import cli, files, threefry  # noqa: E402
 from auvjax import trainer as trainerlib  # noqa: E402
 from auvjax import env as envlib  # noqa: E402
 from auvjax.bench import environment  # noqa: E402
-from auvjax.buffer import ReplayBuffer, Transition, buffer_add, buffer_init, buffer_sample  # noqa: E402
+from auvjax.buffer import ReplayBuffer, Transition, buffer_add, buffer_sample  # noqa: E402
 from auvjax.networks import DoubleCritic  # noqa: E402
 from auvjax.td3 import caps_actions, explore, policy_apply, q1_apply, td3_update  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
@@ -647,8 +647,8 @@ def packed_init(capacity: int, obs_dim: int, act_dim: int, dtype=jnp.float32, n_
     """`buffer_init` packed: one zero row per transition (1-step returns only)."""
     if n_step:
         raise ValueError("the packed prototype holds 1-step transitions only")
-    empty = buffer_init(1, obs_dim, act_dim, dtype)
-    return PackedBuffer(jnp.zeros((capacity, 2 * obs_dim + act_dim + 2), dtype), empty.ptr, empty.size, obs_dim)
+    counter = jnp.zeros((), jnp.int32)
+    return PackedBuffer(jnp.zeros((capacity, 2 * obs_dim + act_dim + 2), dtype), counter, counter, obs_dim)
 
 
 def packed_add(buf: PackedBuffer, obs, action, reward, next_obs, terminal, valid=None) -> PackedBuffer:
