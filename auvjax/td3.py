@@ -172,13 +172,13 @@ def keep_if(ok: jax.Array, new, old):
     return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
 
 
-def guarded_step(learning_rate, loss, grads, params, opt_state, config: TD3Config, factor=None):
-    """One Adam step of `params` on `grads`, clipped to `max_grad_norm` and times the schedule's `factor` (None: the
-    constant schedule, no multiply), kept only when the loss and every gradient are finite (`keep_if`; else the
-    parameters and optimiser state stay as they were): (params, opt_state, ok)."""
+def guarded_step(loss, grads, params, opt_state, config: TD3Config, factor=None):
+    """One Adam step of `params` on `grads` at the rate stored in `opt_state`, clipped to `max_grad_norm` and times
+    the schedule's `factor` (None: the constant schedule, no multiply), kept only when the loss and every gradient
+    are finite (`keep_if`; else the parameters and optimiser state stay as they were): (params, opt_state, ok)."""
     ok = all_finite(loss, grads)
     grads = clip_grads(grads, config.max_grad_norm)
-    updates, new_opt_state = _adam(learning_rate).update(grads, opt_state, params)
+    updates, new_opt_state = _adam(opt_state.hyperparams["learning_rate"]).update(grads, opt_state, params)
     updates = updates if factor is None else scaled(updates, factor)
     new_params, new_opt_state = keep_if(ok, (optax.apply_updates(params, updates), new_opt_state), (params, opt_state))
     return new_params, new_opt_state, ok
@@ -245,7 +245,7 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
         return jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2), 0.5 * (jnp.mean(q1) + jnp.mean(q2))
 
     (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
-    critic_params, critic_opt_state, critic_ok = guarded_step(config.critic_lr, critic_loss, grads, state.critic_params,
+    critic_params, critic_opt_state, critic_ok = guarded_step(critic_loss, grads, state.critic_params,
                                                               state.critic_opt_state, config, factor)
     step = state.step + 1
     every_step = config.target_update == "critic-every-step"
@@ -271,9 +271,8 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
             return -jnp.mean(q) + penalty.astype(q.dtype)
 
         actor_loss, a_grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
-        actor_params, actor_opt_state, actor_ok = guarded_step(config.actor_lr, actor_loss, a_grads,
-                                                               state.actor_params, state.actor_opt_state, config,
-                                                               factor)
+        actor_params, actor_opt_state, actor_ok = guarded_step(actor_loss, a_grads, state.actor_params,
+                                                               state.actor_opt_state, config, factor)
         return (
             actor_params,
             actor_opt_state,
