@@ -1311,7 +1311,11 @@ def main(argv=None) -> int:
             rep = files.read_json(out / "profile_chunk.json")
         except (OSError, files.FileFormatError) as err:
             cli.fail(PROG, f"argument --rebuild: {err}")
-        return write_report(rep, out, print)
+        try:
+            return write_report(rep, out, print)
+        except KeyError as err:
+            cli.fail(PROG, f"argument --rebuild: {out / 'profile_chunk.json'} lacks {err} (written by an older version "
+                           "of this script: rerun it without --rebuild)")
     keep = None if args.keep_trace is None else cli.output_dir(PROG, "--keep-trace", args.keep_trace)
     cli.use_compile_cache("off", PROG)
     wall = time.perf_counter()
