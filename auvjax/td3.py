@@ -40,9 +40,11 @@ class TD3Config:
     actor_q: str = field("q1", "critic the actor ascends: q1 (TD3 as published) or min (min(Q1, Q2), as sbx does)",
                          static=True, choices=("q1", "min"))
     target_update: str = field("delayed", "when the targets move: delayed (TD3 as published: both targets on every "
-                               "policy_delay-th step, with the actor) or critic-every-step (the target critic after "
-                               "every critic step, the target actor with the actor)", static=True,
-                               choices=("delayed", "critic-every-step"))
+                               "policy_delay-th step, with the actor), critic-every-step (the target critic after "
+                               "every critic step, the target actor with the actor) or every-step (both targets "
+                               "after every critic step, the target actor toward the actor before that step's actor "
+                               "update, as sbx does)", static=True,
+                               choices=("delayed", "critic-every-step", "every-step"))
     critic_layer_norm: bool = field(False, "LayerNorm after each hidden layer of both critics", static=True)
     actor_init: str = field("near-zero", "the actor's output layer at init: near-zero (an untrained compensator is a "
                             "no-op) or default (flax's lecun-normal kernel, as sbx and SB3 start)", static=True,
@@ -217,7 +219,9 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     min(Q1, Q2) (`actor_q`; plus the CAPS smoothness terms, `caps_penalty`, with the key folded with 1) using the
     just-updated critic, and the target actor and target twin critic are soft-updated; otherwise actor params,
     actor optimiser state and targets are returned unchanged bit for bit. With `target_update` critic-every-step the
-    target critic is soft-updated after every critic step instead (the target actor still moves with the actor).
+    target critic is soft-updated after every critic step instead (the target actor still moves with the actor);
+    with every-step both are, the target actor toward the actor as it was before this step's actor update (sbx's
+    order: critic step, both targets, then the delayed actor step).
 
     Both steps are taken at the learning rates times `lr_factor(config, progress)` (`progress`: the fraction of
     the training budget done; the constant schedule ignores it).
@@ -248,9 +252,12 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     critic_params, critic_opt_state, critic_ok = guarded_step(critic_loss, grads, state.critic_params,
                                                               state.critic_opt_state, config, factor)
     step = state.step + 1
-    every_step = config.target_update == "critic-every-step"
+    every_step = config.target_update in ("critic-every-step", "every-step")
     critic_target = soft_update(state.target_critic_params, critic_params, config.xi) if every_step \
         else state.target_critic_params
+    actor_every_step = config.target_update == "every-step"
+    actor_target = soft_update(state.target_actor_params, state.actor_params, config.xi) if actor_every_step \
+        else state.target_actor_params
 
     step_next_obs = batch.next_obs if batch.step_next_obs is None else batch.step_next_obs  # CAPS: one step on
 
@@ -276,7 +283,7 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
         return (
             actor_params,
             actor_opt_state,
-            soft_update(state.target_actor_params, actor_params, config.xi),
+            actor_target if actor_every_step else soft_update(state.target_actor_params, actor_params, config.xi),
             critic_target if every_step else soft_update(state.target_critic_params, critic_params, config.xi),
             actor_loss.astype(critic_loss.dtype),
             (~actor_ok).astype(critic_loss.dtype),
@@ -286,7 +293,7 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
         return (
             state.actor_params,
             state.actor_opt_state,
-            state.target_actor_params,
+            actor_target,
             critic_target,
             jnp.zeros((), critic_loss.dtype),
             jnp.zeros((), critic_loss.dtype),

@@ -53,8 +53,10 @@ Differences between the two setups (also written into the JSON and the .md, `DIF
 - warm-up: both run `warmup_steps` vector steps without updates; auvjax acts with clip(N(0, expl_noise^2)) (the
   nominal law plus exploration noise), SB3 with uniform random actions in [-1, 1]^3 (full-scale compensation).
 - target networks: auvjax soft-updates the target actor and critics on the delayed actor steps only (every
-  policy_delay critic updates, as in the TD3 paper); sbx after every critic update (the same tau, twice as often).
-- actor loss: auvjax -Q1(s, pi(s)) (the TD3 paper); sbx -min(Q1, Q2)(s, pi(s)).
+  policy_delay critic updates, as in the TD3 paper); sbx after every critic update (the same tau, twice as often;
+  auvjax's `target_update every-step` does the same).
+- actor loss: auvjax -min(Q1, Q2)(s, pi(s)) with the preset's actor_q min (-Q1(s, pi(s)), the TD3 paper's, with
+  actor_q q1); sbx -min(Q1, Q2)(s, pi(s)).
 - critic loss: auvjax MSE(Q1, y) + MSE(Q2, y); sbx half of that (Adam is nearly invariant to the scale, but the
   gradient clip then acts on a gradient half as large).
 - gradient clip: sbx's TD3 has no max_grad_norm; the preset's global-norm clip is applied through sbx's own
@@ -140,7 +142,7 @@ def differences(cfg: TrainConfig) -> list[tuple[str, str, str]]:
     the target schedule, the clip and CAPS weights, the warm-up's actions, the actor's output init and the resets;
     options absent from the config read as their defaults)."""
     td3 = cfg.td3
-    every_step = getattr(td3, "target_update", "delayed") == "critic-every-step"
+    target_update = getattr(td3, "target_update", "delayed")
     caps = (td3.caps_temporal, td3.caps_spatial)
     own = {"actor loss": "-min(Q1, Q2)(s, pi(s)) (actor_q min)" if getattr(td3, "actor_q", "q1") == "min" else None,
            "warm-up": "warmup_steps vector steps with uniform actions in [-1, 1]^3 (warmup_action uniform)"
@@ -149,8 +151,10 @@ def differences(cfg: TrainConfig) -> list[tuple[str, str, str]]:
                                  if getattr(td3, "actor_init", "near-zero") == "default" else None,
            "episode resets": "all environments reset together every episode; a diverged one is reset at once with a "
                              "fresh scenario (reset_diverged)" if getattr(cfg, "reset_diverged", False) else None,
-           "target networks": "target critic after every critic update, target actor on the delayed actor steps "
-                              "(target_update critic-every-step)" if every_step else None,
+           "target networks": {"critic-every-step": "target critic after every critic update, target actor on the "
+                                                     "delayed actor steps (target_update critic-every-step)",
+                               "every-step": "both soft-updated after every critic update, before the delayed actor "
+                                             "step (target_update every-step)"}.get(target_update),
            "gradient clip": "none (max_grad_norm 0)" if td3.max_grad_norm <= 0 else None,
            "CAPS smoothness terms": "off (caps_temporal and caps_spatial 0)" if not any(caps) else None}
     return [(topic, own.get(topic) or left, right) for topic, left, right in DIFFERENCES]

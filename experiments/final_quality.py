@@ -1,9 +1,9 @@
 """Final quality: candidate changes to the `paper` preset, each trained for the full budget, read on validation.
 
-    python experiments/final_quality.py [--study sbx|authority|schedule|caps] [--seeds S,S,...] [--candidates NAME,...]
-                                        [--out DIR]
+    python experiments/final_quality.py [--study sbx|authority|schedule|caps|sbx-today] [--seeds S,S,...]
+                                        [--candidates NAME,...] [--out DIR]
 
-Four studies, each a list of candidates paired against its first (`base`):
+Five studies, each a list of candidates paired against its first (`base`):
 - `sbx` (issue 15): `experiments/bench_peers.py` found sbx's TD3 ending 2-4x lower in per-scenario MSE than
   auvjax's after the same budget, and lists the differences between the two setups; each candidate is the preset as
   it was when the study ran (the actor on Q1, the action scale 300 / 800 / 40, the actor's learning rate 5e-3) with
@@ -30,6 +30,15 @@ Four studies, each a list of candidates paired against its first (`base`):
   tracking (the `sbx` study); with today's slower actor, do they still buy the smoothness? Today's preset with
   both CAPS weights at 0, and also with 1,200 N in sway (CAPS off saturated sway 11% of the time at 800 N).
   Chosen by issue 12's goal. Out: experiments/results/final_quality/caps.
+- `sbx-today` (issue 15's final quality): the `sbx` study's differences again, on today's preset (the actor at 3e-4
+  on min(Q1, Q2), which sbx also ascends), since `bench_peers.py` still finds auvjax ending 1.5-1.7x above sbx in x
+  and y MSE per scenario: the actor's default initialisation, the uniform warm-up, the target critic after every
+  critic step, a diverged environment reset at once, and all of them; both targets after every critic step (what
+  sbx does; the `sbx` study's "target-every-step" moved the critic's only), alone and with the other three; and the
+  global-norm clip at 2 or none (sbx halves
+  the critic's loss, so the clip of 1 it is given acts on its critic as 2 does here: Adam does not see the scale;
+  the actor's clip moves with it here). Chosen by issue 12's goal on fresh development seeds. Out:
+  experiments/results/final_quality/sbx-today.
 
 Each candidate is trained by `python -m auvjax.sweep`: one static point, its seeds as the population, into
 OUT/<name>/. A folder whose sweep has the same resolved config (its config.json) and seeds is read, not retrained,
@@ -131,6 +140,18 @@ STUDIES = {
         "caps-off": {"caps_temporal": 0.0, "caps_spatial": 0.0},
         "caps-off-scale-y-1200": {"caps_temporal": 0.0, "caps_spatial": 0.0, "action_scale": NEW_SCALE},
     }, (890, 891, 892), "experiments/results/final_quality/caps", choose_by_goal=True),
+    "sbx-today": Study("sbx's differences on today's preset", {}, {
+        "base": {},
+        "actor-default-init": {"actor_init": "default"},
+        "uniform-warmup": {"warmup_action": "uniform"},
+        "target-every-step": {"target_update": "critic-every-step"},
+        "reset-diverged": {"reset_diverged": True},
+        "sbx-like": SBX,
+        "targets-every-step": {"target_update": "every-step"},
+        "sbx-like-targets-every-step": {**SBX, "target_update": "every-step"},
+        "grad-clip-2": {"max_grad_norm": 2.0},
+        "no-grad-clip": {"max_grad_norm": 0.0},
+    }, (900, 901, 902), "experiments/results/final_quality/sbx-today", choose_by_goal=True),
 }
 
 

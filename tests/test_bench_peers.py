@@ -62,7 +62,7 @@ def test_budget_and_grad_clip_defaults():
 
 def test_differences_follow_the_config():
     # catches the differences printed from the static table whatever the config (a preset without the clip or
-    # CAPS would still be reported as using them)
+    # CAPS, or with the targets moved every step, would still be reported as it is by default)
     cfg = bp.bench_config()
     assert [t for t, _, _ in bp.differences(cfg)] == [t for t, _, _ in bp.DIFFERENCES]
     plain = cfg.replace(td3=cfg.td3.replace(max_grad_norm=0.0, caps_temporal=0.0, caps_spatial=0.0))
@@ -75,6 +75,9 @@ def test_differences_follow_the_config():
     assert "uniform" in rows["warm-up"] and "flax default" in rows["actor output layer"]
     assert "reset at once" in rows["episode resets"]
     assert {t: a for t, a, _ in bp.differences(cfg)}["warm-up"] == dict((t, a) for t, a, _ in bp.DIFFERENCES)["warm-up"]
+    targets = {m: {t: a for t, a, _ in bp.differences(cfg.replace(td3=cfg.td3.replace(target_update=m)))}[
+        "target networks"] for m in ("delayed", "critic-every-step", "every-step")}
+    assert len(set(targets.values())) == 3 and "(target_update every-step)" in targets["every-step"]
 
 
 def test_step_infos_marks_only_time_limits_as_truncations():

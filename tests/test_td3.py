@@ -344,6 +344,27 @@ def test_critic_target_every_step():
         st = new
 
 
+def test_both_targets_every_step_in_sbx_order():
+    """With target_update every-step both targets follow the soft rule after every critic step, the target actor
+    toward the actor as it was BEFORE that step's actor update (sbx's order). Catches the flag ignored for the
+    actor (its target then moves only on actor steps, toward the updated actor) and the target actor moved twice
+    or toward the updated actor on actor steps."""
+    cfg = SMALL.replace(policy_delay=2, target_update="every-step")
+    st = init(jax.random.key(0), SMALL, OBS, ACT)
+    soft = lambda t, o: [cfg.xi * b + (1 - cfg.xi) * a for a, b in zip(_np(t), _np(o))]
+    for i in range(3):
+        new, _ = update(st, _batch(i), jax.random.key(100 + i), cfg)
+        for x, want in zip(_np(new.target_critic_params), soft(st.target_critic_params, new.critic_params)):
+            np.testing.assert_allclose(x, want, rtol=1e-6, atol=1e-8)
+        for x, want in zip(_np(new.target_actor_params), soft(st.target_actor_params, st.actor_params)):
+            np.testing.assert_allclose(x, want, rtol=1e-6, atol=1e-8)
+        if i == 1:  # the actor step: toward the updated actor would be another target
+            assert _differs_everywhere(new.actor_params, st.actor_params)
+        if i == 2:  # the actor moved at step 1, so its target moves on this critic-only step
+            assert _differs_everywhere(new.target_actor_params, st.target_actor_params)
+        st = new
+
+
 def test_critic_layer_norm():
     """critic_layer_norm puts a LayerNorm (one scale and bias per unit and critic) after every hidden layer of both
     critics, and an update with it stays finite. Catches the flag not reaching the critic."""
