@@ -7,8 +7,9 @@ CPU: the host split into one device per core, the default), and of the plain Num
 `experiments/numpy_reference.py` on the same closed loop; it checks that one NumPy and one JAX trajectory agree and
 compares the split batch's metrics with one device's (same bits, max relative difference), and writes a JSON report.
 
-`train` measures the default trainer (compile time, env-steps/s, updates/s), TD3 updates/s and achieved GFLOP/s
-at 256x256 networks and batch 256 against a plain matmul chain of the critic's shapes, and the time to quality
+`train` measures the default trainer (the seconds to build its init and chunk as the CLI does, and whether they
+were compiled or loaded whole from the executable cache; env-steps/s, updates/s), TD3 updates/s and achieved
+GFLOP/s at 256x256 networks and batch 256 against a plain matmul chain of the critic's shapes, and the time to quality
 per seed (`--seeds`, default 100,101,102): training wall seconds (compile included, evaluation excluded) until,
 on the seed's validation stream, the paired steady-window reduction of means beats the paper's on every axis and
 LRL loses no more rollouts (diverged or heading_lost) than L; the seed's test stream, evaluated once at that chunk,
@@ -381,7 +382,7 @@ def bench_train(args) -> int:
     from auvjax.env import obs_dim as env_obs_dim
     from auvjax.td3 import TD3Config
     from auvjax.train import preset_config
-    from auvjax.trainer import make_trainer
+    from auvjax.trainer import compile_trainer, make_trainer
 
     prog = "python -m auvjax.bench train"
     out = cli.output_file(prog, "--out", args.out)
@@ -389,16 +390,21 @@ def bench_train(args) -> int:
     report: dict = {"environment": environment(), "command": args.command_line,
                     "compile_cache": None if args.compile_cache_dir is None else str(args.compile_cache_dir)}
     cfg = quick_config() if args.quick else preset_config("paper")
-    # 1. the default trainer: compile time, env-steps/s and updates/s of a chunk past the warm-up
+    # 1. the default trainer: its init and chunk as the CLI gets them (compiled side by side, or loaded whole from
+    #    the executable cache), then env-steps/s and updates/s of a chunk past the warm-up
     trainer = make_trainer(cfg)
-    state = jax.jit(trainer.init)(jax.random.key(0), cfg)
     start = time.perf_counter()
-    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state, cfg).compile()
+    init, chunk, compiled = compile_trainer(trainer, jax.random.key(0), cfg)
     compile_s = time.perf_counter() - start
+    state = init(jax.random.key(0), cfg)
     (state, _), first_s = _timed(chunk, state, cfg)
     (state, _), chunk_s = _timed(chunk, state, cfg)
     steps = cfg.chunk_steps
     report["default"] = {"preset": "tiny" if args.quick else "paper", "compile_s": compile_s,
+                         "compiled_programs": compiled,
+                         "compile_note": "compile_s: init and chunk built as the CLI builds them (compile_trainer): "
+                                         "compiled side by side, or loaded whole from the executable cache (then "
+                                         "compiled_programs is empty and compile_s is the load)",
                          "first_chunk_s": first_s, "chunk_s": chunk_s, "num_envs": cfg.num_envs,
                          "env_steps_per_s": steps * cfg.num_envs / chunk_s,
                          "updates_per_s": steps * cfg.updates_per_step / chunk_s,
@@ -430,7 +436,9 @@ def bench_train(args) -> int:
                 "both branches of the delayed-actor lax.cond and elementwise work, so it is an upper bound; the "
                 "matmul chain has the critic's layer shapes"}
     d, u = report["default"], report["td3_256x256_batch256"]
-    print(f"default ({d['preset']}): compile {d['compile_s']:.1f} s, {d['env_steps_per_s']:.0f} env-steps/s, "
+    built = (f"compiled {' and '.join(d['compiled_programs'])} in" if d["compiled_programs"]
+             else "init and chunk loaded from the executable cache in")
+    print(f"default ({d['preset']}): {built} {d['compile_s']:.1f} s, {d['env_steps_per_s']:.0f} env-steps/s, "
           f"{d['updates_per_s']:.0f} updates/s ({d['num_envs']} envs, {d['actor_hidden']} nets, batch "
           f"{d['batch_size']})")
     print(f"256x256 batch 256: {u['updates_per_s']:.0f} updates/s, {u['update_gflops']:.1f} GFLOP/s in the update vs "

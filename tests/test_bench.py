@@ -110,6 +110,8 @@ def test_train_quick_writes_report(tmp_path):
     assert proc.returncode == 0, proc.stderr
     report = _strict(out.read_text())
     assert report["default"]["updates_per_s"] > 0 and report["td3_256x256_batch256"]["flops_per_update"] > 0
+    assert set(report["default"]["compiled_programs"]) <= {"trainer-init", "trainer-chunk"}
+    assert ("compiled trainer-" in proc.stdout) == bool(report["default"]["compiled_programs"])
     standalone = _strict(ttq.read_text())
     assert standalone["seeds"] == report["time_to_quality"]["seeds"] == list(bench.TTQ_SEEDS)
     for row in standalone["per_seed"]:  # cold and warm time to quality, each from a fresh process
