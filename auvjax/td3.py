@@ -252,8 +252,8 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     critic_params, critic_opt_state, critic_ok = guarded_step(critic_loss, grads, state.critic_params,
                                                               state.critic_opt_state, config, factor)
     step = state.step + 1
-    every_step = config.target_update in ("critic-every-step", "every-step")
-    critic_target = soft_update(state.target_critic_params, critic_params, config.xi) if every_step \
+    critic_every_step = config.target_update in ("critic-every-step", "every-step")
+    critic_target = soft_update(state.target_critic_params, critic_params, config.xi) if critic_every_step \
         else state.target_critic_params
     actor_every_step = config.target_update == "every-step"
     actor_target = soft_update(state.target_actor_params, state.actor_params, config.xi) if actor_every_step \
@@ -284,7 +284,7 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
             actor_params,
             actor_opt_state,
             actor_target if actor_every_step else soft_update(state.target_actor_params, actor_params, config.xi),
-            critic_target if every_step else soft_update(state.target_critic_params, critic_params, config.xi),
+            critic_target if critic_every_step else soft_update(state.target_critic_params, critic_params, config.xi),
             actor_loss.astype(critic_loss.dtype),
             (~actor_ok).astype(critic_loss.dtype),
         )

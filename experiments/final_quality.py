@@ -239,7 +239,7 @@ def points(diff: dict) -> str:
 def format_markdown(res: dict) -> str:
     """The study as markdown: one row per candidate, validation only."""
     env = res["environment"]
-    base = ", ".join(f"{k}={json_value(v)}" for k, v in res["study_base"].items())
+    base = ", ".join(f"{k}={json_value(v)}" for k, v in res["study_base"].items()) or "no field changed"
     lines = [f"# Final quality: {res['title']}, after the full budget", "",
              f"`{res['command']}` on {env['cpu_model']} ({env['cpu_count']} cores); each candidate's sweep command "
              f"is in the JSON. The `paper` preset as it was when the study ran ({base}) with the change named, "
