@@ -35,10 +35,9 @@ Five studies, each a list of candidates paired against its first (`base`):
   and y MSE per scenario: the actor's default initialisation, the uniform warm-up, the target critic after every
   critic step, a diverged environment reset at once, and all of them; both targets after every critic step (what
   sbx does; the `sbx` study's "target-every-step" moved the critic's only), alone and with the other three; and the
-  global-norm clip at 2 or none (sbx halves
-  the critic's loss, so the clip of 1 it is given acts on its critic as 2 does here: Adam does not see the scale;
-  the actor's clip moves with it here). Chosen by issue 12's goal on fresh development seeds. Out:
-  experiments/results/final_quality/sbx-today.
+  global-norm clip at 2 or none (sbx halves the critic's loss, so the clip of 1 it is given acts on its critic as
+  2 does here: Adam does not see the scale; the actor's clip moves with it here). Chosen by issue 12's goal on
+  fresh development seeds. Out: experiments/results/final_quality/sbx-today.
 
 Each candidate is trained by `python -m auvjax.sweep`: one static point, its seeds as the population, into
 OUT/<name>/. A folder whose sweep has the same resolved config (its config.json) and seeds is read, not retrained,
