@@ -46,6 +46,10 @@ class TD3Config:
                                "update, as sbx does)", static=True,
                                choices=("delayed", "critic-every-step", "every-step"))
     critic_layer_norm: bool = field(False, "LayerNorm after each hidden layer of both critics", static=True)
+    critic_loss: str = field("sum", "the twin critic's loss: sum (MSE(Q1, y) + MSE(Q2, y), TD3 as published) or "
+                             "half (half of that, as sbx and SB3 take it: Adam does not see the scale, but the "
+                             "gradient clip then acts on a gradient half as large)", static=True,
+                             choices=("sum", "half"))
     actor_init: str = field("near-zero", "the actor's output layer at init: near-zero (an untrained compensator is a "
                             "no-op) or default (flax's lecun-normal kernel, as sbx and SB3 start)", static=True,
                             choices=("near-zero", "default"))
@@ -214,7 +218,7 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     """One TD3 step: a twin-critic update, then every `policy_delay`-th step the actor and all target updates.
 
     Critic target y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', smoothed a') (gamma^m for an m-step batch:
-    `batch.discount`); loss = MSE(Q1, y) + MSE(Q2, y).
+    `batch.discount`); loss = MSE(Q1, y) + MSE(Q2, y), or half that with `critic_loss` half.
     When (step + 1) % policy_delay == 0 (a `lax.cond`), the actor takes a step on -mean Q(s, pi(s)) with Q = Q1 or
     min(Q1, Q2) (`actor_q`; plus the CAPS smoothness terms, `caps_penalty`, with the key folded with 1) using the
     just-updated critic, and the target actor and target twin critic are soft-updated; otherwise actor params,
@@ -246,7 +250,8 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
 
     def critic_loss_fn(params):
         q1, q2 = critic.apply(params, batch.obs, batch.action)
-        return jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2), 0.5 * (jnp.mean(q1) + jnp.mean(q2))
+        loss = jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2)
+        return 0.5 * loss if config.critic_loss == "half" else loss, 0.5 * (jnp.mean(q1) + jnp.mean(q2))
 
     (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
     critic_params, critic_opt_state, critic_ok = guarded_step(critic_loss, grads, state.critic_params,

@@ -220,6 +220,36 @@ def test_grad_clipping_reaches_both_updates():
     assert _differs_everywhere(free.actor_params, tiny.actor_params)
 
 
+def test_half_critic_loss_is_the_sum_with_the_critic_clip_doubled():
+    """critic_loss half reports half the loss, and its critic follows the sum's with the clip doubled: Adam does not
+    see the scale, the clip does (sbx's loss with a clip c is auvjax's with 2c)."""
+    # catches half applied to the reported loss only (its critic would follow the sum's at the same clip, bit for
+    # bit) and the option ignored (the loss would not halve)
+    cfg = SMALL.replace(policy_delay=100)  # no actor step in four updates: the critic's trajectory alone
+    st0 = init(jax.random.key(1), cfg, OBS, ACT)
+
+    def run(loss, max_norm):
+        st, first = st0, None
+        for i in range(4):
+            st, m = update(st, _batch(30 + i), jax.random.key(40 + i),
+                           cfg.replace(critic_loss=loss, max_grad_norm=max_norm))
+            first = float(m["critic_loss"]) if first is None else first
+        return st.critic_params, first
+
+    def gap(a, b):
+        """The largest difference of two runs' parameters, relative to b's own move from the start, over leaves."""
+        return max(np.abs(x - y).max() / np.abs(y - z).max() for x, y, z in zip(_np(a), _np(b), _np(st0.critic_params)))
+
+    # these bounds fall among the four steps' gradient norms (2-10 here), so the clip binds on some steps only;
+    # where it binds on every step a clipped gradient has the bound's norm whatever the loss's scale
+    for c in (2.0, 3.0, 4.0):
+        half, loss_half = run("half", c)
+        doubled, loss_sum = run("sum", 2 * c)
+        np.testing.assert_allclose(loss_half, 0.5 * loss_sum, rtol=1e-6)
+        assert gap(half, doubled) < 0.01  # the same up to Adam's eps, which does see the scale
+        assert gap(half, run("sum", c)[0]) > 0.05
+
+
 def _short_run(seed):
     """Init from `seed` and take three updates with seed-derived noise."""
     k_init, k_run = jax.random.split(jax.random.key(seed))
