@@ -4,6 +4,7 @@
                                       [--eval-rollouts 64,256] [--out experiments/results/bench_peers]
                                       [--ttq-json experiments/results/time_to_quality.json | --no-ttq-json]
                                       [--sbx-no-grad-clip] [--compile-cache DIR|off]
+                                      [--auvjax-set NAME=VALUE ...]
 
 sbx needs the optional extra `peers`, best in a venv of its own (the CPU torch wheel first, so pip does not pull
 a CUDA build):
@@ -27,6 +28,13 @@ measures), so a lower MSE bought with chatter shows as such. The two final polic
 other, paired on the same test scenarios: the per-rollout MSE ratio auvjax/sbx, median and quartiles per axis, a
 scenario that diverged under either left out (and counted). The evaluation programs are compiled once, ahead of
 time, and take the actor parameters as their argument.
+
+A diagnostic: `--auvjax-set NAME=VALUE` (repeatable; the sweep's field names and value syntax, tuples as a/b/c)
+trains a third entry, `auvjax-set`, beside the other two on every seed: auvjax with those fields changed, e.g.
+every difference below that has a config field set to sbx's side. It is paired against sbx on the same test
+scenarios as auvjax is, and listed with its own differences. Only the agent's and the loop's fields may change
+(the environment, the budget and the evaluation are the benchmark's); such a run leaves the time-to-quality JSON
+alone, since its `peers` are the preset's.
 
 The clock. Before every (library, seed) training JAX's in-memory caches are cleared (`jax.clear_caches`) and by
 default the persistent compilation cache is off (`--compile-cache off`), so each seed compiles everything it runs,
@@ -58,7 +66,7 @@ Differences between the two setups (also written into the JSON and the .md, `DIF
 - actor loss: auvjax -min(Q1, Q2)(s, pi(s)) with the preset's actor_q min (-Q1(s, pi(s)), the TD3 paper's, with
   actor_q q1); sbx -min(Q1, Q2)(s, pi(s)).
 - critic loss: auvjax MSE(Q1, y) + MSE(Q2, y); sbx half of that (Adam is nearly invariant to the scale, but the
-  gradient clip then acts on a gradient half as large).
+  gradient clip then acts on a gradient half as large; auvjax's `critic_loss half` does the same).
 - gradient clip: sbx's TD3 has no max_grad_norm; the preset's global-norm clip is applied through sbx's own
   `optimizer_class` hook (optax.chain(clip_by_global_norm, adam), one per network, as auvjax clips each network
   apart); `--sbx-no-grad-clip` runs stock Adam.
@@ -90,18 +98,21 @@ import numpy as np
 
 from auvjax import bench, cli, files
 from auvjax import env as envlib
-from auvjax.config import config_to_dict
+from auvjax.config import config_to_dict, json_value
 from auvjax.evaluation import comparison, compensator, eval_sim, oracle_sim
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
 from auvjax.rollout import make_rollout
 from auvjax.stats import paired
 from auvjax.streams import stream_key
+from auvjax.sweep.spec import Fields, format_value, parse_grid
 from auvjax.train import percent, preset_config
 from auvjax.trainer import ACT_DIM, TrainConfig, compile_trainer, make_trainer
 
 PROG = "python experiments/bench_peers.py"
 LIBRARIES = ("auvjax", "sbx")
+VARIANT = "auvjax-set"  # auvjax with --auvjax-set's fields changed, trained beside the others when asked for
+FIXED_BY_BENCH = ("num_envs", "episodes", "num_chunks", "eval_rollouts", "eval_horizon")  # besides every env field
 PEERS = ("sbx",)  # the libraries that go into the time-to-quality JSON's `peers` object
 DEFAULT_SEEDS = (500, 501, 502)  # fresh seeds, never used while developing
 NUM_CHECKPOINTS = 20  # evaluation checkpoints: the budget in 5% chunks, as bench ttq's paper preset
@@ -139,8 +150,8 @@ NOT_IN_SBX = ("caps_temporal", "caps_spatial", "caps_sigma")  # TD3Config fields
 
 def differences(cfg: TrainConfig) -> list[tuple[str, str, str]]:
     """DIFFERENCES with auvjax's side read from `cfg` where the config can change it (the critic the actor ascends,
-    the target schedule, the clip and CAPS weights, the warm-up's actions, the actor's output init and the resets;
-    options absent from the config read as their defaults)."""
+    the target schedule, the critic loss's scale, the clip and CAPS weights, the warm-up's actions, the actor's
+    output init and the resets; options absent from the config read as their defaults)."""
     td3 = cfg.td3
     target_update = getattr(td3, "target_update", "delayed")
     caps = (td3.caps_temporal, td3.caps_spatial)
@@ -155,6 +166,8 @@ def differences(cfg: TrainConfig) -> list[tuple[str, str, str]]:
                                                      "delayed actor steps (target_update critic-every-step)",
                                "every-step": "both soft-updated after every critic update, before the delayed actor "
                                              "step (target_update every-step)"}.get(target_update),
+           "critic loss": "0.5 x (MSE(Q1, y) + MSE(Q2, y)) (critic_loss half)"
+                          if getattr(td3, "critic_loss", "sum") == "half" else None,
            "gradient clip": "none (max_grad_norm 0)" if td3.max_grad_norm <= 0 else None,
            "CAPS smoothness terms": "off (caps_temporal and caps_spatial 0)" if not any(caps) else None}
     return [(topic, own.get(topic) or left, right) for topic, left, right in DIFFERENCES]
@@ -166,6 +179,36 @@ def bench_config(episodes: int | None = None) -> TrainConfig:
     """The `paper` preset with `episodes` (default the preset's) and NUM_CHECKPOINTS chunks."""
     cfg = preset_config(PRESET)
     return cfg.replace(episodes=cfg.episodes if episodes is None else episodes, num_chunks=NUM_CHECKPOINTS)
+
+
+def auvjax_overrides(items, cfg: TrainConfig) -> dict:
+    """`--auvjax-set NAME=VALUE` items as {field: value}, each a field of the agent or the loop that the benchmark
+    does not fix; cli.UsageError naming the flag otherwise."""
+    fields, out = Fields(cfg), {}
+    for text in items:
+        name, values = parse_grid(text, fields, "--auvjax-set")
+        if len(values) != 1:
+            raise cli.UsageError(f"argument --auvjax-set: {name}: expected one value, got {len(values)}")
+        if fields.paths[name][0] == "env" or name in FIXED_BY_BENCH:
+            raise cli.UsageError(f"argument --auvjax-set: {name} is fixed by the benchmark (every library trains "
+                                 f"on the same environment and budget and is evaluated alike)")
+        if name in out:
+            raise cli.UsageError(f"argument --auvjax-set: {name} given twice")
+        out[name] = values[0]
+    return out
+
+
+def library_configs(cfg: TrainConfig, overrides: dict) -> dict[str, TrainConfig]:
+    """Each library's config: `cfg` for auvjax and sbx, and with `overrides` set for the VARIANT when any."""
+    cfgs = {lib: cfg for lib in LIBRARIES}
+    if overrides:
+        cfgs[VARIANT] = Fields(cfg).apply(cfg, overrides)
+    return cfgs
+
+
+def is_auvjax(lib: str) -> bool:
+    """Whether `lib` is trained by auvjax's own trainer (the preset's or the VARIANT)."""
+    return lib in ("auvjax", VARIANT)
 
 
 def sbx_hyperparameters(cfg: TrainConfig, grad_clip: bool = True) -> dict:
@@ -359,7 +402,7 @@ def sbx_policy(actor):
 def example_params(lib: str, cfg: TrainConfig):
     """Actor parameters of the right structure for `lib` (to compile its evaluation before training)."""
     obs = jnp.zeros((1, envlib.obs_dim(cfg.env)))
-    if lib == "auvjax":
+    if is_auvjax(lib):
         from auvjax.td3 import td3_init
 
         return td3_init(jax.random.key(0), cfg.td3, obs.shape[1], ACT_DIM).actor_params
@@ -368,10 +411,11 @@ def example_params(lib: str, cfg: TrainConfig):
 
 class Evaluator:
     """The held-out programs, compiled once ahead of time: L, the oracle (the floor of the control rate, test
-    only), and LRL of every library with its actor parameters as the argument, on `n_validation` and `n_test`
-    scenarios of a stream."""
+    only), and LRL of every library (its config in `cfgs`; one environment for all) with its actor parameters as
+    the argument, on `n_validation` and `n_test` scenarios of a stream."""
 
-    def __init__(self, cfg: TrainConfig, libraries, n_validation: int, n_test: int):
+    def __init__(self, cfgs: dict[str, TrainConfig], libraries, n_validation: int, n_test: int):
+        cfg = cfgs["auvjax"]
         sim = eval_sim(cfg.env, cfg.eval_horizon)
         key = stream_key(0, "validation")
         self.counts = {"validation": n_validation, "test": n_test}
@@ -379,9 +423,10 @@ class Evaluator:
         for stream, n in self.counts.items():
             self.programs[stream, "L"] = make_rollout(sim, n).lower(key).compile()
             for lib in libraries:
-                comp = compensator(cfg.env, cfg.td3, policy=None if lib == "auvjax" else sbx_policy(sbx_actor(cfg)))
-                run = make_rollout(sim, n, compensator=comp, action_scale=cfg.env.action_scale)
-                self.programs[stream, lib] = run.lower(key, example_params(lib, cfg)).compile()
+                c = cfgs[lib]
+                comp = compensator(c.env, c.td3, policy=None if is_auvjax(lib) else sbx_policy(sbx_actor(c)))
+                run = make_rollout(sim, n, compensator=comp, action_scale=c.env.action_scale)
+                self.programs[stream, lib] = run.lower(key, example_params(lib, c)).compile()
 
     def base(self, seed: int, stream: str, controller: str = "L") -> tuple:
         """(per_rollout, diverged) of L (or the oracle, on test) on the seed's stream, on the host."""
@@ -474,7 +519,7 @@ class SbxRun:
                 "sanitized_transitions": c["sanitized_transitions"], "updates": int(self.model._n_updates)}
 
 
-RUNS = {"auvjax": AuvjaxRun, "sbx": SbxRun}
+RUNS = {"auvjax": AuvjaxRun, "sbx": SbxRun, VARIANT: AuvjaxRun}
 
 
 # --- one (library, seed): train, validate per chunk, test at the stop and at the end ------------------------------
@@ -561,6 +606,11 @@ def pair_libraries(auvjax_run: tuple, sbx_run: tuple) -> dict:
             "median_mse": {lib: {"mse": block["summaries"][lib]["mse_median"],
                                  "mse_steady": block["summaries"][lib]["mse_steady_median"]}
                            for lib in ("auvjax", "sbx")}}
+
+
+def pair_key(lib: str) -> str:
+    """The report's key of `lib`'s (auvjax or the VARIANT) pairing against sbx."""
+    return f"paired_{lib.replace('-', '_')}_vs_sbx"
 
 
 def pool_runs(runs: list[tuple]) -> tuple:
@@ -710,12 +760,14 @@ def markdown(report: dict) -> str:
             lines.append(f"| {lib} | {r['seed']} | {_axes(rate, _num)} | {_axes(over, _num)} | "
                          f"{_axes(c['LRL']['saturation_fraction'], _num)} | {_axes(c['LRL']['peak_tau'], _num)} | "
                          f"{_axes(c['L']['control_rate'], _num)} | {_axes(floor, _num)} |")
-    pair = report.get("paired_auvjax_vs_sbx")
-    if pair:
-        lines += ["", "## auvjax against sbx, paired on the same test scenarios", "",
-                  "Final policies; per-rollout MSE ratio auvjax / sbx (below 1: auvjax tracks better), median "
+    for lib in ("auvjax", VARIANT):
+        pair = report.get(pair_key(lib))
+        if not pair:
+            continue
+        lines += ["", f"## {lib} against sbx, paired on the same test scenarios", "",
+                  f"Final policies; per-rollout MSE ratio {lib} / sbx (below 1: {lib} tracks better), median "
                   "[q25, q75]; a scenario that diverged under either is left out.", "",
-                  "| seed | kept | left out (auvjax only / sbx only / both) | ratio x | y | psi | steady ratio x | y | "
+                  f"| seed | kept | left out ({lib} only / sbx only / both) | ratio x | y | psi | steady ratio x | y | "
                   "psi |", "|---|---|---|---|---|---|---|---|---|"]
         for label, p in [(str(r["seed"]), r) for r in pair["per_seed"]] + [("pooled", pair["pooled"])]:
             e = p["excluded_by"]
@@ -748,6 +800,12 @@ def markdown(report: dict) -> str:
             lines.append(f"| {name} | {left} | {right} |")
     lines += ["", "## Differences between the two setups", "", "| topic | auvjax | sbx |", "|---|---|---|"]
     lines += [f"| {d['topic']} | {d['auvjax']} | {d['sbx']} |" for d in report["differences"]]
+    variant = report.get("auvjax_set")
+    if variant:
+        lines += ["", f"## {VARIANT}: auvjax with " + ", ".join(f"{k} = {format_value(x)}"
+                                                                for k, x in variant["fields"].items()), "",
+                  f"| topic | {VARIANT} | sbx |", "|---|---|---|"]
+        lines += [f"| {d['topic']} | {d['auvjax']} | {d['sbx']} |" for d in variant["differences"]]
     return "\n".join(lines) + "\n"
 
 
@@ -801,11 +859,20 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--compile-cache", default="off", metavar="DIR|off",
                    help="persistent XLA compilation cache for both libraries; 'off' makes every seed compile "
                         "everything it runs, as bench ttq's cold run [default: off]")
+    p.add_argument("--auvjax-set", action="append", default=[], metavar="NAME=VALUE",
+                   help=f"(repeatable) also train `{VARIANT}`: auvjax with this agent or loop field changed (the "
+                        f"sweep's names; tuples as a/b/c), paired against sbx as auvjax is; leaves the "
+                        f"time-to-quality JSON alone")
     args = p.parse_args(argv)
     args.cfg = bench_config(args.episodes)
     if args.cfg.total_steps % NUM_CHECKPOINTS:
         p.error(f"argument --episodes: {args.cfg.total_steps} vector steps do not split into {NUM_CHECKPOINTS} "
                 f"equal chunks")
+    try:
+        args.overrides = auvjax_overrides(args.auvjax_set, args.cfg)
+        args.cfgs = library_configs(args.cfg, args.overrides)
+    except (cli.UsageError, ValueError) as err:
+        p.error(str(err))
     return args
 
 
@@ -838,7 +905,7 @@ def main(argv=None) -> int:
     args = parse(argv)
     json_path, md_path = output_paths(args.out)
     ttq_path, ttq = None, None
-    if not args.no_ttq_json:
+    if not args.no_ttq_json and not args.overrides:
         ttq_path = Path(args.ttq_json) if str(args.ttq_json).strip() else None
         if ttq_path is None:
             cli.fail(PROG, "argument --ttq-json: expected a path, got ''")
@@ -847,7 +914,10 @@ def main(argv=None) -> int:
             cli.output_file(PROG, "--ttq-json", ttq_path)
     check_sbx(args.libraries)
     cache = cli.use_compile_cache(args.compile_cache, PROG)
-    cfg, libs, seeds = args.cfg, args.libraries, args.seeds
+    cfg, cfgs, seeds = args.cfg, args.cfgs, args.seeds
+    libs = list(args.libraries)
+    if args.overrides:  # trained right after auvjax (or first), so each seed's auvjax runs sit side by side
+        libs.insert(libs.index("auvjax") + 1 if "auvjax" in libs else 0, VARIANT)
     n_val, n_test = args.eval_rollouts
     command = shlex.join(["python", "experiments/bench_peers.py", *argv])
     load_at_start = bench.load_average()
@@ -856,7 +926,7 @@ def main(argv=None) -> int:
           f"{cfg.total_steps} vector steps in {NUM_CHECKPOINTS} chunks; {n_val} validation / {n_test} test rollouts; "
           f"compilation cache {cache or 'off'}; {jax.default_backend()}, load average {load_at_start}", flush=True)
     t = time.perf_counter()
-    evaluator = Evaluator(cfg, libs, n_val, n_test)
+    evaluator = Evaluator(cfgs, libs, n_val, n_test)
     print(f"compiled the evaluation programs in {time.perf_counter() - t:.1f} s", flush=True)
 
     rows: dict[str, list] = {lib: [] for lib in libs}
@@ -865,7 +935,8 @@ def main(argv=None) -> int:
         base = {stream: evaluator.base(seed, stream) for stream in ("validation", "test")}
         base["oracle"] = evaluator.base(seed, "test", "oracle")
         for lib in libs:
-            row, final_run = train_seed(lib, cfg, seed, evaluator, base, grad_clip=not args.sbx_no_grad_clip)
+            row, final_run = train_seed(lib, cfgs[lib], seed, evaluator, base,
+                                        grad_clip=not args.sbx_no_grad_clip)
             rows[lib].append(row)
             finals[lib].append(final_run)
             when = "not reached" if row["reached_s"] is None else \
@@ -896,25 +967,35 @@ def main(argv=None) -> int:
         "libraries": {lib: {"per_seed": rows[lib], "summary": summary(rows[lib])} for lib in libs},
         "outputs": {"json": str(json_path), "md": str(md_path)},
     }
-    if "auvjax" in libs and "sbx" in libs:
-        per_seed = [{"seed": s, **pair_libraries(a, b)} for s, a, b in zip(seeds, finals["auvjax"], finals["sbx"])]
-        report["paired_auvjax_vs_sbx"] = {
-            "per_seed": per_seed, "pooled": pair_libraries(pool_runs(finals["auvjax"]), pool_runs(finals["sbx"])),
-            "note": "final policies on each seed's test stream; ratio = auvjax / sbx per rollout (MSE whole "
-                    "horizon, steady_ratio the steady window); scenarios diverged under either left out"}
+    if args.overrides:
+        v = cfgs[VARIANT]
+        report["hyperparameters"][VARIANT] = auvjax_hyperparameters(v)
+        report["auvjax_set"] = {"fields": {k: json_value(x) for k, x in args.overrides.items()},
+                                "config": config_to_dict(v),
+                                "differences": [{"topic": t_, "auvjax": a, "sbx": s} for t_, a, s in differences(v)]}
+    for lib in ("auvjax", VARIANT):
+        if lib in libs and "sbx" in libs:
+            per_seed = [{"seed": s, **pair_libraries(a, b)} for s, a, b in zip(seeds, finals[lib], finals["sbx"])]
+            report[pair_key(lib)] = {
+                "per_seed": per_seed, "pooled": pair_libraries(pool_runs(finals[lib]), pool_runs(finals["sbx"])),
+                "note": f"final policies on each seed's test stream; ratio = {lib} / sbx per rollout (MSE whole "
+                        "horizon, steady_ratio the steady window); scenarios diverged under either left out"}
     report["wall_s"] = time.perf_counter() - t_all
     report = files.finite_json(report)
     with cli.writing(PROG, "--out", json_path):
         files.write_json(json_path, report)
         files.write_text(md_path, markdown(report))
     print(f"wrote {json_path} and {md_path}")
-    if "paired_auvjax_vs_sbx" in report:
-        p = report["paired_auvjax_vs_sbx"]["pooled"]
-        print(f"auvjax / sbx per-rollout MSE ratio, pooled over seeds ({p['n']} scenarios kept, {p['excluded']} left "
-              f"out): " + "  ".join(f"{a} {_quart(p['ratio'], a)}" for a in AXES))
+    for lib in ("auvjax", VARIANT):
+        if pair_key(lib) in report:
+            p = report[pair_key(lib)]["pooled"]
+            print(f"{lib} / sbx per-rollout MSE ratio, pooled over seeds ({p['n']} scenarios kept, {p['excluded']} "
+                  f"left out): " + "  ".join(f"{a} {_quart(p['ratio'], a)}" for a in AXES))
     for topic, left, right in differences(cfg):
         print(f"difference, {topic}: auvjax {left}; sbx {right}")
     peers = peers_block(report)
+    if args.overrides and not args.no_ttq_json:
+        print(f"--auvjax-set given: {args.ttq_json} left alone (its peers are the preset's)")
     if ttq_path is not None and not peers:
         print(f"no peer library ran: {ttq_path} left alone")
     if ttq_path is not None and peers:

@@ -62,7 +62,8 @@ def test_budget_and_grad_clip_defaults():
 
 def test_differences_follow_the_config():
     # catches the differences printed from the static table whatever the config (a preset without the clip or
-    # CAPS, or with the targets moved every step, would still be reported as it is by default)
+    # CAPS, with the targets moved every step or with sbx's halved critic loss, would still be reported as it is by
+    # default)
     cfg = bp.bench_config()
     assert [t for t, _, _ in bp.differences(cfg)] == [t for t, _, _ in bp.DIFFERENCES]
     plain = cfg.replace(td3=cfg.td3.replace(max_grad_norm=0.0, caps_temporal=0.0, caps_spatial=0.0))
@@ -78,6 +79,9 @@ def test_differences_follow_the_config():
     targets = {m: {t: a for t, a, _ in bp.differences(cfg.replace(td3=cfg.td3.replace(target_update=m)))}[
         "target networks"] for m in ("delayed", "critic-every-step", "every-step")}
     assert len(set(targets.values())) == 3 and "(target_update every-step)" in targets["every-step"]
+    losses = {m: {t: a for t, a, _ in bp.differences(cfg.replace(td3=cfg.td3.replace(critic_loss=m)))}[
+        "critic loss"] for m in ("sum", "half")}
+    assert losses["sum"] == dict((t, a) for t, a, _ in bp.DIFFERENCES)["critic loss"] and "0.5 x" in losses["half"]
 
 
 def test_step_infos_marks_only_time_limits_as_truncations():
@@ -223,6 +227,48 @@ def test_bad_flags_exit_2_with_one_line(argv, flag, capsys, no_work):
         bp.main(argv)
     err = capsys.readouterr().err.strip()
     assert exc.value.code == 2 and len(err.splitlines()) == 1 and flag in err
+
+
+@pytest.mark.parametrize("value, says", [
+    ("mass=1/2/3", "fixed by the benchmark"),  # an environment field: the libraries would train on two problems
+    ("episodes=5", "fixed by the benchmark"),  # the budget
+    ("caps_temporal=0,0.1", "one value"),
+    ("caps_temporal=-1", "between"),
+    ("no_such_field=1", "unknown config field"),
+])
+def test_bad_auvjax_set_exits_2_with_one_line(value, says, capsys, no_work):
+    # catches an override of the environment or the budget let through (the pairing against sbx would compare
+    # different problems), a grid passed as one value, and a value outside the field's range
+    with pytest.raises(SystemExit) as exc:
+        bp.main(["--libraries", "auvjax", "--no-ttq-json", "--auvjax-set", value])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and len(err.splitlines()) == 1 and "--auvjax-set" in err and says in err
+
+
+def test_auvjax_set_trains_a_third_entry_and_leaves_the_ttq_json_alone(tmp_path, monkeypatch):
+    # catches the overrides applied to the preset's auvjax (or to sbx's mapping) instead of the variant only, the
+    # variant not trained, and a variant run reading (later replacing) the time-to-quality JSON's preset peers
+    seen = {}
+
+    def capture(cfgs, libraries, n_validation, n_test):
+        """Stand-in for the evaluator: record what the run would train, then stop it."""
+        seen.update(cfgs=cfgs, libraries=list(libraries))
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(bp, "Evaluator", capture)
+    broken = tmp_path / "ttq.json"
+    broken.write_text('{"per_seed": [NaN]}')  # would be one line naming --ttq-json if it were read
+    with pytest.raises(RuntimeError, match="stop"):
+        bp.main(["--libraries", "auvjax", "--out", str(tmp_path / "b"), "--ttq-json", str(broken),
+                 "--auvjax-set", "caps-temporal=0", "--auvjax-set", "actor_hidden=32/32",
+                 "--auvjax-set", "reset_diverged=true"])
+    cfgs, base = seen["cfgs"], bp.bench_config()
+    assert seen["libraries"] == ["auvjax", bp.VARIANT]
+    assert cfgs["auvjax"] == cfgs["sbx"] == base
+    v = cfgs[bp.VARIANT]
+    assert (v.td3.caps_temporal, v.td3.actor_hidden, v.reset_diverged) == (0.0, (32, 32), True)
+    assert v.replace(reset_diverged=False, td3=v.td3.replace(caps_temporal=0.1, actor_hidden=(64, 64))) == base
+    assert bp.pair_key("auvjax") != bp.pair_key(bp.VARIANT)
 
 
 def test_unusable_outputs_exit_2_before_any_work(tmp_path, capsys, no_work):
