@@ -1,9 +1,9 @@
 """Final quality: candidate changes to the `paper` preset, each trained for the full budget, read on validation.
 
-    python experiments/final_quality.py [--study sbx|authority|schedule|caps|sbx-today] [--seeds S,S,...]
-                                        [--candidates NAME,...] [--out DIR]
+    python experiments/final_quality.py [--study sbx|authority|schedule|caps|sbx-today|sbx-exact]
+                                        [--seeds S,S,...] [--candidates NAME,...] [--out DIR]
 
-Five studies, each a list of candidates paired against its first (`base`):
+Six studies, each a list of candidates paired against its first (`base`):
 - `sbx` (issue 15): `experiments/bench_peers.py` found sbx's TD3 ending 2-4x lower in per-scenario MSE than
   auvjax's after the same budget, and lists the differences between the two setups; each candidate is the preset as
   it was when the study ran (the actor on Q1, the action scale 300 / 800 / 40, the actor's learning rate 5e-3) with
@@ -38,6 +38,13 @@ Five studies, each a list of candidates paired against its first (`base`):
   global-norm clip at 2 or none (sbx halves the critic's loss, so the clip of 1 it is given acts on its critic as
   2 does here: Adam does not see the scale; the actor's clip moves with it here). Chosen by issue 12's goal on
   fresh development seeds. Out: experiments/results/final_quality/sbx-today.
+- `sbx-exact` (issue 15's final quality): `bench_peers.py --auvjax-set` found auvjax set up as sbx is, as far as
+  its fields reach (the actor's default init, the uniform warm-up, both targets every step, a diverged
+  environment reset at once, CAPS off, and sbx's halved critic loss under the same clip of 1: `critic_loss
+  half`), tracking as sbx does on the same test scenarios, while auvjax's default does not; and sbx given that clip
+  tracking better than stock sbx. So: the halved critic loss alone (the critic's clip effectively doubled, the
+  actor's kept), that whole setup, and it with the CAPS terms on. Chosen by issue 12's goal on fresh development
+  seeds. Out: experiments/results/final_quality/sbx-exact.
 
 Each candidate is trained by `python -m auvjax.sweep`: one static point, its seeds as the population, into
 OUT/<name>/. A folder whose sweep has the same resolved config (its config.json) and seeds is read, not retrained,
@@ -79,6 +86,8 @@ PRESET = "paper"
 FIELDS = Fields(preset_config(PRESET))
 SBX = {"actor_init": "default", "warmup_action": "uniform", "target_update": "critic-every-step", "actor_q": "min",
        "reset_diverged": True}
+SBX_EXACT = {"actor_init": "default", "warmup_action": "uniform", "target_update": "every-step", "reset_diverged": True,
+             "critic_loss": "half", "caps_temporal": 0.0, "caps_spatial": 0.0}  # on today's preset (min(Q1, Q2))
 OLD_SCALE, NEW_SCALE = (300.0, 800.0, 40.0), (300.0, 1200.0, 40.0)
 OLD_LR = 5e-3  # the actor's learning rate of the preset when both studies ran (the paper's)
 ESTIMATE = {"estimate_disturbance": True, "dob_bandwidth": (10.0, 10.0, 10.0)}  # the paths preset's d_hat
@@ -151,6 +160,12 @@ STUDIES = {
         "grad-clip-2": {"max_grad_norm": 2.0},
         "no-grad-clip": {"max_grad_norm": 0.0},
     }, (900, 901, 902), "experiments/results/final_quality/sbx-today", choose_by_goal=True),
+    "sbx-exact": Study("sbx's setup as far as auvjax's fields reach", {}, {
+        "base": {},
+        "critic-loss-half": {"critic_loss": "half"},
+        "sbx-exact": SBX_EXACT,
+        "sbx-exact-caps": {k: v for k, v in SBX_EXACT.items() if not k.startswith("caps_")},
+    }, (910, 911, 912), "experiments/results/final_quality/sbx-exact", choose_by_goal=True),
 }
 
 
