@@ -871,7 +871,7 @@ def parse(argv) -> argparse.Namespace:
     try:
         args.overrides = auvjax_overrides(args.auvjax_set, args.cfg)
         args.cfgs = library_configs(args.cfg, args.overrides)
-    except (cli.UsageError, ValueError) as err:
+    except ValueError as err:  # cli.UsageError among them, and a config that does not validate
         p.error(str(err))
     return args
 

@@ -41,8 +41,8 @@ Six studies, each a list of candidates paired against its first (`base`):
 - `sbx-exact` (issue 15's final quality): `bench_peers.py --auvjax-set` found auvjax set up as sbx is, as far as
   its fields reach (the actor's default init, the uniform warm-up, both targets every step, a diverged
   environment reset at once, CAPS off, and sbx's halved critic loss under the same clip of 1: `critic_loss
-  half`), tracking as sbx does on the same test scenarios, while auvjax's default does not; and sbx given that clip
-  tracking better than stock sbx. So: the halved critic loss alone (the critic's clip effectively doubled, the
+  half`), closing most of the x and y gap to sbx on the same test scenarios (auvjax's default does not), and sbx
+  given that clip tracking better than stock sbx. So: the halved critic loss alone (the critic's clip effectively doubled, the
   actor's kept), that whole setup, and it with the CAPS terms on. Chosen by issue 12's goal on fresh development
   seeds. Out: experiments/results/final_quality/sbx-exact.
 
