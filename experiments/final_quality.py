@@ -38,13 +38,13 @@ Six studies, each a list of candidates paired against its first (`base`):
   global-norm clip at 2 or none (sbx halves the critic's loss, so the clip of 1 it is given acts on its critic as
   2 does here: Adam does not see the scale; the actor's clip moves with it here). Chosen by issue 12's goal on
   fresh development seeds. Out: experiments/results/final_quality/sbx-today.
-- `sbx-exact` (issue 15's final quality): `bench_peers.py --auvjax-set` found auvjax set up as sbx is, as far as
+- `sbx-exact` (issue 15's final quality): with `bench_peers.py --auvjax-set`, auvjax set up as sbx is, as far as
   its fields reach (the actor's default init, the uniform warm-up, both targets every step, a diverged
   environment reset at once, CAPS off, and sbx's halved critic loss under the same clip of 1: `critic_loss
-  half`), closing most of the x and y gap to sbx on the same test scenarios (auvjax's default does not), and sbx
-  given that clip tracking better than stock sbx. So: the halved critic loss alone (the critic's clip effectively doubled, the
-  actor's kept), that whole setup, and it with the CAPS terms on. Chosen by issue 12's goal on fresh development
-  seeds. Out: experiments/results/final_quality/sbx-exact.
+  half`), came closer to sbx's x and y tracking on two seed sets of three; and sbx given that clip tracked better
+  than stock sbx. So: the halved critic loss alone (the critic's clip effectively doubled, the actor's kept), that
+  whole setup, and it with the CAPS terms on. Chosen by issue 12's goal on fresh development seeds.
+  Out: experiments/results/final_quality/sbx-exact.
 
 Each candidate is trained by `python -m auvjax.sweep`: one static point, its seeds as the population, into
 OUT/<name>/. A folder whose sweep has the same resolved config (its config.json) and seeds is read, not retrained,
