@@ -173,6 +173,11 @@ def differences(cfg: TrainConfig) -> list[tuple[str, str, str]]:
     return [(topic, own.get(topic) or left, right) for topic, left, right in DIFFERENCES]
 
 
+def difference_rows(cfg: TrainConfig) -> list[dict]:
+    """`differences(cfg)` as the report's rows (topic, auvjax's side, sbx's side)."""
+    return [{"topic": topic, "auvjax": left, "sbx": right} for topic, left, right in differences(cfg)]
+
+
 # --- configuration and the hyperparameter mapping -----------------------------------------------------------------
 
 def bench_config(episodes: int | None = None) -> TrainConfig:
@@ -798,14 +803,15 @@ def markdown(report: dict) -> str:
                 ("CAPS temporal / spatial / sigma", f"{a['caps_temporal']} / {a['caps_spatial']} / {a['caps_sigma']}",
                  "not available")):
             lines.append(f"| {name} | {left} | {right} |")
-    lines += ["", "## Differences between the two setups", "", "| topic | auvjax | sbx |", "|---|---|---|"]
-    lines += [f"| {d['topic']} | {d['auvjax']} | {d['sbx']} |" for d in report["differences"]]
+    tables = [("Differences between the two setups", "auvjax", report["differences"])]
     variant = report.get("auvjax_set")
     if variant:
-        lines += ["", f"## {VARIANT}: auvjax with " + ", ".join(f"{k} = {format_value(x)}"
-                                                                for k, x in variant["fields"].items()), "",
-                  f"| topic | {VARIANT} | sbx |", "|---|---|---|"]
-        lines += [f"| {d['topic']} | {d['auvjax']} | {d['sbx']} |" for d in variant["differences"]]
+        tables.append((f"{VARIANT}: auvjax with " + ", ".join(f"{k} = {format_value(x)}"
+                                                             for k, x in variant["fields"].items()),
+                       VARIANT, variant["differences"]))
+    for heading, column, rows in tables:
+        lines += ["", f"## {heading}", "", f"| topic | {column} | sbx |", "|---|---|---|"]
+        lines += [f"| {d['topic']} | {d['auvjax']} | {d['sbx']} |" for d in rows]
     return "\n".join(lines) + "\n"
 
 
@@ -963,7 +969,7 @@ def main(argv=None) -> int:
         "compile_cache": None if cache is None else str(cache),
         "hyperparameters": {"auvjax": auvjax_hyperparameters(cfg), "sbx": sbx_hyperparameters(cfg, grad_clip)},
         "config": config_to_dict(cfg),
-        "differences": [{"topic": t_, "auvjax": a, "sbx": s} for t_, a, s in differences(cfg)],
+        "differences": difference_rows(cfg),
         "libraries": {lib: {"per_seed": rows[lib], "summary": summary(rows[lib])} for lib in libs},
         "outputs": {"json": str(json_path), "md": str(md_path)},
     }
@@ -972,7 +978,7 @@ def main(argv=None) -> int:
         report["hyperparameters"][VARIANT] = auvjax_hyperparameters(v)
         report["auvjax_set"] = {"fields": {k: json_value(x) for k, x in args.overrides.items()},
                                 "config": config_to_dict(v),
-                                "differences": [{"topic": t_, "auvjax": a, "sbx": s} for t_, a, s in differences(v)]}
+                                "differences": difference_rows(v)}
     for lib in ("auvjax", VARIANT):
         if lib in libs and "sbx" in libs:
             per_seed = [{"seed": s, **pair_libraries(a, b)} for s, a, b in zip(seeds, finals[lib], finals["sbx"])]
