@@ -1,4 +1,5 @@
-"""Statistics over rollouts: exact Student-t CIs, medians and quartiles, outcome counts, paired comparisons.
+"""Statistics over rollouts: exact Student-t CIs, medians and quartiles, outcome counts, paired comparisons; and
+over seeds: the exact sign test and the geometric mean of ratios.
 
 Everything here runs on the host on per-rollout metrics (NumPy, batch on the last axis), as returned by
 `auvjax.rollout.make_rollout`. A diverged rollout never enters a mean or a quantile; a paired comparison leaves
@@ -100,6 +101,32 @@ def welch_ci(a, b) -> tuple[float, float | None]:
         return diff, 0.0
     dof = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
     return diff, float(student_t_quantile(0.975, dof) * math.sqrt(va + vb))
+
+
+def sign_test(values, null: float = 1.0) -> tuple[int, int, float | None]:
+    """(values above `null`, values below it, exact two-sided sign-test p-value); ties and NaN are dropped, p is
+    None when nothing is left."""
+    values = _finite(values)
+    above, below = int((values > null).sum()), int((values < null).sum())
+    n = above + below
+    if n == 0:
+        return above, below, None
+    tail = sum(math.comb(n, k) for k in range(min(above, below) + 1)) / 2.0 ** n
+    return above, below, min(1.0, 2.0 * tail)
+
+
+def geometric_mean_ci(ratios) -> tuple[float | None, float | None, float | None]:
+    """Geometric mean of positive ratios and its 95% interval (exact Student t on the logs, mapped back); NaN
+    dropped, None where undefined."""
+    ratios = _finite(ratios)
+    if ratios.size and ratios.min() <= 0:
+        raise ValueError("geometric_mean_ci needs positive ratios")
+    mean, half = mean_ci(np.log(ratios))
+    if mean is None:
+        return None, None, None
+    if half is None:
+        return math.exp(mean), None, None
+    return math.exp(mean), math.exp(mean - half), math.exp(mean + half)
 
 
 def quartiles(values) -> tuple[float | None, float | None, float | None]:

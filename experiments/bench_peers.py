@@ -3,7 +3,7 @@
     python experiments/bench_peers.py [--seeds 500,501,502] [--libraries auvjax,sbx] [--episodes N]
                                       [--eval-rollouts 64,256] [--out experiments/results/bench_peers]
                                       [--ttq-json experiments/results/time_to_quality.json | --no-ttq-json]
-                                      [--sbx-no-grad-clip] [--compile-cache DIR|off]
+                                      [--sbx-no-grad-clip] [--sbx-common-clock] [--compile-cache DIR|off]
                                       [--auvjax-set NAME=VALUE ...]
 
 sbx needs the optional extra `peers`, best in a venv of its own (the CPU torch wheel first, so pip does not pull
@@ -34,7 +34,11 @@ trains a third entry, `auvjax-set`, beside the other two on every seed: auvjax w
 every difference below that has a config field set to sbx's side. It is paired against sbx on the same test
 scenarios as auvjax is, and listed with its own differences. Only the agent's and the loop's fields may change
 (the environment, the budget and the evaluation are the benchmark's); such a run leaves the time-to-quality JSON
-alone, since its `peers` are the preset's.
+alone, since its `peers` are the preset's. A second diagnostic, `--sbx-common-clock`, puts sbx on auvjax's
+episode clock: the adapter truncates every environment together at each multiple of the episode length in vector
+steps, so a diverged environment, still reset at once, lives only to the common boundary, as auvjax's does with
+`reset_diverged` (the JSON's sbx hyperparameters then hold `episode_clock: common`); it too leaves the
+time-to-quality JSON alone.
 
 The clock. Before every (library, seed) training JAX's in-memory caches are cleared (`jax.clear_caches`) and by
 default the persistent compilation cache is off (`--compile-cache off`), so each seed compiles everything it runs,
@@ -53,7 +57,7 @@ Differences between the two setups (also written into the JSON and the .md, `DIF
 - episode resets: auvjax resets all 64 environments together every episode and freezes a diverged one (its
   transitions are never stored) until then; the adapter resets an environment as soon as it diverges or reaches the
   time limit, so after a divergence it starts a fresh 200-step episode at once and the environments' episode
-  clocks drift apart. The budget in vector steps is the same.
+  clocks drift apart (not with `--sbx-common-clock`). The budget in vector steps is the same.
 - non-finite transitions: auvjax's buffer never admits a transition with a non-finite observation, action or
   reward; SB3's buffer stores everything, so the adapter replaces non-finite entries of a terminal observation by 0
   (+-1e6 for infinities) and a non-finite reward by -2 x diverge_penalty (the largest cost a step can have); the
@@ -146,12 +150,15 @@ DIFFERENCES = (
      "consumed differently (other training scenarios); networks and noise from TD3(seed=seed)"),
 )
 NOT_IN_SBX = ("caps_temporal", "caps_spatial", "caps_sigma")  # TD3Config fields sbx has no counterpart for
+COMMON_CLOCK = ("an environment is reset as soon as it diverges, and all are truncated together at the common "
+                "episode boundary (--sbx-common-clock: auvjax's clock with reset_diverged)")
 
 
-def differences(cfg: TrainConfig) -> list[tuple[str, str, str]]:
+def differences(cfg: TrainConfig, common_clock: bool = False) -> list[tuple[str, str, str]]:
     """DIFFERENCES with auvjax's side read from `cfg` where the config can change it (the critic the actor ascends,
     the target schedule, the critic loss's scale, the clip and CAPS weights, the warm-up's actions, the actor's
-    output init and the resets; options absent from the config read as their defaults)."""
+    output init and the resets; options absent from the config read as their defaults), and sbx's resets on the
+    common clock when `common_clock`."""
     td3 = cfg.td3
     target_update = getattr(td3, "target_update", "delayed")
     caps = (td3.caps_temporal, td3.caps_spatial)
@@ -170,12 +177,13 @@ def differences(cfg: TrainConfig) -> list[tuple[str, str, str]]:
                           if getattr(td3, "critic_loss", "sum") == "half" else None,
            "gradient clip": "none (max_grad_norm 0)" if td3.max_grad_norm <= 0 else None,
            "CAPS smoothness terms": "off (caps_temporal and caps_spatial 0)" if not any(caps) else None}
-    return [(topic, own.get(topic) or left, right) for topic, left, right in DIFFERENCES]
+    theirs = {"episode resets": COMMON_CLOCK if common_clock else None}
+    return [(topic, own.get(topic) or left, theirs.get(topic) or right) for topic, left, right in DIFFERENCES]
 
 
-def difference_rows(cfg: TrainConfig) -> list[dict]:
-    """`differences(cfg)` as the report's rows (topic, auvjax's side, sbx's side)."""
-    return [{"topic": topic, "auvjax": left, "sbx": right} for topic, left, right in differences(cfg)]
+def difference_rows(cfg: TrainConfig, common_clock: bool = False) -> list[dict]:
+    """`differences(cfg, common_clock)` as the report's rows (topic, auvjax's side, sbx's side)."""
+    return [{"topic": topic, "auvjax": left, "sbx": right} for topic, left, right in differences(cfg, common_clock)]
 
 
 # --- configuration and the hyperparameter mapping -----------------------------------------------------------------
@@ -216,9 +224,12 @@ def is_auvjax(lib: str) -> bool:
     return lib in ("auvjax", VARIANT)
 
 
-def sbx_hyperparameters(cfg: TrainConfig, grad_clip: bool = True) -> dict:
-    """sbx TD3's arguments for `cfg` (plain data: no sbx import), plus the budget and what sbx cannot take."""
+def sbx_hyperparameters(cfg: TrainConfig, grad_clip: bool = True, common_clock: bool = False) -> dict:
+    """sbx TD3's arguments for `cfg` (plain data: no sbx import), plus the budget and what sbx cannot take;
+    `episode_clock` "common" only with `common_clock` (absent: SB3's own clock per environment, as in the reports
+    made before the option)."""
     td3, n = cfg.td3, cfg.num_envs
+    clock = {"episode_clock": "common"} if common_clock else {}
     return {
         "td3_kwargs": {"learning_rate": td3.actor_lr, "qf_learning_rate": td3.critic_lr,
                        "buffer_size": cfg.buffer_size, "learning_starts": cfg.warmup_steps * n,
@@ -234,6 +245,7 @@ def sbx_hyperparameters(cfg: TrainConfig, grad_clip: bool = True) -> dict:
         "total_timesteps": cfg.total_steps * n,
         "chunk_timesteps": cfg.chunk_steps * n,
         "not_in_sbx": {name: getattr(td3, name) for name in NOT_IN_SBX},
+        **clock,
     }
 
 
@@ -303,10 +315,13 @@ def step_infos(terminated, truncated, terminal_obs) -> tuple[np.ndarray, list[di
 
 class VecCore:
     """`num_envs` environments of `env_cfg` behind NumPy `reset()`/`step(actions)` with SB3's VecEnv semantics
-    (immediate reset, `terminal_observation`, `TimeLimit.truncated`); needs neither gymnasium nor SB3."""
+    (immediate reset, `terminal_observation`, `TimeLimit.truncated`); needs neither gymnasium nor SB3. With
+    `common_clock` every environment is also truncated at each multiple of the episode length in vector steps, as
+    auvjax's trainer resets them all together (a diverged one, reset at once, never reaches its own time limit
+    before that boundary)."""
 
-    def __init__(self, env_cfg: envlib.EnvConfig, num_envs: int, key):
-        self.env_cfg, self.num_envs = env_cfg, num_envs
+    def __init__(self, env_cfg: envlib.EnvConfig, num_envs: int, key, common_clock: bool = False):
+        self.env_cfg, self.num_envs, self.common_clock = env_cfg, num_envs, common_clock
         self.obs_dim, self.act_dim = envlib.obs_dim(env_cfg), ACT_DIM
         self._key, self.state = key, None
         self.counts = {"vector_steps": 0, "terminated": 0, "truncated": 0, "sanitized_transitions": 0}
@@ -327,6 +342,8 @@ class VecCore:
                                                                                     self.state, action)
         term_obs, reward, terminated, truncated, bad = (np.array(x) for x in jax.device_get(
             (obs_j, reward, terminated, truncated, bad)))
+        if self.common_clock and (self.counts["vector_steps"] + 1) % self.env_cfg.episode_steps == 0:
+            truncated = np.ones_like(truncated)
         dones, infos = step_infos(terminated, truncated, term_obs)
         obs = term_obs
         if dones.any():
@@ -482,12 +499,12 @@ class AuvjaxRun:
 class SbxRun:
     """sbx's TD3 on the adapter, one chunk (`learn` of chunk_timesteps transitions) at a time."""
 
-    def __init__(self, cfg: TrainConfig, seed: int, grad_clip: bool = True):
+    def __init__(self, cfg: TrainConfig, seed: int, grad_clip: bool = True, common_clock: bool = False):
         from sbx import TD3
         from stable_baselines3.common.noise import NormalActionNoise
 
-        self.hp = sbx_hyperparameters(cfg, grad_clip)
-        self.core = VecCore(cfg.env, cfg.num_envs, stream_key(seed, "train"))
+        self.hp = sbx_hyperparameters(cfg, grad_clip, common_clock)
+        self.core = VecCore(cfg.env, cfg.num_envs, stream_key(seed, "train"), common_clock)
         policy_kwargs = dict(self.hp["policy_kwargs"])
         if self.hp["grad_clip_global_norm"] is not None:
             policy_kwargs["optimizer_class"] = clipped_adam(self.hp["grad_clip_global_norm"])
@@ -535,6 +552,13 @@ def control_effort(summary: dict) -> dict:
     return {k: summary[k] for k in ("control_rate", "saturation_fraction", "peak_tau")}
 
 
+def rate_over_oracle(control: dict) -> dict:
+    """LRL's control rate over the oracle's per axis (None where the oracle's is 0), from a `_compact` result's
+    `control`."""
+    rate, floor = control["LRL"]["control_rate"], control["oracle"]["control_rate"]
+    return {a: rate[a] / floor[a] if floor[a] else None for a in AXES}
+
+
 def _compact(result: dict) -> dict:
     """The steady reductions, paired median MSE, outcomes and control effort of a `comparison` result."""
     pair = result["paired"]
@@ -550,12 +574,12 @@ def _compact(result: dict) -> dict:
 
 
 def train_seed(lib: str, cfg: TrainConfig, seed: int, evaluator: Evaluator, base: dict, grad_clip: bool = True,
-               log=print) -> tuple[dict, tuple]:
-    """Train `lib` on `seed` to the full budget, validating after every chunk; returns (its row, the final
-    policy's test (per_rollout, diverged))."""
+               log=print, common_clock: bool = False) -> tuple[dict, tuple]:
+    """Train `lib` on `seed` to the full budget, validating after every chunk (sbx with `grad_clip` and
+    `common_clock`); returns (its row, the final policy's test (per_rollout, diverged))."""
     jax.clear_caches()  # every (library, seed) compiles its own programs; the evaluator's are compiled already
     t = time.perf_counter()
-    run = RUNS[lib](cfg, seed, grad_clip=grad_clip)
+    run = RUNS[lib](cfg, seed, grad_clip=grad_clip, common_clock=common_clock)
     run.start()
     train_s, eval_s = time.perf_counter() - t, 0.0
     history, reached = [], None
@@ -760,11 +784,10 @@ def markdown(report: dict) -> str:
     for lib, block in report["libraries"].items():
         for r in block["per_seed"]:
             c = r["final"]["control"]
-            rate, floor = c["LRL"]["control_rate"], c["oracle"]["control_rate"]
-            over = {a: rate[a] / floor[a] if floor[a] else None for a in AXES}
-            lines.append(f"| {lib} | {r['seed']} | {_axes(rate, _num)} | {_axes(over, _num)} | "
-                         f"{_axes(c['LRL']['saturation_fraction'], _num)} | {_axes(c['LRL']['peak_tau'], _num)} | "
-                         f"{_axes(c['L']['control_rate'], _num)} | {_axes(floor, _num)} |")
+            lines.append(f"| {lib} | {r['seed']} | {_axes(c['LRL']['control_rate'], _num)} | "
+                         f"{_axes(rate_over_oracle(c), _num)} | {_axes(c['LRL']['saturation_fraction'], _num)} | "
+                         f"{_axes(c['LRL']['peak_tau'], _num)} | {_axes(c['L']['control_rate'], _num)} | "
+                         f"{_axes(c['oracle']['control_rate'], _num)} |")
     for lib in ("auvjax", VARIANT):
         pair = report.get(pair_key(lib))
         if not pair:
@@ -862,6 +885,10 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--no-ttq-json", action="store_true", help="leave the time-to-quality JSON alone")
     p.add_argument("--sbx-no-grad-clip", action="store_true",
                    help="stock Adam for sbx (no global-norm gradient clip through its optimizer_class)")
+    p.add_argument("--sbx-common-clock", action="store_true",
+                   help="a diagnostic: sbx's environments all truncated together at every episode boundary, as "
+                        "auvjax's with reset_diverged (a diverged one still reset at once); leaves the "
+                        "time-to-quality JSON alone")
     p.add_argument("--compile-cache", default="off", metavar="DIR|off",
                    help="persistent XLA compilation cache for both libraries; 'off' makes every seed compile "
                         "everything it runs, as bench ttq's cold run [default: off]")
@@ -882,14 +909,15 @@ def parse(argv) -> argparse.Namespace:
     return args
 
 
-def output_paths(out: str) -> tuple[Path, Path]:
-    """OUT.json and OUT.md for `--out` (a trailing .json or .md is dropped), checked writable before any work."""
+def output_paths(out: str, prog: str = PROG) -> tuple[Path, Path]:
+    """OUT.json and OUT.md for `--out` (a trailing .json or .md is dropped), checked writable before any work; errors
+    name `prog`."""
     text = str(out)
     stem = Path(text[:-len(Path(text).suffix)]) if Path(text).suffix in (".json", ".md") else Path(text)
     if not text.strip() or not stem.name:
-        cli.fail(PROG, f"argument --out: expected a path, got {text!r}")
-    return (cli.output_file(PROG, "--out", stem.parent / f"{stem.name}.json"),
-            cli.output_file(PROG, "--out", stem.parent / f"{stem.name}.md"))
+        cli.fail(prog, f"argument --out: expected a path, got {text!r}")
+    return (cli.output_file(prog, "--out", stem.parent / f"{stem.name}.json"),
+            cli.output_file(prog, "--out", stem.parent / f"{stem.name}.md"))
 
 
 def check_sbx(libraries) -> None:
@@ -911,7 +939,7 @@ def main(argv=None) -> int:
     args = parse(argv)
     json_path, md_path = output_paths(args.out)
     ttq_path, ttq = None, None
-    if not args.no_ttq_json and not args.overrides:
+    if not args.no_ttq_json and not args.overrides and not args.sbx_common_clock:
         ttq_path = Path(args.ttq_json) if str(args.ttq_json).strip() else None
         if ttq_path is None:
             cli.fail(PROG, "argument --ttq-json: expected a path, got ''")
@@ -941,8 +969,8 @@ def main(argv=None) -> int:
         base = {stream: evaluator.base(seed, stream) for stream in ("validation", "test")}
         base["oracle"] = evaluator.base(seed, "test", "oracle")
         for lib in libs:
-            row, final_run = train_seed(lib, cfgs[lib], seed, evaluator, base,
-                                        grad_clip=not args.sbx_no_grad_clip)
+            row, final_run = train_seed(lib, cfgs[lib], seed, evaluator, base, grad_clip=not args.sbx_no_grad_clip,
+                                        common_clock=args.sbx_common_clock)
             rows[lib].append(row)
             finals[lib].append(final_run)
             when = "not reached" if row["reached_s"] is None else \
@@ -967,9 +995,10 @@ def main(argv=None) -> int:
                  "excluded (eval_s); JAX's caches cleared before every library and seed; compilation cache "
                  f"{cache or 'off'}",
         "compile_cache": None if cache is None else str(cache),
-        "hyperparameters": {"auvjax": auvjax_hyperparameters(cfg), "sbx": sbx_hyperparameters(cfg, grad_clip)},
+        "hyperparameters": {"auvjax": auvjax_hyperparameters(cfg),
+                            "sbx": sbx_hyperparameters(cfg, grad_clip, args.sbx_common_clock)},
         "config": config_to_dict(cfg),
-        "differences": difference_rows(cfg),
+        "differences": difference_rows(cfg, args.sbx_common_clock),
         "libraries": {lib: {"per_seed": rows[lib], "summary": summary(rows[lib])} for lib in libs},
         "outputs": {"json": str(json_path), "md": str(md_path)},
     }
@@ -978,7 +1007,7 @@ def main(argv=None) -> int:
         report["hyperparameters"][VARIANT] = auvjax_hyperparameters(v)
         report["auvjax_set"] = {"fields": {k: json_value(x) for k, x in args.overrides.items()},
                                 "config": config_to_dict(v),
-                                "differences": difference_rows(v)}
+                                "differences": difference_rows(v, args.sbx_common_clock)}
     for lib in ("auvjax", VARIANT):
         if lib in libs and "sbx" in libs:
             per_seed = [{"seed": s, **pair_libraries(a, b)} for s, a, b in zip(seeds, finals[lib], finals["sbx"])]
@@ -997,11 +1026,11 @@ def main(argv=None) -> int:
             p = report[pair_key(lib)]["pooled"]
             print(f"{lib} / sbx per-rollout MSE ratio, pooled over seeds ({p['n']} scenarios kept, {p['excluded']} "
                   f"left out): " + "  ".join(f"{a} {_quart(p['ratio'], a)}" for a in AXES))
-    for topic, left, right in differences(cfg):
+    for topic, left, right in differences(cfg, args.sbx_common_clock):
         print(f"difference, {topic}: auvjax {left}; sbx {right}")
     peers = peers_block(report)
-    if args.overrides and not args.no_ttq_json:
-        print(f"--auvjax-set given: {args.ttq_json} left alone (its peers are the preset's)")
+    if (args.overrides or args.sbx_common_clock) and not args.no_ttq_json:
+        print(f"--auvjax-set or --sbx-common-clock given: {args.ttq_json} left alone (its peers are the preset's)")
     if ttq_path is not None and not peers:
         print(f"no peer library ran: {ttq_path} left alone")
     if ttq_path is not None and peers:

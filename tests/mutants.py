@@ -273,6 +273,51 @@ MUT = [
      '            or False:',
      "the profile filing the trainer's unrolled hash under elementwise work",
      'tests/test_profile_chunk.py::test_unrolled_hash_fused_into_its_consumer_is_rng'),
+    ('auvjax/stats.py',
+     'return above, below, min(1.0, 2.0 * tail)',
+     'return above, below, min(1.0, tail)',
+     'the sign test one-sided',
+     'tests/test_pool_peers.py::test_sign_test_is_exact_and_two_sided'),
+    ('auvjax/stats.py',
+     'for k in range(min(above, below) + 1))',
+     'for k in range(min(above, below)))',
+     "the sign test's tail stopping short of min(above, below)",
+     'tests/test_pool_peers.py::test_sign_test_is_exact_and_two_sided'),
+    ('auvjax/stats.py',
+     'mean, half = mean_ci(np.log(ratios))',
+     'mean, half = mean_ci(ratios)',
+     'the geometric mean taken on the ratios, not their logs',
+     'tests/test_pool_peers.py::test_geometric_mean_ci_is_the_t_interval_of_the_logs'),
+    ('experiments/pool_peers.py',
+     'return config_to_dict(config_from_dict(TrainConfig(), stored))',
+     'return stored',
+     "pooling comparing configs as stored (a report predating a field never pools)",
+     'tests/test_pool_peers.py::test_pools_seeds_across_reports'),
+    ('experiments/pool_peers.py',
+     '**{m: {a: entry[m]["median"][a] for a in AXES} for m in METRICS}}',
+     '**{m: {a: entry[m]["q75"][a] for a in AXES} for m in METRICS}}',
+     "pooling a seed's upper quartile as its median",
+     'tests/test_pool_peers.py::test_pools_seeds_across_reports'),
+    ('experiments/pool_peers.py',
+     'elif {**seen, "source": row["source"]} != row:',
+     'elif False:',
+     'pooling keeping the first of two different results for one seed',
+     'tests/test_pool_peers.py::test_refuses_a_seed_that_differs_between_reports'),
+    ('experiments/bench_peers.py',
+     'return {a: rate[a] / floor[a] if floor[a] else None for a in AXES}',
+     'return {a: rate[a] for a in AXES}',
+     "the peer reports' control rate not divided by the oracle's",
+     'tests/test_pool_peers.py::test_control_effort_row_checks_every_axis_against_the_oracle'),
+    ('experiments/pool_peers.py',
+     'within = all(over[a] is not None',
+     'within = any(over[a] is not None',
+     "pooling's bounds met on any axis for every axis",
+     'tests/test_pool_peers.py::test_control_effort_row_checks_every_axis_against_the_oracle'),
+    ('experiments/bench_peers.py',
+     'if self.common_clock and (self.counts["vector_steps"] + 1) % self.env_cfg.episode_steps == 0:',
+     'if self.common_clock and self.counts["vector_steps"] % self.env_cfg.episode_steps == 0:',
+     "the peer adapter's common episode boundary one vector step early",
+     'tests/test_bench_peers.py::test_vec_core_common_clock_truncates_every_environment_at_the_boundary'),
 ]
 
 
@@ -283,7 +328,7 @@ def main(only: list[str]) -> int:
         if only and str(i) not in only:
             continue
         dst = Path(tempfile.mkdtemp(prefix="auvjax-mutant-")) / "tree"
-        shutil.copytree(SRC, dst, ignore=shutil.ignore_patterns(".venv", "runs", ".git", "*.egg-info", "__pycache__"))
+        shutil.copytree(SRC, dst, ignore=shutil.ignore_patterns(".venv*", "runs", ".git", "*.egg-info", "__pycache__"))
         text = (dst / path).read_text()
         if old not in text:
             raise SystemExit(f"mutation {i} ({name}): {old!r} is no longer in {path}; update MUT")

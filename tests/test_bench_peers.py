@@ -58,6 +58,12 @@ def test_budget_and_grad_clip_defaults():
     assert bp.bench_config().num_chunks == bp.NUM_CHECKPOINTS == 20
     assert bp.sbx_hyperparameters(preset)["grad_clip_global_norm"] == preset.td3.max_grad_norm > 0
     assert bp.sbx_hyperparameters(preset, grad_clip=False)["grad_clip_global_norm"] is None
+    # and --sbx-common-clock recorded only when given (reports made before it pool with today's default runs)
+    assert "episode_clock" not in bp.sbx_hyperparameters(preset)
+    assert bp.sbx_hyperparameters(preset, common_clock=True)["episode_clock"] == "common"
+    sbx_side = lambda clock: {t: b for t, _, b in bp.differences(preset, clock)}["episode resets"]
+    assert sbx_side(False) == dict((t, b) for t, _, b in bp.DIFFERENCES)["episode resets"]
+    assert sbx_side(True) == bp.COMMON_CLOCK
 
 
 def test_differences_follow_the_config():
@@ -137,6 +143,25 @@ def test_vec_core_resets_a_diverged_environment_at_once():
     assert dones.all() and not any(i["TimeLimit.truncated"] for i in infos)
     assert np.asarray(core.state.k).tolist() == [0, 0, 0] and not np.asarray(core.state.loop.diverged).any()
     assert (reward <= -env.diverge_penalty).all() and core.counts["terminated"] == 3
+
+
+def test_vec_core_common_clock_truncates_every_environment_at_the_boundary():
+    # catches --sbx-common-clock ignored (an environment reset mid-episode would run to its own time limit), the
+    # boundary off by one vector step, and every environment truncated at every step
+    env = _tiny_env(horizon=0.3)  # 3 steps: the common boundary is after vector step 3
+    cores = {clock: bp.VecCore(env, 3, stream_key(0, "train"), common_clock=clock) for clock in (False, True)}
+    dones = {}
+    for clock, core in cores.items():
+        core.reset()
+        obs, _, done, _ = core.step(np.zeros((3, 3), np.float32))
+        assert not done.any()
+        core._key, _, core.state = bp.vec_fresh(env, core._key, core.state, obs, np.array([True, False, False]))
+        assert np.asarray(core.state.k).tolist() == [0, 1, 1]  # environment 0 restarted, as after a divergence
+        assert not core.step(np.zeros((3, 3), np.float32))[2].any()
+        _, _, dones[clock], infos = core.step(np.zeros((3, 3), np.float32))
+        assert all(i["TimeLimit.truncated"] for i, d in zip(infos, dones[clock]) if d)
+    assert dones[False].tolist() == [False, True, True] and dones[True].tolist() == [True, True, True]
+    assert np.asarray(cores[True].state.k).tolist() == [0, 0, 0]
 
 
 def _fake_run(mse, diverged):
@@ -271,6 +296,20 @@ def test_auvjax_set_trains_a_third_entry_and_leaves_the_ttq_json_alone(tmp_path,
     assert bp.pair_key("auvjax") != bp.pair_key(bp.VARIANT)
 
 
+def test_sbx_common_clock_leaves_the_ttq_json_alone(tmp_path, monkeypatch):
+    # catches a --sbx-common-clock run reading (later replacing) the time-to-quality JSON's peers, which are the
+    # benchmark's own sbx on its own clock
+    def stop(*_):
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(bp, "Evaluator", stop)
+    broken = tmp_path / "ttq.json"
+    broken.write_text('{"per_seed": [NaN]}')  # would be one line naming --ttq-json if it were read
+    with pytest.raises(RuntimeError, match="stop"):
+        bp.main(["--libraries", "auvjax", "--sbx-common-clock", "--out", str(tmp_path / "b"), "--ttq-json",
+                 str(broken)])
+
+
 def test_unusable_outputs_exit_2_before_any_work(tmp_path, capsys, no_work):
     # catches --out or --ttq-json checked only at the end (after hours of training) or not at all
     blocker = tmp_path / "file"
@@ -330,3 +369,69 @@ def test_sbx_takes_the_mapped_hyperparameters(peers):
     assert set(hp["td3_kwargs"]) | {"policy_kwargs", "seed", "action_noise", "verbose"} <= set(td3_args)
     assert set(hp["policy_kwargs"]) | {"optimizer_class"} <= set(policy_args)
     assert td3_args["qf_learning_rate"].default is None  # without it sbx would train the critic at the actor's rate
+
+
+def test_auvjax_update_set_up_as_sbx_is_sbxs_update(peers):
+    # The seven fields of auvjax set up as sbx (the README's list) make auvjax's TD3 step sbx's, to float rounding:
+    # the same parameters and batches through four critic steps and two delayed actor steps, the targets moved
+    # after every critic step, the critic's clip binding (its gradient norm is about 3 here, the clip 1). Target
+    # smoothing is off on both sides (policy_noise 0) so that their random streams do not enter. Catches the target
+    # actor moved after the actor's step instead of before it, and the actor's delay one critic step off, either of
+    # which would make the peer benchmark's "set up as sbx" another algorithm. (The critic loss's scale does not
+    # show through a binding clip: test_td3's halved-loss test holds it.)
+    import jax
+    import jax.numpy as jnp
+    from sbx import TD3
+    from sbx.common.type_aliases import ReplayBufferSamplesNp
+
+    from auvjax.buffer import Transition
+    from auvjax.td3 import td3_init, td3_update
+
+    cfg = bp.bench_config(1)
+    cfg = cfg.replace(warmup_action="uniform", reset_diverged=True, td3=cfg.td3.replace(
+        actor_init="default", target_update="every-step", caps_temporal=0.0, caps_spatial=0.0, critic_loss="half",
+        policy_noise=0.0))
+    c, n_upd = cfg.td3, 4
+    obs_dim = bp.envlib.obs_dim(cfg.env)
+    rng = np.random.default_rng(0)
+    rows = n_upd * c.batch_size
+    obs = rng.normal(size=(rows, obs_dim)).astype(np.float32)
+    act = rng.uniform(-1, 1, (rows, 3)).astype(np.float32)
+    next_obs = (obs + 0.1 * rng.normal(size=obs.shape)).astype(np.float32)
+    reward = -np.abs(rng.normal(size=rows)).astype(np.float32)
+    done = (rng.uniform(size=rows) < 0.05).astype(np.float32)
+
+    start = td3_init(jax.random.key(3), c, obs_dim, 3)
+    agent = start
+    for i in range(n_upd):
+        rows_i = slice(i * c.batch_size, (i + 1) * c.batch_size)
+        batch = Transition(*(jnp.asarray(x[rows_i]) for x in (obs, act, reward, next_obs, done)))
+        agent, _ = td3_update(agent, batch, jax.random.key(100 + i), c)
+
+    actor = lambda p: {"params": {"Dense_0": p["params"]["hidden_0"], "Dense_1": p["params"]["hidden_1"],
+                                  "Dense_2": p["params"]["out"]}}
+    critic = lambda p: {"params": {"VmapContinuousCritic_0": {
+        "Dense_0": p["params"]["ensemble"]["hidden_0"], "Dense_1": p["params"]["ensemble"]["hidden_1"],
+        "Dense_2": p["params"]["ensemble"]["out"]}}}
+    policy = bp.SbxRun(cfg, 0).model.policy
+    actor_state = policy.actor_state.replace(params=actor(start.actor_params),
+                                             target_params=actor(start.target_actor_params),
+                                             opt_state=policy.actor_state.tx.init(actor(start.actor_params)))
+    qf_state = policy.qf_state.replace(params=critic(start.critic_params),
+                                       target_params=critic(start.target_critic_params),
+                                       opt_state=policy.qf_state.tx.init(critic(start.critic_params)))
+    data = ReplayBufferSamplesNp(obs, act, next_obs, done, reward, np.full(rows, c.gamma, np.float32))
+    # the offset sbx's train() passes on every call with gradient_steps 2: (n_updates + 1) % policy_delay
+    qf_state, actor_state, _, _ = TD3._train(c.xi, n_upd, data, c.policy_delay, 1, c.policy_noise, c.noise_clip,
+                                             qf_state, actor_state, jax.random.PRNGKey(0))
+
+    def gap(mine, theirs):
+        return max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(theirs)))
+
+    moved = {"actor": gap(actor(agent.actor_params), actor(start.actor_params)),
+             "critic": gap(critic(agent.critic_params), critic(start.critic_params))}
+    assert min(moved.values()) > 1e-4  # both took real steps
+    assert gap(critic(agent.critic_params), qf_state.params) < 1e-3 * moved["critic"]
+    assert gap(critic(agent.target_critic_params), qf_state.target_params) < 1e-3 * moved["critic"]
+    assert gap(actor(agent.actor_params), actor_state.params) < 1e-2 * moved["actor"]
+    assert gap(actor(agent.target_actor_params), actor_state.target_params) < 1e-2 * moved["actor"]
