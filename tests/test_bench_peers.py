@@ -374,7 +374,7 @@ def test_sbx_takes_the_mapped_hyperparameters(peers):
 def test_auvjax_update_set_up_as_sbx_is_sbxs_update(peers):
     # The seven fields of auvjax set up as sbx (the README's list) make auvjax's TD3 step sbx's, to float rounding:
     # the same parameters and batches through four critic steps and two delayed actor steps, the targets moved
-    # after every critic step, the critic's clip binding (its gradient norm is about 3 here, the clip 1). Target
+    # after every critic step, the critic's clip binding (its gradient norm is about 5 here, the clip 1). Target
     # smoothing is off on both sides (policy_noise 0) so that their random streams do not enter. Catches the target
     # actor moved after the actor's step instead of before it, and the actor's delay one critic step off, either of
     # which would make the peer benchmark's "set up as sbx" another algorithm. (The critic loss's scale does not
