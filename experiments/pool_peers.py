@@ -110,8 +110,8 @@ def add_row(rows: dict, row: dict, what: str) -> None:
 
 
 def collect(paths: list[str], reports: list[dict]) -> tuple[dict, dict]:
-    """Per pairing found: its setup, sources and one row per seed; per library of those pairings: one control
-    effort row per seed (checked as the docstring says)."""
+    """Per pairing found: its config, the variant's fields, sources and one row per seed; per library of those
+    pairings and sbx: one control effort row per seed (checked as the docstring says)."""
     out: dict = {}
     effort: dict = {}
     for path, report in zip(paths, reports):
@@ -119,24 +119,23 @@ def collect(paths: list[str], reports: list[dict]) -> tuple[dict, dict]:
         if diff:
             cli.fail(PROG, f"argument REPORT: {path} differs from {paths[0]} in {diff}; pool the reports of one "
                            f"setup only")
-        for lib in PAIRINGS:
-            block = report.get(pair_key(lib))
-            if block is None:
-                continue
+        paired = [lib for lib in PAIRINGS if pair_key(lib) in report]
+        for lib in paired:
             here = auvjax_side(report, lib)
             if lib not in out:
-                out[lib] = {"config": here, "first": path, "sources": [], "rows": {}}
+                fields = report["auvjax_set"]["fields"] if lib == VARIANT else None
+                out[lib] = {"config": here, "fields": fields, "first": path, "sources": [], "rows": {}}
             pool = out[lib]
-            diff = first_difference({lib: pool["config"]}, {lib: here})
+            diff = first_difference(pool["config"], here, f"{lib}.")
             if diff:
                 cli.fail(PROG, f"argument REPORT: {path} differs from {pool['first']} in {diff} ({lib} / sbx); "
                                f"pool the reports of one setup only")
             pool["sources"].append(path)
-            for entry in block["per_seed"]:
+            for entry in report[pair_key(lib)]["per_seed"]:
                 add_row(pool["rows"], seed_row(entry, path), f"{lib} / sbx")
-            for name in (lib, "sbx"):
-                for entry in report["libraries"][name]["per_seed"]:
-                    add_row(effort.setdefault(name, {}), effort_row(entry, path), f"{name}'s control effort")
+        for name in dict.fromkeys(n for lib in paired for n in (lib, "sbx")):  # each library once
+            for entry in report["libraries"][name]["per_seed"]:
+                add_row(effort.setdefault(name, {}), effort_row(entry, path), f"{name}'s control effort")
     if not out:
         cli.fail(PROG, "argument REPORT: no report holds a pairing against sbx (train auvjax and sbx together)")
     return out, effort
@@ -179,9 +178,8 @@ def pooled(paths: list[str], reports: list[dict], command: str) -> dict:
                               for lib, rows in effort.items()}}
     for lib, pool in pairings.items():
         rows = [pool["rows"][s] for s in sorted(pool["rows"])]
-        fields = next((r["auvjax_set"]["fields"] for r in reports if lib == VARIANT and pair_key(lib) in r), None)
         out["pairings"][lib] = {
-            "pairing": f"{lib} / sbx", "fields": fields, "sbx": reports[0]["hyperparameters"]["sbx"],
+            "pairing": f"{lib} / sbx", "fields": pool["fields"], "sbx": reports[0]["hyperparameters"]["sbx"],
             "sources": pool["sources"],
             "seeds": [r["seed"] for r in rows], "per_seed": rows, "across_seeds": across_seeds(rows)}
     return files.finite_json(out)
