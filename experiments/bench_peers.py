@@ -96,22 +96,25 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from auvjax import bench, cli, files
-from auvjax import env as envlib
-from auvjax.config import config_to_dict, json_value
-from auvjax.evaluation import comparison, compensator, eval_sim, oracle_sim
-from auvjax.metrics import AXES
-from auvjax.outcomes import OUTCOMES
-from auvjax.rollout import make_rollout
-from auvjax.stats import paired
-from auvjax.streams import stream_key
-from auvjax.sweep.spec import Fields, format_value, parse_grid
-from auvjax.train import percent, preset_config
-from auvjax.trainer import ACT_DIM, TrainConfig, compile_trainer, make_trainer
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from common import pool  # noqa: E402
+
+from auvjax import bench, cli, files  # noqa: E402
+from auvjax import env as envlib  # noqa: E402
+from auvjax.config import config_to_dict, json_value  # noqa: E402
+from auvjax.evaluation import comparison, compensator, eval_sim, oracle_sim  # noqa: E402
+from auvjax.metrics import AXES  # noqa: E402
+from auvjax.outcomes import OUTCOMES  # noqa: E402
+from auvjax.rollout import make_rollout  # noqa: E402
+from auvjax.stats import paired  # noqa: E402
+from auvjax.streams import stream_key  # noqa: E402
+from auvjax.sweep.spec import Fields, format_value, parse_grid  # noqa: E402
+from auvjax.train import percent, preset_config  # noqa: E402
+from auvjax.trainer import ACT_DIM, TrainConfig, compile_trainer, make_trainer  # noqa: E402
 
 PROG = "python experiments/bench_peers.py"
 LIBRARIES = ("auvjax", "sbx")
@@ -642,12 +645,6 @@ def pair_key(lib: str) -> str:
     return f"paired_{lib.replace('-', '_')}_vs_sbx"
 
 
-def pool_runs(runs: list[tuple]) -> tuple:
-    """Concatenate (per_rollout, diverged) of several seeds along the rollout axis."""
-    per = {k: np.concatenate([np.asarray(p[k]) for p, _ in runs], axis=-1) for k in runs[0][0]}
-    return per, np.concatenate([np.asarray(d) for _, d in runs])
-
-
 # --- the time-to-quality JSON ------------------------------------------------------------------------------------
 
 def peers_block(report: dict) -> dict:
@@ -1012,7 +1009,7 @@ def main(argv=None) -> int:
         if lib in libs and "sbx" in libs:
             per_seed = [{"seed": s, **pair_libraries(a, b)} for s, a, b in zip(seeds, finals[lib], finals["sbx"])]
             report[pair_key(lib)] = {
-                "per_seed": per_seed, "pooled": pair_libraries(pool_runs(finals[lib]), pool_runs(finals["sbx"])),
+                "per_seed": per_seed, "pooled": pair_libraries(pool(finals[lib]), pool(finals["sbx"])),
                 "note": f"final policies on each seed's test stream; ratio = {lib} / sbx per rollout (MSE whole "
                         "horizon, steady_ratio the steady window); scenarios diverged under either left out"}
     report["wall_s"] = time.perf_counter() - t_all

@@ -202,7 +202,7 @@ def test_pair_libraries_ratio_is_auvjax_over_sbx_and_counts_what_it_leaves_out()
     assert p["n"] == 5 and p["excluded"] == 3
     assert p["excluded_by"] == {"auvjax_only": 1, "sbx_only": 1, "both": 1}
     assert p["ratio"]["median"] == pytest.approx({"x": 0.5, "y": 0.5, "psi": 0.5})
-    pooled = bp.pool_runs([sbx, sbx])
+    pooled = bp.pool([sbx, sbx])
     assert pooled[0]["mse"].shape == (3, 16) and pooled[1].shape == (16,)
 
 
