@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from auvjax import actuator, observer, sensors
 from auvjax import disturbances as dist
-from auvjax import observer, sensors
 from auvjax.config import field
 from auvjax.controller import ControllerConfig, Tracking, backstepping, sliding_term, tracking_error, virtual_control
 from auvjax.disturbances import DisturbanceConfig, DisturbanceParams, DisturbanceState
@@ -50,6 +50,9 @@ class SimConfig:
                                    "exceeds this [rad] (a settled offset or a limit cycle; README)", low=0.0)
     hf_cutoff: float = field(2.0, "control-quality metric: the fraction of tau's power above this frequency [rad/s] "
                              "(twice the paper's 1 rad/s disturbance)", low=1e-6, high=1e6)
+    estimate_actuator: bool = field(False, "run the law's thrust-lag model (time constant --lag-hat) beside any law "
+                                    "and hand its estimate tau_hat of the delivered thrust to the compensator's "
+                                    "observation (extended or relative)", static=True)
     estimate_disturbance: bool = field(False, "run the disturbance observer (bandwidth --dob-bandwidth) beside any "
                                        "law and hand its estimate d_hat of the lumped disturbance (model error + d) "
                                        "to the compensator's observation (extended or relative)", static=True)
@@ -93,6 +96,7 @@ class LoopState:
     diverged: jax.Array
     observer: jax.Array = None  # the disturbance observer's state z (controller dob or estimate_disturbance only)
     sensor_white: jax.Array = None  # (2, 3): the white sensor noise of the next measurement (sensor noise only)
+    actuator: actuator.ActuatorState = None  # the law's thrust-lag model (with --actuator or --estimate-actuator)
 
 
 @struct.dataclass
@@ -111,6 +115,7 @@ class Measurement:
     eta_d_ddot: jax.Array = None
     z: jax.Array = None
     d_hat: jax.Array = None  # the disturbance observer's estimate of the lumped disturbance (when the loop runs one)
+    actuator: actuator.ActuatorState = None  # the thrust-lag model with this sample's law output (tau_hat not advanced)
 
 
 def draw_scenario(key, cfg: SimConfig, t0=0.0) -> tuple[Scenario, DisturbanceState]:
@@ -127,6 +132,11 @@ def draw_scenario(key, cfg: SimConfig, t0=0.0) -> tuple[Scenario, DisturbanceSta
 def runs_observer(cfg: SimConfig) -> bool:
     """Whether the loop carries the disturbance observer: for the dob law, or for the observation."""
     return cfg.controller.controller == "dob" or cfg.estimate_disturbance
+
+
+def runs_actuator(cfg: SimConfig) -> bool:
+    """Whether the loop carries the law's thrust-lag model: for an inverting law, or for the observation."""
+    return cfg.controller.actuator != "none" or cfg.estimate_actuator
 
 
 def observer_model(cfg: SimConfig, like) -> tuple[AUVParams, jax.Array]:
@@ -152,7 +162,8 @@ def initial_state(cfg: SimConfig, scen: Scenario, dstate: DisturbanceState, offs
         nu_m = nu if white is None else sensors.measured(eta, nu, scen.sensor_bias, white)[1]
         model, gain = observer_model(cfg, nu_m)
         z_obs = observer.initial(model, nu_m, gain, cfg.dt)
-    return LoopState(PlantState(eta, nu, zeros), zeros, dstate, zeros, jnp.asarray(False), z_obs, white)
+    act = actuator.initial(zeros) if runs_actuator(cfg) else None
+    return LoopState(PlantState(eta, nu, zeros), zeros, dstate, zeros, jnp.asarray(False), z_obs, white, act)
 
 
 def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
@@ -184,10 +195,14 @@ def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
         tau = backstepping(scen.plant, nu, trk, cfg.controller, nu_r=nu_r) - d_mid
     else:
         tau = jnp.zeros_like(nu)
+    act = state.actuator
+    if cfg.controller.actuator != "none":
+        ctl = cfg.controller
+        tau, act = actuator.lead(act, tau, ctl.lag_hat, ctl.lead_filter, cfg.dt)
     e_true = tracking_error(state.plant.eta, ref[0]) if cfg.sensors.sensor_noise else trk.e
     eta_d, eta_d_dot, eta_d_ddot = (jnp.broadcast_to(r, eta.shape) for r in ref)
     return Measurement(time, eta, nu, eta_d, trk, tau, state.tau_extra, e_true, eta_d_dot=eta_d_dot,
-                       eta_d_ddot=eta_d_ddot, z=state.z, d_hat=d_hat)
+                       eta_d_ddot=eta_d_ddot, z=state.z, d_hat=d_hat, actuator=act)
 
 
 def is_bad(cfg: SimConfig, plant: PlantState, e) -> jax.Array:
@@ -207,15 +222,20 @@ def advance(cfg: SimConfig, scen: Scenario, state: LoopState, meas: Measurement,
     tau_cmd = meas.tau_nominal + tau_extra
     plant = plant_step(cfg.plant, comps, scen.plant, scen.disturbance, state.dist, state.plant, tau_cmd, meas.t,
                        cfg.dt, cfg.substeps)
-    z_obs, white = state.observer, state.sensor_white
+    z_obs, white, act = state.observer, state.sensor_white, state.actuator
+    u = saturate(tau_cmd, column(cfg.plant.tau_max, tau_cmd))
+    tau_seen = u  # what the observer takes as delivered over the sample
+    if runs_actuator(cfg):
+        act, tau_mean = actuator.advance(meas.actuator, u, cfg.controller.lag_hat, cfg.dt)
+        if cfg.controller.actuator != "none":
+            tau_seen = tau_mean
     if runs_observer(cfg):
         model, gain = observer_model(cfg, meas.nu)
-        z_obs = observer.update(model, z_obs, meas.nu, saturate(tau_cmd, column(cfg.plant.tau_max, tau_cmd)), gain,
-                                cfg.dt)
+        z_obs = observer.update(model, z_obs, meas.nu, tau_seen, gain, cfg.dt)
     if cfg.sensors.sensor_noise:
         white = sensors.draw_white(key, cfg.sensors, white)
     nxt = LoopState(plant, state.z + cfg.dt * meas.trk.e, dist.advance(key, comps, scen.disturbance, state.dist, cfg.dt),
-                    tau_extra, state.diverged, z_obs, white)
+                    tau_extra, state.diverged, z_obs, white, act)
     bad = state.diverged | is_bad(cfg, plant, meas.e_true)
     frozen = jax.tree.map(lambda new, old: jnp.where(bad, old, new), nxt, state)
     return frozen.replace(diverged=bad)

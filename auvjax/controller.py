@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from auvjax.actuator import ACTUATORS
 from auvjax.config import field
 from auvjax.dynamics import AUVParams, column, cos_sin, hydro, rotate, rotate_T, ssa
 
@@ -38,6 +39,14 @@ class ControllerConfig:
     smc_gain: tuple = field((300.0, 800.0, 40.0), "smc: switching gain K per axis [N, N, N m]", low=0.0, high=1e6)
     smc_width: tuple = field((0.5, 0.5, 0.5), "smc: boundary-layer width phi on s = nu - nu_c [m/s, m/s, rad/s] "
                              "(inside it the term is the linear gain K / phi)", low=1e-6, high=1e3)
+    actuator: str = field("none", "the law's thrust-lag inversion (auvjax/actuator.py), on any law: none (the law's "
+                          "tau is commanded as is); lead (tau + lag_hat d tau / dt, the rate a filtered backward "
+                          "difference; the disturbance observer then sees the lag model's delivered thrust, not the "
+                          "command)", static=True, choices=ACTUATORS)
+    lag_hat: tuple = field((0.2, 0.2, 0.2), "the law's model of the thrust lag's time constant per axis [s] (the "
+                           "realistic scenario's is 0.2 s)", low=0.0, high=100.0)
+    lead_filter: tuple = field((0.0, 0.0, 0.0), "lead: time constant of the low-pass on the law's rate d tau / dt "
+                               "per axis [s] (0: the raw backward difference)", low=0.0, high=100.0)
 
 
 @struct.dataclass

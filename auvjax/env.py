@@ -37,6 +37,16 @@ class EnvConfig:
                                   "drops it (the compensator then keeps no memory of its own output, where "
                                   "control_rate_split.py finds the closed loop's least damped fast mode; README)",
                                   static=True)
+    obs_force_scale: tuple = field((0.0, 0.0, 0.0), "observation scale of forces (the nominal tau, d_hat, tau_hat) "
+                                   "per axis [N, N, N m]; 0: the action scale (--action-scale)", low=0.0, high=1e6)
+    scale_from_base: float = field(0.0, "size the action scale to the base law: this multiple of the 99th percentile "
+                                   "of the base's error force |M_hat (ds/dt + kv s)| per axis on the seed's "
+                                   "validation stream, resolved before training (auvjax/residual.py); the "
+                                   "observation keeps the former scale for forces; 0: --action-scale as given",
+                                   static=True, low=0.0, high=1e3)
+    reward_from_base: bool = field(False, "normalise the reward's error weights to the base law: Q_i = q_weight_i / "
+                                   "the base's median MSE_i on the seed's validation stream, resolved before "
+                                   "training (auvjax/residual.py)", static=True)
     q_weight: tuple = field((1.0, 1.0, 1.0), "Q: reward weight on the squared errors (x, y, psi)", low=0.0)
     r_weight: tuple = field((0.01, 0.01, 0.01), "R: reward weight on the squared normalised action", low=0.0)
     rate_weight: float = field(0.0, "reward weight on the squared change of the applied compensation per step, "
@@ -79,9 +89,10 @@ class EnvState:
 
 
 def obs_dim(cfg: EnvConfig) -> int:
-    """Length of the observation vector (3 more with the disturbance estimate)."""
+    """Length of the observation vector (3 more with the disturbance estimate, 3 more with the thrust estimate)."""
     prev = 3 if drops_previous_action(cfg) else 0
-    return {"paper": 11, "extended": 23, "relative": 24}[cfg.observation] - prev + (3 if with_estimate(cfg) else 0)
+    extra = 3 * (with_estimate(cfg) + with_actuator(cfg))
+    return {"paper": 11, "extended": 23, "relative": 24}[cfg.observation] - prev + extra
 
 
 def drops_previous_action(cfg: EnvConfig) -> bool:
@@ -94,21 +105,36 @@ def with_estimate(cfg: EnvConfig) -> bool:
     return cfg.sim.estimate_disturbance and cfg.observation != "paper"
 
 
+def with_actuator(cfg: EnvConfig) -> bool:
+    """Whether the observation ends with the law's estimate tau_hat of the delivered thrust (never the paper's
+    state)."""
+    return cfg.sim.estimate_actuator and cfg.observation != "paper"
+
+
+def force_scale(cfg: EnvConfig, dtype) -> jax.Array:
+    """The observation's scale of forces per axis: obs_force_scale, or the action scale where that is 0."""
+    own, action = jnp.asarray(cfg.obs_force_scale, dtype), jnp.asarray(cfg.action_scale, dtype)
+    return jnp.where(own > 0, own, action)
+
+
 def observe(cfg: EnvConfig, meas: cl.Measurement) -> jax.Array:
     """Normalised observation; angles enter as sin/cos, never as the raw growing psi_d. `relative` is the same for
     any translation and rotation of the whole mission (every vector in the body frame). With
-    `sim.estimate_disturbance`, extended and relative end with d_hat / action_scale (a body-frame force)."""
-    obs = _observe(cfg, meas)
+    `sim.estimate_disturbance`, extended and relative end with d_hat, then with `sim.estimate_actuator` with
+    tau_hat (body-frame forces over `force_scale`)."""
+    parts = [_observe(cfg, meas)]
     if with_estimate(cfg):
-        obs = jnp.concatenate([obs, meas.d_hat / jnp.asarray(cfg.action_scale, meas.nu.dtype)])
-    return obs
+        parts.append(meas.d_hat / force_scale(cfg, meas.nu.dtype))
+    if with_actuator(cfg):
+        parts.append(meas.actuator.tau_hat / force_scale(cfg, meas.nu.dtype))
+    return jnp.concatenate(parts) if len(parts) > 1 else parts[0]
 
 
 def _observe(cfg: EnvConfig, meas: cl.Measurement) -> jax.Array:
     """The observation without the disturbance estimate."""
     vel = jnp.asarray([cfg.vel_scale, cfg.vel_scale, cfg.vel_scale / 10], meas.nu.dtype)
     err = jnp.asarray([cfg.err_scale, cfg.err_scale, cfg.err_scale / 5], meas.nu.dtype)
-    scale = jnp.asarray(cfg.action_scale, meas.nu.dtype)
+    scale = force_scale(cfg, meas.nu.dtype)
     if cfg.observation == "relative":
         acc = jnp.asarray([cfg.acc_scale, cfg.acc_scale, cfg.acc_scale / 10], meas.nu.dtype)
         c, s = cos_sin(meas.eta[2])

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import jax
 
-from auvjax import checkpoint, cli, config, files
+from auvjax import checkpoint, cli, config, files, residual
 from auvjax.evaluation import compare, traces
 from auvjax.metrics import AXES
 from auvjax.rollout import format_control, format_table
@@ -71,6 +71,7 @@ PRESETS["realistic"] = {**PRESETS["paper-td3"], **SCENARIOS["realistic"], "three
 DEFAULT_PRESET = "paper"
 METRICS = "metrics.jsonl"
 EVAL = "eval.json"
+SIZING = "sizing.json"  # how --scale-from-base / --reward-from-base sized the run (auvjax/residual.py)
 
 
 def preset_config(name: str) -> TrainConfig:
@@ -262,6 +263,14 @@ def main(argv=None) -> int:
     cfg, args = parse(sys.argv[1:] if argv is None else argv)
     cli.use_compile_cache(args.compile_cache, "python -m auvjax.train")
     out, seed = args.out, args.seed
+    if args.resume is None and residual.sizes_to_base(cfg):  # resolved once: config.json holds the sized values
+        try:
+            cfg, sizing = residual.size_to_base(cfg, seed, cfg.eval_rollouts)
+        except ValueError as err:
+            cli.fail("python -m auvjax.train", f"argument --scale-from-base: {err}")
+        files.write_json(out / SIZING, sizing)
+        print(f"sized to the base law on the validation stream: action scale {cfg.env.action_scale}, q_weight "
+              f"{cfg.env.q_weight} ({out / SIZING})", file=sys.stderr)
     try:
         result = run(cfg, out, seed, resume=args.resume is not None, save_buffer=not args.no_save_buffer,
                      progress=not args.no_progress)

@@ -9,6 +9,7 @@ import math
 import numpy as np
 
 from auvjax import cli
+from auvjax.residual import sizes_to_base
 from auvjax.rollout import validate as validate_sim
 from auvjax.sweep.spec import Distribution, Fields, SweepSpec, format_value
 from auvjax.trainer import TrainConfig
@@ -84,6 +85,10 @@ def expand(spec: SweepSpec, base: TrainConfig) -> list[Member]:
             try:
                 validate_train(cfg)
                 validate_sim(cfg.env.sim)
+                if sizes_to_base(cfg):
+                    raise cli.UsageError("argument --scale-from-base / --reward-from-base: the sweep does not size "
+                                         "members to their base law (size one run with python -m auvjax.train and "
+                                         "sweep its config.json values)")
             except (ValueError, cli.UsageError) as err:
                 where = ", ".join(f"{k}={format_value(v)}" for k, v in values.items())
                 raise cli.UsageError(f"{err} (member {where})" if where else str(err)) from None
