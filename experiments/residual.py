@@ -110,10 +110,12 @@ def parse(argv) -> argparse.Namespace:
 
 
 def scenario_config(name: str, tiny: bool) -> TrainConfig:
-    """The default preset (or `tiny`, its steady window from half its horizon) in the scenario."""
+    """The default preset (or `tiny` with the default's observation, its steady window from half its horizon) in the
+    scenario."""
     cfg = with_scenario(preset_config("tiny" if tiny else "paper"), name)
     if tiny:
-        cfg = cfg.replace(env=cfg.env.replace(sim=cfg.env.sim.replace(steady_t0=0.5 * cfg.eval_horizon)))
+        env = cfg.env.replace(observation="extended", sim=cfg.env.sim.replace(steady_t0=0.5 * cfg.eval_horizon))
+        cfg = cfg.replace(env=env)
     return cfg
 
 
