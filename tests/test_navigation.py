@@ -75,24 +75,41 @@ def test_covariance_converges_to_the_riccati_solution():
         np.testing.assert_allclose(got, want, rtol=1e-4, err_msg=f"axis {i}")
 
 
-def _error_moments(key, n, q, eta0, w0, sensors_cfg, steps=150):
-    """E[e e'] per axis over n runs at the last sample, e = (estimate - truth) in p and w."""
+def _error_moments(key, n, q, eta0, w0, sensors_cfg, samples, steps=150):
+    """At each of `samples`: E[e e'] per axis over n runs, e = (estimate - truth) in p and w, as (pp, pw, ww) of
+    shape (3,), and the filter's own (P_pp, P_pw, P_ww) averaged over the runs."""
     k_truth, k_meas = jax.random.split(key)
     eta, w = _truth(k_truth, steps, n, q, eta0, w0)
     eta_m, nu_m = _measure(k_meas, eta, w, sensors_cfg)
     states = _filter(eta_m, nu_m, sensors_cfg, NAV.replace(nav_accel_std=q))
-    e_p = np.asarray(states.eta_hat[-1] - eta[-1], np.float64)
-    e_w = np.asarray(states.w_hat[-1] - w[-1], np.float64)
-    return np.mean(e_p * e_p, -1), np.mean(e_p * e_w, -1), np.mean(e_w * e_w, -1)
+    out = []
+    for k in samples:
+        e_p = np.asarray(states.eta_hat[k] - eta[k], np.float64)
+        e_w = np.asarray(states.w_hat[k] - w[k], np.float64)
+        own = tuple(np.mean(np.asarray(p[k], np.float64), -1) for p in (states.P_pp, states.P_pw, states.P_ww))
+        out.append(((np.mean(e_p * e_p, -1), np.mean(e_p * e_w, -1), np.mean(e_w * e_w, -1)), own))
+    return out
+
+
+def _assert_moments(got, want, n, what):
+    """The sampling error of a second moment of n zero-mean normals: std sqrt(2/n) var for a variance and
+    sqrt((var_p var_w + cov^2) / n) for the cross moment; within 4 of those (each check's false alarm < 1e-4)."""
+    pp, pw, ww = got
+    tol_var = 4 * np.sqrt(2 / n)
+    assert abs(pp / want[0, 0] - 1) < tol_var, (what, "P_pp", pp, want[0, 0])
+    assert abs(ww / want[1, 1] - 1) < tol_var, (what, "P_ww", ww, want[1, 1])
+    tol_cov = 4 * np.sqrt((want[0, 0] * want[1, 1] + want[0, 1] ** 2) / n)
+    assert abs(pw - want[0, 1]) < tol_cov, (what, "P_pw", pw, want[0, 1])
 
 
 @pytest.mark.parametrize("case", ["planar", "heading"])
 def test_error_covariance_matches_the_riccati_solution(case):
     # catches the predicted position not advanced by T w, the gain's cross terms swapped in the state update, the
-    # rotated DVL variance with cos and sin swapped: the filter's P stays its own Riccati solution, its real error
-    # does not. A truth that moves exactly as the filter's model (white acceleration of std q), measured with white
-    # noise of the configured std; planar: x and y with an anisotropic DVL at heading 0.6 rad (c^2 = 0.68), no
-    # heading noise (the rotation then exact); heading: psi alone
+    # rotated DVL variance with cos and sin swapped (the filter's P stays its own Riccati solution, its real error
+    # does not), and a wrong initial covariance (seen at the start, long forgotten at the end). A truth that
+    # moves exactly as the filter's model (white acceleration of std q), measured with white noise of the
+    # configured std, so the filter's P is its error covariance at every sample; planar: x and y with an
+    # anisotropic DVL at heading 0.6 rad (c^2 = 0.68), no heading noise (the rotation then exact); heading: psi alone
     n = 4000
     if case == "planar":
         q, eta0, w0, axes = (1.0, 0.6, 0.0), (0.0, 0.0, 0.6), (0.5, -0.3, 0.0), (0, 1)
@@ -100,33 +117,26 @@ def test_error_covariance_matches_the_riccati_solution(case):
     else:
         q, eta0, w0, axes = (0.0, 0.0, 0.5), (0.0, 0.0, 3.0), (0.0, 0.0, 0.1), (2,)
         sensors_cfg = SensorConfig(sensor_noise=True, eta_white=(0.0, 0.0, 0.01), nu_white=(0.0, 0.0, 0.002))
-    pp, pw, ww = _error_moments(jax.random.key(7), n, q, eta0, w0, sensors_cfg)
+    *early, (last, _) = _error_moments(jax.random.key(7), n, q, eta0, w0, sensors_cfg, (0, 1, -1))
     c2, s2 = np.cos(0.6) ** 2, np.sin(0.6) ** 2
     su2, sv2, sr2 = (s ** 2 for s in sensors_cfg.nu_white)
     r_w = (c2 * su2 + s2 * sv2, s2 * su2 + c2 * sv2, sr2)
     for i in axes:
-        want = _riccati(q[i], sensors_cfg.eta_white[i] ** 2, r_w[i])
-        # the sampling error of a second moment of n zero-mean normals: std sqrt(2/n) var for a variance and
-        # sqrt((var_p var_w + cov^2) / n) for the cross moment; 4 of those (the 9 checks' false-alarm rate < 1e-3)
-        tol_var = 4 * np.sqrt(2 / n)
-        assert abs(pp[i] / want[0, 0] - 1) < tol_var, (i, pp[i], want[0, 0])
-        assert abs(ww[i] / want[1, 1] - 1) < tol_var, (i, ww[i], want[1, 1])
-        tol_cov = 4 * np.sqrt((want[0, 0] * want[1, 1] + want[0, 1] ** 2) / n)
-        assert abs(pw[i] - want[0, 1]) < tol_cov, (i, pw[i], want[0, 1])
-
-
-def _constant_velocity(key, n, sensors_cfg, steps=300, psi=2.0):
-    """A truth at constant earth-frame velocity (1, 0.5) m/s and heading psi, its measurement and the filter."""
-    eta, w = _truth(jax.random.fold_in(key, 0), steps, n, (0.0, 0.0, 0.0), (3.0, -2.0, psi), (1.0, 0.5, 0.0))
-    eta_m, nu_m = _measure(jax.random.fold_in(key, 1), eta, w, sensors_cfg)
-    return eta, w, eta_m, nu_m, _filter(eta_m, nu_m, sensors_cfg, NAV)
+        riccati = _riccati(q[i], sensors_cfg.eta_white[i] ** 2, r_w[i])
+        _assert_moments([m[i] for m in last], riccati, n, f"axis {i}, last sample against the Riccati P")
+        for k, (moments, own) in enumerate(early):
+            own = np.array([[own[0][i], own[1][i]], [own[1][i], own[2][i]]])
+            _assert_moments([m[i] for m in moments], own, n, f"axis {i}, sample {k} against the filter's P")
 
 
 def test_the_filter_beats_the_raw_fix():
     # catches w_m not rotated into the earth frame (the body velocity taken for the earth-frame rate): at heading 2
     # rad the estimate then drifts off the fix instead of sharpening it. At the realistic noise the steady position
     # std is about 0.007 m against the fix's 0.05 m (Riccati: a variance ratio of 0.02); asserted: below a quarter
-    eta, _, eta_m, _, states = _constant_velocity(jax.random.key(3), 256, REALISTIC)
+    key = jax.random.key(3)
+    eta, w = _truth(jax.random.fold_in(key, 0), 300, 256, (0.0, 0.0, 0.0), (3.0, -2.0, 2.0), (1.0, 0.5, 0.0))
+    eta_m, nu_m = _measure(jax.random.fold_in(key, 1), eta, w, REALISTIC)
+    states = _filter(eta_m, nu_m, REALISTIC, NAV)
     late = slice(100, None)
     mse_filter = np.mean(np.asarray(states.eta_hat[late] - eta[late]) ** 2, axis=(0, 2))
     mse_fix = np.mean(np.asarray(eta_m[late] - eta[late]) ** 2, axis=(0, 2))
