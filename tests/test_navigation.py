@@ -64,15 +64,16 @@ def _riccati(q, r_p, r_w):
 
 def test_covariance_converges_to_the_riccati_solution():
     # catches Q's cross term T^3/2 written T^2/2 (and any other slip in the predicted or posterior covariance): the
-    # filter's own P, iterated in float32, must settle on the doubling solution in float64 on every axis
-    steps, n = 300, 1
+    # filter's own P, iterated in float32, must settle on the doubling solution in float64 on every axis (after 600
+    # samples the iteration is within 1e-9 of it; float32 rounding leaves 7e-7)
+    steps, n = 600, 1
     eta, w = _truth(jax.random.key(0), steps, n, (0.0, 0.0, 0.0), (3.0, -2.0, 0.7), (1.0, 0.5, 0.0))
     eta_m, nu_m = _measure(jax.random.key(1), eta, w, REALISTIC)
     last = jax.tree.map(lambda a: np.asarray(a[-1, :, 0], np.float64), _filter(eta_m, nu_m, REALISTIC, NAV))
     for i in range(3):
         want = _riccati(NAV.nav_accel_std[i], REALISTIC.eta_white[i] ** 2, REALISTIC.nu_white[i] ** 2)
         got = np.array([[last.P_pp[i], last.P_pw[i]], [last.P_pw[i], last.P_ww[i]]])
-        np.testing.assert_allclose(got, want, rtol=1e-4, err_msg=f"axis {i}")
+        np.testing.assert_allclose(got, want, rtol=1e-5, err_msg=f"axis {i}")
 
 
 def _error_moments(key, n, q, eta0, w0, sensors_cfg, samples, steps=150):
