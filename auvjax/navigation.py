@@ -25,13 +25,21 @@ is fine; the estimate itself stays continuous like the plant's psi) and the inno
     K = P- S^-1 = [[det P- + P_pp- r_w, r_p P_pw-], [r_w P_pw-, det P- + r_p P_ww-]] / det S,
     x+ = x- + K y,    P+ = (I - K) P- = R K':  P_pp+ = r_p K_pp,  P_pw+ = r_p K_wp,  P_ww+ = r_w K_ww.
 
-This closed form has no subtraction but det P- = P_pp- P_ww- - P_pw-^2 (clamped at 0 against rounding: its true
-value is >= 0), so P+ stays symmetric and positive in float32 even when R is tiny. A zero noise level is floored
-at the variance VAR_FLOOR (std 1e-6 in the axis's unit): with it the filter passes the measurement through.
+This closed form subtracts nowhere, and det P- comes from the posterior by the determinant lemma (Q = q^2 g g',
+g = [T^2/2, T], det F = 1):
+
+    det P- = det P + q^2 (T^2 P_pp + T^3 P_pw + T^4/4 P_ww),
+
+not as P_pp- P_ww- - P_pw-^2, whose float32 rounding (relative to Q's entries) swamps its true value when R is
+small; det P is clamped at 0 against rounding. So P+ stays symmetric and positive in float32 even for a tiny R.
+A zero noise level is floored at the variance VAR_FLOOR (std 1e-6 in the axis's unit): the filter then passes the
+measurement through, up to its model's residual over one sample.
 
 The heading is updated first and its posterior psi+ rotates nu_m into the earth frame for x and y (psi+ is less
 noisy than psi_m: the gyro has been fused in). Neglected: the rotation's own error (about |w| sqrt(P_pp,psi) in
-the rate), the sensors' constant biases (white noise only) and the x-y cross term above.
+the rate), the x-y cross term above, and the sensors' constant biases (white noise only): a rate bias enters the
+position estimate for about 5 s at the realistic levels, and a heading bias turns the DVL's velocity
+(docs/navigation.md: with the realistic scenario's biases the filtered position is worse than the raw fix).
 """
 from __future__ import annotations
 
