@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from auvjax import actuator, observer, sensors
+from auvjax import actuator, navigation, observer, sensors
 from auvjax import disturbances as dist
 from auvjax.config import field
 from auvjax.controller import ControllerConfig, Tracking, backstepping, sliding_term, tracking_error, virtual_control
@@ -32,6 +32,7 @@ class SimConfig:
     reference: ReferenceConfig = ReferenceConfig()
     controller: ControllerConfig = ControllerConfig()
     sensors: SensorConfig = SensorConfig()
+    nav: navigation.NavigationConfig = navigation.NavigationConfig()
     dt: float = field(0.1, "control sample time T [s]", static=True, low=1e-4, high=10.0)
     substeps: int = field(1, "RK4 physics substeps per sample time", static=True, low=1, high=1000)
     horizon: float = field(100.0, "simulated time [s]", static=True, low=1e-3, high=1e6)
@@ -97,6 +98,7 @@ class LoopState:
     observer: jax.Array = None  # the disturbance observer's state z (controller dob or estimate_disturbance only)
     sensor_white: jax.Array = None  # (2, 3): the white sensor noise of the next measurement (sensor noise only)
     actuator: actuator.ActuatorState = None  # the law's thrust-lag model (with --actuator or --estimate-actuator)
+    nav: navigation.NavState = None  # the navigation filter's latest posterior (--navigation kalman only)
 
 
 @struct.dataclass
@@ -116,6 +118,7 @@ class Measurement:
     z: jax.Array = None
     d_hat: jax.Array = None  # the disturbance observer's estimate of the lumped disturbance (when the loop runs one)
     actuator: actuator.ActuatorState = None  # the thrust-lag model with this sample's law output (tau_hat not advanced)
+    nav: navigation.NavState = None  # the navigation filter's posterior at this sample (--navigation kalman only)
 
 
 def draw_scenario(key, cfg: SimConfig, t0=0.0) -> tuple[Scenario, DisturbanceState]:
@@ -157,22 +160,32 @@ def initial_state(cfg: SimConfig, scen: Scenario, dstate: DisturbanceState, offs
     if offset is not None:
         eta = eta + offset
     white = jnp.zeros((2, 3), dtype) if cfg.sensors.sensor_noise else None
+    eta_m, nu_m = (eta, nu) if white is None else sensors.measured(eta, nu, scen.sensor_bias, white)
+    nav = None
+    if cfg.nav.navigation == "kalman":  # the filter starts at the first measurement, which it then sees as is
+        nav = navigation.initial(eta_m, nu_m, cfg.sensors)
+        eta_m, nu_m = navigation.estimate(nav)
     z_obs = None
     if runs_observer(cfg):  # start with a zero estimate at the first measurement
-        nu_m = nu if white is None else sensors.measured(eta, nu, scen.sensor_bias, white)[1]
         model, gain = observer_model(cfg, nu_m)
         z_obs = observer.initial(model, nu_m, gain, cfg.dt)
     act = actuator.initial(zeros) if runs_actuator(cfg) else None
-    return LoopState(PlantState(eta, nu, zeros), zeros, dstate, zeros, jnp.asarray(False), z_obs, white, act)
+    return LoopState(PlantState(eta, nu, zeros), zeros, dstate, zeros, jnp.asarray(False), z_obs, white, act, nav)
 
 
 def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
     """Reference, tracking error, virtual control and the chosen law's tau at time t (mission time t0 + t), from the
-    measured eta and nu (the true ones without sensor noise); `e_true` is the true tracking error."""
+    measured eta and nu (the true ones without sensor noise; the navigation filter's estimate with --navigation
+    kalman); `e_true` is the true tracking error."""
     time = scen.t0 + t
     eta, nu = state.plant.eta, state.plant.nu
     if cfg.sensors.sensor_noise:
         eta, nu = sensors.measured(eta, nu, scen.sensor_bias, state.sensor_white)
+    nav = state.nav
+    if cfg.nav.navigation == "kalman":  # the law sees the filter's estimate (at t = 0 its first, from initial_state)
+        stepped = navigation.step(state.nav, eta, nu, cfg.dt, cfg.sensors, cfg.nav)
+        nav = jax.tree.map(lambda first, later: jnp.where(t > 0, later, first), state.nav, stepped)
+        eta, nu = navigation.estimate(nav)
     ref = tuple(column(r, eta) for r in reference(time, cfg.reference, scen.path))
     trk = virtual_control(eta, nu, state.z, ref, cfg.controller)
     kind = cfg.controller.controller
@@ -199,10 +212,11 @@ def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
     if cfg.controller.actuator != "none":
         ctl = cfg.controller
         tau, act = actuator.lead(act, tau, ctl.lag_hat, ctl.lead_filter, cfg.dt)
-    e_true = tracking_error(state.plant.eta, ref[0]) if cfg.sensors.sensor_noise else trk.e
+    estimated = cfg.sensors.sensor_noise or cfg.nav.navigation != "none"
+    e_true = tracking_error(state.plant.eta, ref[0]) if estimated else trk.e
     eta_d, eta_d_dot, eta_d_ddot = (jnp.broadcast_to(r, eta.shape) for r in ref)
     return Measurement(time, eta, nu, eta_d, trk, tau, state.tau_extra, e_true, eta_d_dot=eta_d_dot,
-                       eta_d_ddot=eta_d_ddot, z=state.z, d_hat=d_hat, actuator=act)
+                       eta_d_ddot=eta_d_ddot, z=state.z, d_hat=d_hat, actuator=act, nav=nav)
 
 
 def is_bad(cfg: SimConfig, plant: PlantState, e) -> jax.Array:
@@ -235,7 +249,7 @@ def advance(cfg: SimConfig, scen: Scenario, state: LoopState, meas: Measurement,
     if cfg.sensors.sensor_noise:
         white = sensors.draw_white(key, cfg.sensors, white)
     nxt = LoopState(plant, state.z + cfg.dt * meas.trk.e, dist.advance(key, comps, scen.disturbance, state.dist, cfg.dt),
-                    tau_extra, state.diverged, z_obs, white, act)
+                    tau_extra, state.diverged, z_obs, white, act, meas.nav)
     bad = state.diverged | is_bad(cfg, plant, meas.e_true)
     frozen = jax.tree.map(lambda new, old: jnp.where(bad, old, new), nxt, state)
     return frozen.replace(diverged=bad)

@@ -8,13 +8,14 @@ scenario and the realistic one.
 Per scenario (`auvjax.scenarios`), on top of the default `paper` preset:
 1. The classical designs, each tuned on the VALIDATION stream of the first seed over a grid (the fewest non-tracked
    rollouts, then the lowest geometric mean over x, y, psi of the median MSE, as `baselines.py` scores): `dob`
-   (bandwidth x k1 = kv), and where the scenario's thrusters lag, `dob+lead` (the same with the lead inversion of
-   the lag, `--actuator lead` at the scenario's time constant, and the lead's rate filter in the grid). The
-   strongest classical design is the best of them by the same score, on validation.
+   (bandwidth x k1 = kv); where the scenario's thrusters lag, `dob+lead` (the same with the lead inversion of the
+   lag, `--actuator lead` at the scenario's time constant, and the lead's rate filter in the grid); where its
+   sensors are noisy, each of those with the navigation filter (`+kf`, `--navigation kalman`). The strongest
+   classical design is the best of them by the same score, on validation.
 2. `dob (lag-free)`, a reference row: the chosen dob on the same scenarios with the thrust lag removed (the room
    the lag leaves, not a competitor); only where the scenario has a lag.
 3. Residual TD3 (the preset's budget, 3+ seeds in one vmapped program, each on its train stream) on `dob` and on the
-   strongest actuator-aware design, with each ablation step, cumulative: `default` (today's residual: action scale
+   strongest classical design, with each ablation step, cumulative: `default` (today's residual: action scale
    300 / 800 / 40 N, the reward as is), `scale` (the action scale twice the base's 99th-percentile error force,
    `--scale-from-base 2`), `scale+reward` (the reward normalised to the base's error, `--reward-from-base`),
    `scale+reward+actuator` (the law's thrust estimate tau_hat and the observer's d_hat in the observation). The
@@ -69,7 +70,7 @@ ABLATIONS = {  # cumulative steps: name -> field overrides of the training confi
     "scale+reward+actuator": {"scale_from_base": SCALE, "reward_from_base": True, "estimate_actuator": True,
                               "estimate_disturbance": True},
 }
-LEAD_FILTERS = (0.0, 0.05)
+LEAD_FILTERS = (0.0, 0.05, 0.1, 0.2)  # the lead's rate filter [s]: none to a cut-off near the lag's
 RATE_BOUND = 1.2  # the goal's bound on the control rate, over the base's
 
 
@@ -126,13 +127,17 @@ def with_fields(cfg, values: dict):
 
 
 def designs(sim: SimConfig) -> dict:
-    """Classical design name -> (SimConfig carrying its static choices, grid of traced cells)."""
+    """Classical design name -> (SimConfig carrying its static choices, grid of traced cells): dob; with the lead
+    where the thrusters lag; each of those with the navigation filter where the sensors are noisy."""
     dob = FAMILIES["dob"][1]
     out = {"dob": (sim.replace(controller=sim.controller.replace(controller="dob")), dob)}
     lag = sim.plant.thrust_lag
     if lag > 0:
         lead = sim.replace(controller=sim.controller.replace(controller="dob", actuator="lead", lag_hat=(lag,) * 3))
         out["dob+lead"] = (lead, [{**c, "lead_filter": f} for c, f in itertools.product(dob, LEAD_FILTERS)])
+    if sim.sensors.sensor_noise:
+        out.update({f"{name}+kf": (dsim.replace(nav=dsim.nav.replace(navigation="kalman")), grid)
+                    for name, (dsim, grid) in list(out.items())})
     return out
 
 

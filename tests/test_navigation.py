@@ -202,3 +202,42 @@ def test_batch_and_single_agree():
             np.testing.assert_allclose(np.asarray(got[..., j]), np.asarray(want), rtol=1e-6, atol=1e-9)
     eta_hat, nu_hat = nav.estimate(jax.tree.map(lambda a: a[-1], batch))
     assert eta_hat.shape == nu_hat.shape == (3, n)
+
+
+def test_the_closed_loop_law_sees_the_filtered_state():
+    """--navigation kalman: the law's eta (Measurement.eta) is the filter's estimate, closer to the truth than the raw
+    fix under white sensor noise (a loop that computes the estimate but hands the law the raw fix fails), while the
+    metrics keep the true error."""
+    from auvjax import closed_loop as cl
+    from auvjax.config import apply_updates, field_paths
+
+    base = cl.SimConfig(horizon=30.0)
+    paths = field_paths(base)
+    noisy = {"sensor_noise": True, "eta_white": (0.05, 0.05, 0.01), "nu_white": (0.01, 0.01, 0.002),
+             "controller": "dob"}
+
+    def errors(navigation):
+        sim = apply_updates(base, {paths[k]: v for k, v in {**noisy, "navigation": navigation}.items()})
+        scen, dstate = cl.draw_scenario(jax.random.key(3), sim)
+        state = cl.initial_state(sim, scen, dstate)
+
+        @jax.jit
+        def step(state, k):
+            meas = cl.measure(sim, scen, state, k * sim.dt)
+            err = meas.eta[:2] - state.plant.eta[:2]
+            true_err = meas.e_true[:2] - (state.plant.eta[:2] - meas.eta_d[:2])
+            return err, true_err, cl.advance(sim, scen, state, meas, jnp.zeros(3), jax.random.fold_in(
+                jax.random.key(4), k))
+
+        out, true_out = [], []
+        for k in range(sim.num_steps):
+            err, true_err, state = step(state, k)
+            out.append(np.asarray(err))
+            true_out.append(np.asarray(true_err))
+        return np.sqrt(np.mean(np.square(out[50:]))), np.abs(true_out).max()
+
+    raw, raw_true = errors("none")
+    filtered, filtered_true = errors("kalman")
+    assert raw == pytest.approx(0.05, rel=0.2)
+    assert filtered < 0.5 * raw
+    assert raw_true < 1e-5 and filtered_true < 1e-5

@@ -1,0 +1,73 @@
+"""Residual sizing to the base law (auvjax/residual.py) and the observation's new parts."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from auvjax import env as envlib
+from auvjax.closed_loop import SimConfig
+from auvjax.config import apply_updates, field_paths
+from auvjax.residual import base_levels, size_to_base
+from auvjax.train import preset_config
+
+
+def with_fields(cfg, **values):
+    """`cfg` with fields set by name."""
+    paths = field_paths(cfg)
+    return apply_updates(cfg, {paths[k]: v for k, v in values.items()})
+
+
+def test_error_force_of_the_nominal_law_on_the_exact_model_is_the_disturbance():
+    """On the exact model, M (s_dot + kv s) = d for the nominal law: its 99th percentile is the paper's d(t) amplitude
+    in x and y (200, 600 N; |sin| and |cos| of a uniform phase reach 0.9999 at p99) to 1.5% at T = 0.1 s. (In yaw the
+    held input's Munk coupling over a sample is of the order of d itself, so yaw has no such known answer.) A missing
+    M_hat, a flipped kv term, or a measured instead of true s each miss it by far more."""
+    sim = with_fields(SimConfig(horizon=100.0), eps_mass=0.0, eps_damp=0.0)
+    levels = base_levels(sim, jax.random.key(0), 4)
+    assert levels["force_p99"]["x"] == pytest.approx(200.0, rel=0.015)
+    assert levels["force_p99"]["y"] == pytest.approx(600.0, rel=0.015)
+    assert levels["diverged"] == 0
+
+
+def test_size_to_base_sets_the_scale_and_weights_and_turns_the_switches_off():
+    """action_scale = c x the base's p99 error force, the observation keeps the former scale for forces, Q_i =
+    q_i / the base's median MSE_i, the switches off (so a saved config never sizes twice), the record beside it."""
+    cfg = preset_config("tiny")
+    cfg = with_fields(cfg, scale_from_base=2.0, reward_from_base=True, controller="dob", q_weight=(1.0, 2.0, 3.0))
+    sized, record = size_to_base(cfg, seed=5, num_rollouts=4)
+    levels = base_levels(cfg.env.sim.replace(horizon=cfg.eval_horizon), jax.random.key(0), 4)  # another stream
+    assert sized.env.scale_from_base == 0.0 and not sized.env.reward_from_base
+    np.testing.assert_allclose(sized.env.action_scale, [2.0 * record["force_p99"][a] for a in ("x", "y", "psi")])
+    np.testing.assert_allclose(sized.env.q_weight, [q / record["mse_median"][a]
+                                                    for q, a in zip((1.0, 2.0, 3.0), ("x", "y", "psi"))])
+    assert sized.env.obs_force_scale == cfg.env.action_scale
+    assert record["stream"] == "stream_key(5, 'validation')"
+    assert levels["force_p99"] != record["force_p99"]  # the record is of the seed's validation stream
+    again, none = size_to_base(sized, seed=5, num_rollouts=4)
+    assert again is sized and none is None
+
+
+def test_force_scale_defaults_to_the_action_scale():
+    """obs_force_scale 0 on an axis: that axis's forces are over the action scale (the former observation, bit for
+    bit); a positive one replaces it."""
+    env = envlib.EnvConfig()
+    np.testing.assert_array_equal(envlib.force_scale(env, jnp.float32), jnp.asarray(env.action_scale, jnp.float32))
+    env = env.replace(obs_force_scale=(10.0, 0.0, 1.0))
+    np.testing.assert_array_equal(envlib.force_scale(env, jnp.float32), [10.0, env.action_scale[1], 1.0])
+
+
+def test_observation_ends_with_the_thrust_estimate():
+    """With --estimate-actuator the observation grows by 3 and ends with tau_hat / force scale; the paper's state
+    never carries it."""
+    cfg = with_fields(preset_config("paper"), estimate_actuator=True, thrust_lag=0.2, controller="dob",
+                      obs_force_scale=(100.0, 200.0, 10.0))
+    env = cfg.env
+    assert envlib.obs_dim(env) == envlib.obs_dim(env.replace(sim=env.sim.replace(estimate_actuator=False))) + 3
+    obs, state = envlib.reset(jax.random.key(0), env)
+    assert obs.shape == (envlib.obs_dim(env),)
+    obs, state, *_ = envlib.step(jax.random.key(1), state, jnp.ones(3), env)
+    tau_hat = state.meas.actuator.tau_hat
+    assert float(jnp.abs(tau_hat).min()) > 0  # the thrusters have started to deliver
+    np.testing.assert_allclose(obs[-3:], tau_hat / jnp.asarray([100.0, 200.0, 10.0]), rtol=1e-6)
+    paper = env.replace(observation="paper")
+    assert envlib.obs_dim(paper) == 11
