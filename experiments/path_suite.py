@@ -14,6 +14,12 @@ first run's model error and disturbance; L and each LRL see the same scenarios a
 a run when its family is one the run trained on and its size and speed lie inside the run's training ranges (for a
 run trained on one fixed path: that same path).
 
+Beside L and each LRL, every path runs the classical designs an engineer would use on every path, on the same
+scenarios: `dob` (the disturbance observer law at --dob BANDWIDTH,GAIN: k1 = kv = GAIN) and, where the first run's
+thrusters lag, `dob+lead` (the same with the lead inversion of the lag at its time constant); each path's entry
+gives their medians, outcomes, control rates and the paired median MSE ratio LRL / design per run (a run trained on
+DOB has L = dob, so its LRL / dob is the residual's ratio to its base).
+
 The first run is the headline: its results are `paths` in `<name>.json` and the goal of issue 13 is checked on it
 (paired median MSE reduction >= 80% in x and y on every path, no more heading losses or divergences than L on any
 path, and on the paper's circle a paired median LRL MSE ratio within 2x of every later run trained on that circle
@@ -41,7 +47,7 @@ from auvjax.metrics import AXES  # noqa: E402
 from auvjax.outcomes import OUTCOMES  # noqa: E402
 from auvjax.references import ReferenceConfig, candidates, drawn  # noqa: E402
 from auvjax.rollout import make_rollout  # noqa: E402
-from auvjax.stats import paired  # noqa: E402
+from auvjax.stats import paired, summarize  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 
 PROG = "python experiments/path_suite.py"
@@ -83,13 +89,47 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--out", default="experiments/results",
                    help="output folder, checked writable before any work [experiments/results]")
     p.add_argument("--name", default="path_suite", help="file name of the report, without .md/.json [path_suite]")
+    p.add_argument("--dob", default="10,4", metavar="BANDWIDTH,GAIN",
+                   help="the classical rows' observer bandwidth [rad/s] and k1 = kv [1/s] (baselines.py's choice on "
+                   "validation in the paper scenario) [10,4]")
     p.add_argument("--tiny", action="store_true", help=f"smoke-test size: paths {', '.join(TINY_SUITE)}, 4 "
                    "scenarios, 2 s")
     cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
     args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
     check_report_args(p, args.run, args.name)
+    try:
+        bandwidth, gain = (float(v) for v in args.dob.split(","))
+    except ValueError:
+        bandwidth = gain = -1.0
+    if not (0 < bandwidth <= 1e3 and 0 < gain <= 1e3):
+        p.error(f"argument --dob: expected BANDWIDTH,GAIN, two numbers in (0, 1000], got {args.dob!r}")
+    args.dob = (bandwidth, gain)
     return args
+
+
+def classical_sims(sim, dob: tuple) -> dict:
+    """The classical designs' simulations: dob, and dob+lead where the thrusters lag."""
+    bandwidth, gain = dob
+    ctl = sim.controller.replace(controller="dob", dob_bandwidth=(bandwidth,) * 3, k1=(gain,) * 3, kv=(gain,) * 3,
+                                 actuator="none")
+    out = {"dob": sim.replace(controller=ctl, comp_lowpass=0.0)}
+    if sim.plant.thrust_lag > 0:
+        lag = sim.plant.thrust_lag
+        out["dob+lead"] = out["dob"].replace(controller=ctl.replace(actuator="lead", lag_hat=(lag,) * 3))
+    return out
+
+
+def classical_entry(designs: dict, learned) -> dict:
+    """Each design's medians, outcomes, control rate, and the paired median MSE ratio LRL / design."""
+    out = {}
+    for name, run in designs.items():
+        pair = paired({name: run, "LRL": learned}, base=name)
+        s = pair["summaries"][name]
+        out[name] = {"mse_median": summarize(*run)["mse_median"], "outcomes": summarize(*run)["outcomes"],
+                     "control_rate": s["control_rate"], "n": pair["n"],
+                     "lrl_ratio": pair["vs_base"]["LRL"]["ratio"]["median"]}
+    return out
 
 
 def _ranges(ref: ReferenceConfig) -> dict:
@@ -113,14 +153,19 @@ def seen(path: ReferenceConfig, trained: ReferenceConfig) -> bool:
     return all(want[k][0] <= have[k][0] and have[k][1] <= want[k][1] for k in have)
 
 
-def _runs_of(policy, sim, key, n, cache: dict):
-    """(L run, LRL run) on `sim`'s scenarios of `key`; L (which the compensator's low-pass never touches) once per
-    simulation."""
+def _cached(sim, key, n, cache: dict):
+    """The law of `sim` alone on its scenarios of `key`, once per simulation (the compensator's low-pass, which it
+    never touches, aside)."""
     tag = json.dumps(config_to_dict(sim.replace(comp_lowpass=0.0)), sort_keys=True)
     if tag not in cache:
         cache[tag] = jax.device_get(make_rollout(sim, n)(key)[:2])
+    return cache[tag]
+
+
+def _runs_of(policy, sim, key, n, cache: dict):
+    """(L run, LRL run) on `sim`'s scenarios of `key`."""
     env, td3 = policy.config.env, policy.config.td3
-    return cache[tag], jax.device_get(learned_rollout(env, td3, sim, n, policy.actor_params)(key)[:2])
+    return _cached(sim, key, n, cache), jax.device_get(learned_rollout(env, td3, sim, n, policy.actor_params)(key)[:2])
 
 
 def _path_result(cmp: dict, ref: ReferenceConfig, trained: ReferenceConfig, what: str) -> dict:
@@ -163,15 +208,17 @@ def _counts(c: dict) -> str:
 def table(paths: dict) -> list[str]:
     """Markdown rows of one run's suite results."""
     lines = ["| path | seen | n paired | paired median reduction x / y / psi | L tracked / lost / div. | "
-             "LRL tracked / lost / div. | median MSE L x / y | median MSE LRL x / y | meets goal |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "LRL tracked / lost / div. | median MSE L x / y | median MSE LRL x / y | meets goal | "
+             "paired median ratio LRL / classical x / y / psi |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in paths.items():
         red, med = r["paired"]["reduction_median"], r["mse_median"]
         mse = lambda c: " / ".join("n/a" if med[c][a] is None else f"{med[c][a]:.3g}" for a in ("x", "y"))
         ok = "yes" if r["meets"]["reduction"] and r["meets"]["outcomes"] else "**no**"
+        vs = "; ".join(f"{d}: " + " / ".join("n/a" if c["lrl_ratio"][a] is None else f"{c['lrl_ratio'][a]:.3g}"
+                                              for a in AXES) for d, c in r.get("classical", {}).items())
         lines.append(f"| {name} | {'yes' if r['seen'] else 'no'} | {r['paired']['n']} | "
                      f"{' / '.join(pct(red[a]) for a in AXES)} | {_counts(r['outcomes']['L'])} | "
-                     f"{_counts(r['outcomes']['LRL'])} | {mse('L')} | {mse('LRL')} | {ok} |")
+                     f"{_counts(r['outcomes']['LRL'])} | {mse('L')} | {mse('LRL')} | {ok} | {vs or '-'} |")
     return lines
 
 
@@ -243,6 +290,9 @@ def main(argv=None) -> int:
             base, learned = _runs_of(pol, sim, key, args.eval_rollouts, cache)
             raw[(run, name)] = learned
             paths[name] = _path_result(comparison(base, learned), ref, trained, SUITE[name][1])
+            designs = {d: _cached(dsim, key, args.eval_rollouts, cache) for d, dsim in
+                       classical_sims(sim, args.dob).items()}
+            paths[name]["classical"] = classical_entry(designs, learned)
             print(f"{run} / {name}: reduction x {pct(paths[name]['paired']['reduction_median']['x'])} "
                   f"y {pct(paths[name]['paired']['reduction_median']['y'])}", file=sys.stderr, flush=True)
         runs.append({"run": run, "observation": pol.config.env.observation,

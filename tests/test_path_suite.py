@@ -35,6 +35,19 @@ def test_seen_follows_families_and_ranges():
     assert len(held_out) >= 2  # the issue asks for at least two families never trained on
 
 
+def test_classical_rows_are_dob_and_the_lead_where_thrusters_lag():
+    """The classical designs take --dob's bandwidth and gain on every axis, the lead only where the plant lags and
+    at its time constant (a lead on a lag-free plant, or at another time constant, is not the engineer's design)."""
+    sim = preset_config("tiny").env.sim
+    plain = path_suite.classical_sims(sim, (10.0, 4.0))
+    assert list(plain) == ["dob"]
+    ctl = plain["dob"].controller
+    assert ctl.controller == "dob" and ctl.dob_bandwidth == (10.0,) * 3 and ctl.k1 == ctl.kv == (4.0,) * 3
+    lagged = path_suite.classical_sims(sim.replace(plant=sim.plant.replace(thrust_lag=0.3)), (10.0, 4.0))
+    assert list(lagged) == ["dob", "dob+lead"]
+    assert lagged["dob+lead"].controller.actuator == "lead" and lagged["dob+lead"].controller.lag_hat == (0.3,) * 3
+
+
 @pytest.fixture(scope="module")
 def suite(tmp_path_factory):
     """Two tiny runs, then the suite on both; returns the JSON and stdout."""
@@ -63,6 +76,10 @@ def test_suite_json_carries_the_machine_read_names(suite):
             assert set(r["outcomes"][c]) == {"tracked", "heading_lost", "diverged"}
             assert sum(r["outcomes"][c].values()) == res["eval_rollouts"]
     assert res["paths"]["circle"]["seen"] and not res["paths"]["lawnmower"]["seen"]
+    for r in res["paths"].values():  # the classical row on the same scenarios (no lag in tiny: no dob+lead)
+        (dob,) = r["classical"].values()
+        assert list(r["classical"]) == ["dob"] and sum(dob["outcomes"].values()) == res["eval_rollouts"]
+        assert set(dob["lrl_ratio"]) == {"x", "y", "psi"} and dob["n"] <= res["eval_rollouts"]
     # the circle-only run is recognised and compared with the headline on the circle's scenarios
     (versus,) = res["circle_vs_circle_only"]
     assert versus["against"].endswith("circle") and set(versus["median"]) == {"x", "y", "psi"}
