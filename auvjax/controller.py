@@ -7,6 +7,7 @@ s = nu - nu_c (the sliding variable: J(psi) s = e_dot + k1 e + k2 int e):
 - dob: the same minus d_hat, the lumped disturbance (model error + d) estimated by `auvjax.observer`;
 - smc: the same minus K sat(s / phi), a switching term of gain K with a boundary layer of width phi
   (sat(x) = clip(x, -1, 1): linear inside the layer, so the law does not chatter).
+Any of them may invert the thrusters' first-order lag (`--actuator lead`, `auvjax/actuator.py`).
 """
 from __future__ import annotations
 
