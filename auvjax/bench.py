@@ -49,10 +49,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import cli, config, files
+from auvjax import report as reports
 from auvjax import closed_loop as cl
 from auvjax import rollout, sharding
 from auvjax.config import config_to_dict
 from auvjax.metrics import AXES
+from auvjax.provenance import cpu_model
 from auvjax.train import percent
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,18 +88,6 @@ def load_average() -> float | None:
     return os.getloadavg()[0] if hasattr(os, "getloadavg") else None
 
 
-def cpu_model() -> str | None:
-    """The CPU's model name (from /proc/cpuinfo on Linux, else `platform.processor()`; None when unknown)."""
-    try:
-        with open("/proc/cpuinfo") as info:
-            for line in info:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or None
-
-
 def environment(load_at_start: float | None = None) -> dict:
     """What the numbers were measured on."""
     dev = jax.devices()[0]
@@ -108,9 +98,10 @@ def environment(load_at_start: float | None = None) -> dict:
             "load_avg_1min_start": load_at_start, "load_avg_1min_end": load_average()}
 
 
-def write_json(path, obj) -> Path:
-    """Write `obj` as strict JSON (non-finite numbers as null) to `path` atomically, creating its folder."""
-    return files.write_json(files.ensure_file_parent(path), obj)
+def write_json(path, obj: dict) -> dict:
+    """Write `obj` with its provenance as strict JSON (non-finite numbers as null) to `path` atomically, creating its
+    folder (`auvjax.report.write`); returns what was written."""
+    return reports.write(files.ensure_file_parent(path), obj)
 
 
 def best_of(fn, repeats: int) -> tuple[float, list[float]]:
@@ -302,7 +293,7 @@ def run_sim(args: argparse.Namespace) -> int:
               "ratio_devices": ratios(split_rows), "agreement": agreement}
     report["config"]["horizon"] = "steps x dt (per row)"
     with cli.writing(prog, "--out", out):
-        files.write_json(out, report)
+        write_json(out, report)
     print(format_sim_table(report))
     print(f"wrote {out}")
     return 0
@@ -454,7 +445,7 @@ def bench_train(args) -> int:
     for row in q["per_seed"]:
         print(format_seed(row, n_test))
     with cli.writing(prog, "--out", out):
-        files.write_json(out, report)
+        write_json(out, report)
     print(format_summary(q))
     print(f"wrote {out}")
     if ttq_out is not None:
@@ -472,7 +463,7 @@ def write_time_to_quality(path: Path | str, report: dict) -> bool:
         peers = files.read_json(path).get("peers") if Path(path).exists() else None
     except (files.FileFormatError, AttributeError):
         peers = None
-    files.write_json(path, report if peers is None else {**report, "peers": peers})
+    write_json(path, report if peers is None else {**report, "peers": peers})
     return peers is not None
 
 
@@ -491,7 +482,7 @@ def run_ttq(args) -> int:
     n_val, n_test = ttq_rollouts(args)
     block = time_to_quality(cfg, args.seeds, n_val, n_test)
     with cli.writing(prog, "--out", out):
-        files.write_json(out, time_to_quality_report(block, environment(), args.command_line))
+        write_json(out, time_to_quality_report(block, environment(), args.command_line))
     print(format_summary(block))
     print(f"wrote {out}")
     return 0

@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from auvjax import checkpoint, cli, files
+from auvjax import checkpoint, cli, files, report
 
 PROG = "python -m auvjax.evaluate"
 
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     print(f"{args.stream} stream of seed {seed}, {n} rollouts")
     if json_path is not None:
         with cli.writing(PROG, "--json", json_path):
-            files.write_json(json_path, result)
+            report.write(json_path, result)
         print(f"wrote {json_path}")
     return 0
 

@@ -128,7 +128,7 @@ def evaluate(cfg: cl.SimConfig, key, num_rollouts: int, compensator: Compensator
 
 def main(argv=None) -> int:
     """CLI entry point."""
-    from auvjax import cli, files
+    from auvjax import cli, report
     from auvjax.config import config_to_dict
     from auvjax.plots import plot_trajectory
     from auvjax.scenarios import SCENARIOS, with_scenario
@@ -174,7 +174,7 @@ def main(argv=None) -> int:
     summary["devices"] = devices_used  # the rollouts ran split over this many devices
     _, _, trace = make_rollout(cfg, 1, trajectory=True)(key)
     with cli.writing(parser.prog, "--out", out):
-        files.write_json(out / "metrics.json", summary)
+        report.write(out / "metrics.json", summary)
         plot_trajectory(jax.device_get(trace), out / "trajectory.png", title=f"{cfg.controller.controller} controller")
     print(format_table({cfg.controller.controller: summary}))
     print(format_control({cfg.controller.controller: summary}))

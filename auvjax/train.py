@@ -14,7 +14,7 @@ from pathlib import Path
 
 import jax
 
-from auvjax import checkpoint, cli, config, files
+from auvjax import checkpoint, cli, config, files, report
 from auvjax.evaluation import compare, traces
 from auvjax.metrics import AXES
 from auvjax.rollout import format_control, format_table
@@ -242,7 +242,7 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
         result = compare(cfg.env, cfg.td3, state.agent.actor_params, stream_key(seed, "test"), cfg.eval_rollouts,
                          cfg.eval_horizon, oracle=True)
         result.update(train_seconds=train_s, seed=seed, stream="test")
-        files.write_json(out / EVAL, result)
+        report.write(out / EVAL, result)
         write_figures(cfg, state.agent.actor_params, seed, out)
     return result
 

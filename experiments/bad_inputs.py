@@ -22,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from auvjax import checkpoint, cli, files  # noqa: E402
+from auvjax import checkpoint, cli, files, report  # noqa: E402
 
 TINY = ["--preset", "tiny", "--no-progress"]
 TRAIN, ROLLOUT, BENCH, SWEEP = "auvjax.train", "auvjax.rollout", "auvjax.bench", "auvjax.sweep"
@@ -293,8 +293,7 @@ def main(argv=None) -> int:
     res = {"cases": len(per_case), "meet": sum(c["meet"] for c in classes.values()),
            "skipped": sum(c["skipped"] for c in classes.values()), "classes": classes,
            "cpu": f"{cpu}, {os.cpu_count()} cores", "seconds": time.perf_counter() - t0, "per_case": per_case}
-    files.write_json(out / "bad_inputs.json", res)
-    files.write_text(out / "bad_inputs.md", markdown(res))
+    report.write(out / "bad_inputs.json", res, markdown)
     shutil.rmtree(work, ignore_errors=True)
     print(markdown(res).split("\n\n| class | command")[0])
     return 0 if res["meet"] + res["skipped"] == res["cases"] else 1

@@ -32,10 +32,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import command_line, grid_rollouts, pool, split_cells, stack_keys, write_json  # noqa: E402
+from common import command_line, grid_rollouts, pool, split_cells, stack_keys  # noqa: E402
 from paper_table1 import experiment_config, parse_seeds, train_seeds  # noqa: E402
 
-from auvjax import cli, files, sharding  # noqa: E402
+from auvjax import cli, report, sharding  # noqa: E402
 from auvjax.closed_loop import SimConfig  # noqa: E402
 from auvjax.evaluation import eval_sim, learned_rollout  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
@@ -321,8 +321,7 @@ def main(argv=None) -> int:
            "eval_rollouts": args.eval_rollouts, "streams": {"select": "validation", "report": "test"},
            "scenarios": scenarios, "wall_s": time.perf_counter() - t0}
     with cli.writing(PROG, "--out", out):
-        write_json(out / "baselines.json", res)
-        files.write_text(out / "baselines.md", markdown(res))
+        report.write(out / "baselines.json", res, markdown)
         pareto_plot(res, out / "baselines_pareto.png")
     for name, scen in scenarios.items():
         print(f"## {name}\n" + "\n".join(table(scen)))

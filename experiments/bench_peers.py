@@ -104,6 +104,7 @@ import numpy as np  # noqa: E402
 from common import pool  # noqa: E402
 
 from auvjax import bench, cli, files  # noqa: E402
+from auvjax import report as reports  # noqa: E402
 from auvjax import env as envlib  # noqa: E402
 from auvjax.config import config_to_dict, json_value  # noqa: E402
 from auvjax.evaluation import comparison, compensator, eval_sim, oracle_sim  # noqa: E402
@@ -1015,8 +1016,7 @@ def main(argv=None) -> int:
     report["wall_s"] = time.perf_counter() - t_all
     report = files.finite_json(report)
     with cli.writing(PROG, "--out", json_path):
-        files.write_json(json_path, report)
-        files.write_text(md_path, markdown(report))
+        report = reports.write(json_path, report, markdown)
     print(f"wrote {json_path} and {md_path}")
     for lib in ("auvjax", VARIANT):
         if pair_key(lib) in report:
@@ -1036,7 +1036,7 @@ def main(argv=None) -> int:
             print(f"{ttq_path} does not exist: no `peers` written")
         else:
             with cli.writing(PROG, "--ttq-json", ttq_path):
-                files.write_json(ttq_path, merge_peers(ttq, peers))
+                reports.write(ttq_path, merge_peers(ttq, peers))
             print(f"replaced `peers` ({', '.join(peers)}) in {ttq_path}")
     print(f"done in {report['wall_s']:.1f} s")
     return 0

@@ -167,9 +167,10 @@ def main(argv=None) -> int:
                  "(tracing + XLA) and one run (sequential: compiled once, at the first size); "
                  "per_member_s = run_s / members.",
     }
-    from auvjax import files
+    from auvjax import files, report as reports
 
-    out = files.write_json(files.ensure_file_parent(args.out), report)
+    out = files.ensure_file_parent(args.out)
+    reports.write(out, report)
     print(format_table(report))
     print(f"wrote {out}")
     return 0

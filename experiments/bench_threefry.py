@@ -29,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from auvjax import bench, cli, files
+from auvjax import bench, cli
+from auvjax import report as reports
 
 PROG = "python experiments/bench_threefry.py"
 SEED = 500
@@ -134,7 +135,7 @@ def main(argv=None) -> int:
               "seed": SEED, "compiles": compiles, "run": run, "summary": summary,
               "unrolled_over_rolled_time_per_step": run["median_ratio"], "same_state_bits": run["same_state_bits"]}
     with cli.writing(PROG, "--out", out):
-        files.write_json(out, report)
+        reports.write(out, report)
     for m, s in summary.items():
         print(f"{m:>8}: median {s['median_ms_per_vector_step']:.3f} ms per vector step, init compile "
               f"{s['median_init_compile_s']:.1f} s, chunk compile {s['median_chunk_compile_s']:.1f} s, "

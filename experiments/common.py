@@ -3,8 +3,8 @@
 Every grid evaluation is ONE jitted program: `jax.vmap` over cells (a pytree of arrays with a leading axis:
 gains, model-error sizes, disturbance amplitudes, actor parameters, keys) of `auvjax.rollout.make_rollout`, its
 rollouts split over the devices of a `sharding.batch_mesh` when given one. Only traced config fields may vary
-between cells; static ones (controller kind, error mode, reference) need one grid each. JSON goes through
-`auvjax.files` (atomic, strict: non-finite numbers as null).
+between cells; static ones (controller kind, error mode, reference) need one grid each. Results go through
+`auvjax.report.write` (provenance stamped; atomic, strict JSON: non-finite numbers as null).
 """
 from __future__ import annotations
 
@@ -17,7 +17,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import files
 from auvjax.checkpoint import CHECKPOINT
 from auvjax.metrics import AXES
 from auvjax.rollout import make_rollout
@@ -79,23 +78,6 @@ def pool(runs: list[tuple]) -> tuple[dict, np.ndarray]:
     """Concatenate (per_rollout, diverged) of several seeds along the rollout axis (scenarios stay paired)."""
     per = {k: np.concatenate([np.asarray(p[k]) for p, _ in runs], axis=-1) for k in runs[0][0]}
     return per, np.concatenate([np.asarray(d) for _, d in runs])
-
-
-def _lists(obj):
-    """`obj` with every array of rank >= 1 as nested lists (`auvjax.files.finite_json` does the rest)."""
-    if isinstance(obj, dict):
-        return {k: _lists(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_lists(v) for v in obj]
-    if getattr(obj, "ndim", 0) and hasattr(obj, "tolist"):
-        return np.asarray(obj).tolist()
-    return obj
-
-
-def write_json(path: Path, obj) -> Path:
-    """Write `obj` as strict JSON through `auvjax.files.write_json` (atomic; NumPy values to Python, non-finite
-    numbers to null, so NaN and Infinity never reach a file)."""
-    return files.write_json(path, _lists(obj))
 
 
 def fmt(m, c=None, digits: int = 3) -> str:

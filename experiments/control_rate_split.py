@@ -45,9 +45,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import check_report_args, command_line, write_json  # noqa: E402
+from common import check_report_args, command_line  # noqa: E402
 
-from auvjax import cli, files  # noqa: E402
+from auvjax import cli, files, report  # noqa: E402
 from auvjax import closed_loop as cl  # noqa: E402
 from auvjax.checkpoint import load_policy, load_run  # noqa: E402
 from auvjax.dynamics import Dnu, columns, coriolis  # noqa: E402
@@ -342,11 +342,9 @@ def main(argv=None) -> int:
            "runs": {run: one_run(policy, seed, args.stream, args.eval_rollouts, args.tiny)
                     for run, (policy, seed) in loaded.items()}}
     res["wall_s"] = time.perf_counter() - t_all
-    text = markdown(res)
     with cli.writing(PROG, "--out", out):
-        write_json(out / f"{args.name}.json", res)
-        files.write_text(out / f"{args.name}.md", text)
-    print(text)
+        res = report.write(out / f"{args.name}.json", res, markdown)
+    print(markdown(res))
     print(f"wrote {out / args.name}.md and .json")
     return 0
 

@@ -65,10 +65,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 
-from common import command_line, pct, write_json  # noqa: E402
+from common import command_line, pct  # noqa: E402
 from smoothness import GOAL_RATE, GOAL_REDUCTION, GOAL_SATURATION, goal_check, goal_score  # noqa: E402
 
-from auvjax import cli, files  # noqa: E402
+from auvjax import cli, files, report  # noqa: E402
 from auvjax.bench import _seed_list, environment  # noqa: E402
 from auvjax.checkpoint import load_config  # noqa: E402
 from auvjax.config import config_to_dict, json_value  # noqa: E402
@@ -343,8 +343,7 @@ def main(argv=None) -> int:
     if study.choose_by_goal:
         res["chosen"] = max(rows, key=lambda r: goal_score(r["goal"]))["name"]
     with cli.writing(PROG, "--out", out):
-        write_json(out / "final_quality.json", res)
-        files.write_text(out / "final_quality.md", format_markdown(res))
+        report.write(out / "final_quality.json", res, format_markdown)
     print(format_markdown(res))
     return 0
 

@@ -19,10 +19,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 
-from common import check_runs, command_line, pct, write_json  # noqa: E402
+from common import check_runs, command_line, pct  # noqa: E402
 from smoothness import goal_check  # noqa: E402
 
-from auvjax import checkpoint, cli, files  # noqa: E402
+from auvjax import checkpoint, cli, files, report  # noqa: E402
 from auvjax.bench import environment  # noqa: E402
 from auvjax.evaluation import eval_sim, learned_rollout, oracle_sim  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
@@ -122,8 +122,7 @@ def main(argv=None) -> int:
         rows.append(run_row(run, seed, runs))
     res = {"command": command_line(), "environment": environment(), "stream": "test", "dob": DOB, "runs": rows}
     with cli.writing(PROG, "--out", path):
-        write_json(path, res)
-        files.write_text(path.with_suffix(".md"), format_markdown(res))
+        report.write(path, res, format_markdown)
     print(format_markdown(res))
     return 0
 

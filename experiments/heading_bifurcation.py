@@ -44,9 +44,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import command_line, write_json  # noqa: E402
+from common import command_line  # noqa: E402
 
-from auvjax import cli, files, sharding  # noqa: E402
+from auvjax import cli, report, sharding  # noqa: E402
 
 from auvjax.evaluation import eval_sim  # noqa: E402
 from auvjax.outcomes import OUTCOMES, count  # noqa: E402
@@ -222,8 +222,7 @@ def main(argv=None) -> int:
     with cli.writing(PROG, "--out", out):
         plot(res, out / res["figure"])
         res["wall_s"] = time.perf_counter() - t_all
-        write_json(out / "heading_bifurcation.json", res)
-        files.write_text(out / "heading_bifurcation.md", markdown(res))
+        report.write(out / "heading_bifurcation.json", res, markdown)
     sides = "; ".join(f"{side}: " + ", ".join(f"{n} {c}" for n, c in res["outcomes_by_side"][side].items())
                       for side in ("past", "within"))
     print(f"threshold delta(M_y - M_x) < {th['delta_kg']:.3f} kg; past it {100 * past.mean():.1f} % of "

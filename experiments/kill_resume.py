@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from auvjax import checkpoint, cli, files, train  # noqa: E402
+from auvjax import checkpoint, cli, files, report, train  # noqa: E402
 
 FLAGS = ["--preset", "tiny", "--episodes", "400", "--num-chunks", "20", "--no-progress"]
 CHUNK_STEPS = 400 * 10 // 20  # 400 episodes of 10 steps (tiny: 1 s at dt 0.1) in 20 chunks
@@ -180,8 +180,7 @@ def main(argv=None) -> int:
     except (OSError, StopIteration):
         pass
     out = Path(args.out)
-    files.write_json(out / "kill_resume.json", res)
-    files.write_text(out / "kill_resume.md", markdown(res))
+    report.write(out / "kill_resume.json", res, markdown)
     shutil.rmtree(work)
     print(markdown(res))
     return 0 if res["passed"] == res["trials"] else 1

@@ -35,9 +35,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import (PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, fmt, grid_rollouts,  # noqa: E402
-                    pct, pool, split_cells, stack_keys, write_json)
+                    pct, pool, split_cells, stack_keys)
 
-from auvjax import checkpoint, cli, config, files, sharding  # noqa: E402
+from auvjax import checkpoint, cli, config, files, report, sharding  # noqa: E402
 from auvjax.env import obs_dim  # noqa: E402
 from auvjax.evaluation import compare, eval_sim, learned_rollout, oracle_sim, reduction, traces  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
@@ -621,8 +621,7 @@ def main(argv=None) -> int:
                         "td3_alone": None if alone is None else alone["training"]},
            "figures": figures, "checkpoint": ckpt, "wall_s": wall, "devices": devices}
     with cli.writing(PROG, "--out", out):
-        write_json(out / "paper_table1.json", res)
-        files.write_text(out / "paper_table1.md", markdown(res))
+        report.write(out / "paper_table1.json", res, markdown)
     print("\n".join(paired_table(res["paired"], labels)))
     print("\n".join(outcome_table(res)))
     print(f"paired over {pair['n']} scenarios; heading-stable regime (L tracked): {heading_stable['n']}")

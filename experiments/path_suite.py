@@ -31,9 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 
-from common import check_report_args, command_line, pct, write_json  # noqa: E402
+from common import check_report_args, command_line, pct  # noqa: E402
 
-from auvjax import cli, files  # noqa: E402
+from auvjax import cli, files, report  # noqa: E402
 from auvjax.checkpoint import load_policy, load_run  # noqa: E402
 from auvjax.config import config_to_dict  # noqa: E402
 from auvjax.evaluation import comparison, eval_sim, learned_rollout  # noqa: E402
@@ -260,8 +260,7 @@ def main(argv=None) -> int:
            "run": policies[0][0], "paths": runs[0]["paths"], "runs": runs, "circle_vs_circle_only": circle_ratios,
            "goal": goal(runs[0]["paths"], circle_ratios), "wall_s": time.perf_counter() - t_all}
     with cli.writing(PROG, "--out", out):
-        write_json(out / f"{args.name}.json", res)
-        files.write_text(out / f"{args.name}.md", markdown(res))
+        report.write(out / f"{args.name}.json", res, markdown)
     for run in runs:
         print(f"{run['run']} (trained on {run['trained_on']})")
         print("\n".join(table(run["paths"])))

@@ -35,6 +35,7 @@ from bench_peers import VARIANT, output_paths, pair_key, rate_over_oracle  # noq
 from smoothness import GOAL_RATE, GOAL_SATURATION  # noqa: E402
 
 from auvjax import cli, files  # noqa: E402
+from auvjax import report as reports  # noqa: E402
 from auvjax.config import config_from_dict, config_to_dict  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
 from auvjax.stats import geometric_mean_ci, sign_test  # noqa: E402
@@ -257,8 +258,7 @@ def main(argv=None) -> int:
     report = pooled(args.reports, [read_report(p) for p in args.reports],
                     shlex.join(["python", "experiments/pool_peers.py", *argv]))
     with cli.writing(PROG, "--out", json_path):
-        files.write_json(json_path, report)
-        files.write_text(md_path, markdown(report))
+        reports.write(json_path, report, markdown)
     for block in report["pairings"].values():
         s = block["across_seeds"]["ratio"]
         print(f"{block['pairing']} over {len(block['seeds'])} seeds: " + "  ".join(

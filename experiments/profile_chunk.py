@@ -74,7 +74,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import struct  # noqa: E402
 
-from auvjax import cli, files, threefry  # noqa: E402
+from auvjax import cli, files, report, threefry  # noqa: E402
 from auvjax import trainer as trainerlib  # noqa: E402
 from auvjax import env as envlib  # noqa: E402
 from auvjax.bench import environment  # noqa: E402
@@ -1357,8 +1357,7 @@ def write_report(rep: dict, out: Path, log) -> int:
     rep["opportunities"] = opportunities(res)
     rep["findings"] = findings(rep)
     with cli.writing(PROG, "--out", out):
-        files.write_json(out / "profile_chunk.json", rep)
-        files.write_text(out / "profile_chunk.md", markdown(rep))
+        report.write(out / "profile_chunk.json", rep, markdown)
     log("\n".join(rep["findings"]))
     log(f"wrote {out / 'profile_chunk.md'} and {out / 'profile_chunk.json'} (measured in {rep['wall_s']:.0f} s)")
     return 0

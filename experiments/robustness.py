@@ -35,9 +35,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import (METRICS, check_runs, command_line, grid_rollouts, ratio_str, split_cells,  # noqa: E402
-                    stack_keys, write_json)
+                    stack_keys)
 
-from auvjax import cli, files, sharding  # noqa: E402
+from auvjax import cli, files, report, sharding  # noqa: E402
 
 from auvjax.checkpoint import RUN, load_policy, load_run  # noqa: E402
 from auvjax.evaluation import compensator, eval_sim  # noqa: E402
@@ -389,8 +389,7 @@ def main(argv=None) -> int:
         plot_rows(groups["model_error"], out / figures[1], "model error: paired median LRL / L")
         plot_rows(groups["reference"], out / figures[2], "references: paired median LRL / L")
         res["wall_s"] = {"total": time.perf_counter() - t_all}
-        write_json(out / "robustness.json", res)
-        files.write_text(out / "robustness.md", markdown(res))
+        report.write(out / "robustness.json", res, markdown)
     print("\n".join(table(groups["model_error"])))
     print("\n".join(table(groups["reference"])))
     print("LRL worse than L in:\n  " + ("\n  ".join(res["worse"]) or "nowhere"))

@@ -25,10 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import command_line, write_json  # noqa: E402
+from common import command_line  # noqa: E402
 
-from auvjax import bench, cli  # noqa: E402
-from auvjax.files import read_json, write_text  # noqa: E402
+from auvjax import bench, cli, report  # noqa: E402
+from auvjax.files import read_json  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 from auvjax.sweep.spec import Fields  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
@@ -193,8 +193,8 @@ def main(argv=None) -> int:
     meta = {"command": " ; ".join(dict.fromkeys(r["command"] for r in rows)), "environment": env,
             "seeds": args.seeds, "validation_rollouts": args.validation_rollouts, "stop_rule": bench.CRITERION}
     with cli.writing(PROG, "--out", stem):
-        write_json(stem.with_suffix(".json"), {**meta, "candidates": rows})
-        write_text(stem.with_suffix(".md"), format_markdown(rows, meta))
+        report.write(stem.with_suffix(".json"), {**meta, "candidates": rows},
+                     lambda res: format_markdown(res["candidates"], res))
     print(format_markdown(rows, meta))
     return 0
 

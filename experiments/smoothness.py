@@ -31,10 +31,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import command_line, pool, write_json  # noqa: E402
+from common import command_line, pool  # noqa: E402
 from paper_table1 import experiment_config, retune  # noqa: E402
 
-from auvjax import config, sharding, sweep  # noqa: E402
+from auvjax import config, report, sharding, sweep  # noqa: E402
 from auvjax.evaluation import eval_sim, learned_rollout, oracle_sim, traces  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
 from auvjax.plots import plot_forces  # noqa: E402
@@ -188,8 +188,7 @@ def main(argv=None) -> int:
            "members": result.rows, "retuned_gains": gains, "config": config.config_to_dict(base),
            "figures": figures,
            "wall_s": {"sweep": train_s, "total": time.perf_counter() - t_all}}
-    write_json(out / "smoothness.json", res)
-    (out / "smoothness.md").write_text(markdown(res))
+    report.write(out / "smoothness.json", res, markdown)
     print("\n".join(table(res)))
     print(f"chosen on validation: {grid[chosen][0]} {grid[chosen][1]:g}; wall time {res['wall_s']['total']:.0f} s; "
           f"wrote {out}/smoothness.md, .json and {len(figures)} figures")

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from auvjax import files
+from auvjax import report as reports
 from auvjax.stats import geometric_mean_ci, sign_test, student_t_quantile
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -134,14 +135,17 @@ def test_refuses_a_seed_that_differs_between_reports(tmp_path, capsys):
 
 
 def test_committed_pooled_reports_regenerate():
-    """The committed pooled reports come out of their own commands byte for byte (their inputs are committed).
-    Catches a committed table edited by hand or left behind by a change to the statistics."""
+    """The committed pooled reports come out of their own commands byte for byte (their inputs are committed), all but
+    the provenance block (commit and machine of the run that wrote them): the JSON is compared without it and the
+    Markdown is made with the committed block. Catches a committed table edited by hand or left behind by a change
+    to the statistics."""
     committed = sorted(POOLED.glob("*.json"))
     assert committed
     for path in committed:
-        report = files.read_json(path)
-        argv = report["command"].split()[2:]
+        saved = files.read_json(path)
+        argv = saved["command"].split()[2:]
         inputs = argv[:argv.index("--out")]
-        again = pool_peers.pooled(inputs, [pool_peers.read_report(str(ROOT / p)) for p in inputs], report["command"])
-        assert files.dumps(again) == files.dumps(report)
-        assert pool_peers.markdown(again) == path.with_suffix(".md").read_text()
+        again = pool_peers.pooled(inputs, [pool_peers.read_report(str(ROOT / p)) for p in inputs], saved["command"])
+        assert files.dumps(again) == files.dumps(reports.unstamped(saved))
+        stamped = {**again, **({reports.KEY: saved[reports.KEY]} if reports.KEY in saved else {})}
+        assert pool_peers.markdown(stamped) == path.with_suffix(".md").read_text()

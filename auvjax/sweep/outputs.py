@@ -10,7 +10,7 @@ from pathlib import Path
 import jax
 from flax import serialization
 
-from auvjax import checkpoint, config, files
+from auvjax import checkpoint, config, files, report
 from auvjax.sweep.members import Member
 from auvjax.sweep.plot import plot_ratio
 from auvjax.sweep.ranking import LEVEL
@@ -109,11 +109,11 @@ def write_outputs(out: Path, spec: SweepSpec, members: list[Member], result, bes
     for name in ("best_config.json", checkpoint.CONFIG):
         files.write_json(out / name, cfg_dict)
     checkpoint.save(out / BEST, best_state, best_member.cfg, include_buffer=False, seed=best_member.seed)
-    files.write_json(out / BEST / "eval.json", {**result.best_test, "seed": best_member.seed,
+    report.write(out / BEST / "eval.json", {**result.best_test, "seed": best_member.seed,
                                                 "member": best_member.index, "setting": best_member.setting,
                                                 "values": {k: json_value(v) for k, v in best_member.values.items()}})
     swept = list(dict.fromkeys(k for m in members for k in m.values))
-    files.write_json(out / "sweep.json", {**spec.to_dict(), "swept": swept, "num_members": len(members),
+    report.write(out / "sweep.json", {**spec.to_dict(), "swept": swept, "num_members": len(members),
                                           "num_settings": len(ranked), "select_stream": SELECT_STREAM,
                                           "report_stream": REPORT_STREAM,
                                           "ranking": ranking_summary(ranked, result.best, spec.select),

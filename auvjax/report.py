@@ -1,0 +1,80 @@
+"""Results files and their Markdown reports: one writer that stamps provenance, and the pieces every report shares.
+
+`write(path, result, markdown)` is how a results JSON is written (the CLIs' eval.json, metrics.json, sweep.json,
+`auvjax.bench`'s reports, every study in experiments/): the result gains a top-level `"provenance"` block
+(`auvjax.provenance.record()`: commit, dirty tree, machine, versions), NumPy arrays become lists, the JSON is
+strict and atomic (`auvjax.files`), and `markdown(stamped_result)`, when given, is written beside it as `.md`.
+A report is built from `header` (title, command, provenance line, details), `table` and `paragraph`, joined by
+`document`.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from auvjax import files, provenance
+
+KEY = "provenance"
+
+
+def _lists(obj: Any) -> Any:
+    """`obj` with every array of rank >= 1 as nested lists (`auvjax.files.finite_json` does the rest)."""
+    if isinstance(obj, dict):
+        return {k: _lists(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_lists(v) for v in obj]
+    if getattr(obj, "ndim", 0) and hasattr(obj, "tolist"):
+        return np.asarray(obj).tolist()
+    return obj
+
+
+def write(path: Path | str, result: dict, markdown: Callable[[dict], str] | None = None) -> dict:
+    """Write `result` with its provenance as strict JSON to `path` (and `markdown` of it to the .md beside it);
+    returns the stamped result."""
+    path = Path(path)
+    stamped = {**_lists(result), KEY: provenance.record()}
+    files.write_json(path, stamped)
+    if markdown is not None:
+        files.write_text(path.with_suffix(".md"), markdown(stamped))
+    return stamped
+
+
+def unstamped(result: dict) -> dict:
+    """`result` without its provenance block (what a regeneration compares)."""
+    return {k: v for k, v in result.items() if k != KEY}
+
+
+def provenance_line(prov: dict | None) -> str | None:
+    """'Commit `sha` (+ uncommitted changes); machine: CPU, N cores (platform).', None without a record."""
+    if not prov:
+        return None
+    commit = "unknown" if prov.get("commit") is None else f"`{prov['commit'][:10]}`"
+    if prov.get("dirty"):
+        commit += " + uncommitted changes"
+    m = prov["machine"]
+    return f"Commit {commit}; machine: {m['cpu'] or 'unknown CPU'}, {m['cores']} cores ({m['platform']})."
+
+
+def header(title: str, command: str | None, *details: str, prov: dict | None = None) -> list[str]:
+    """'# title', the command, the provenance line and `details` as one block of hard-broken lines, then a blank."""
+    block = [f"Command: `{command}`"] if command else []
+    block += [s for s in (provenance_line(prov), *details) if s]
+    return [f"# {title}", ""] + ([s + "  " for s in block[:-1]] + block[-1:] + [""] if block else [])
+
+
+def table(columns: Sequence[str], rows: Iterable[Sequence[Any]]) -> list[str]:
+    """A Markdown table: a header row, the separator, one line per row (cells as str)."""
+    return (["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+            + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
+
+
+def paragraph(*sentences: str) -> list[str]:
+    """One paragraph (the sentences joined by spaces) and a blank line."""
+    return [" ".join(s for s in sentences if s), ""]
+
+
+def document(lines: Iterable[str]) -> str:
+    """The report's text: the lines joined, ending in one newline."""
+    return "\n".join(lines).rstrip("\n") + "\n"
