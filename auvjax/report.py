@@ -65,9 +65,11 @@ def header(title: str, command: str | None, *details: str, prov: dict | None = N
 
 
 def table(columns: Sequence[str], rows: Iterable[Sequence[Any]]) -> list[str]:
-    """A Markdown table: a header row, the separator, one line per row (cells as str)."""
-    return (["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-            + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
+    """A Markdown table: a header row, the separator, one line per row (cells as str, an empty one as '| |')."""
+    def line(cells):
+        return "|" + "|".join(f" {c} " if str(c) else " " for c in cells) + "|"
+
+    return [line(columns), "|" + "---|" * len(columns)] + [line(row) for row in rows]
 
 
 def paragraph(*sentences: str) -> list[str]:

@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from auvjax import checkpoint, cli, files, report  # noqa: E402
+from auvjax.provenance import cpu_model  # noqa: E402
 
 TINY = ["--preset", "tiny", "--no-progress"]
 TRAIN, ROLLOUT, BENCH, SWEEP = "auvjax.train", "auvjax.rollout", "auvjax.bench", "auvjax.sweep"
@@ -246,19 +247,21 @@ def run_case(case: tuple, reference: Path, tmp: Path) -> dict:
 
 def markdown(res: dict) -> str:
     """Counts per class, then every case."""
-    lines = ["# Bad inputs and faults", "", "Command: `python experiments/bad_inputs.py`  ", f"Machine: {res['cpu']}", "",
-             "Contract: one stderr line `<command>: error: ...`, no traceback, exit 2 (exit 1 for a fault mid-run).", "",
-             "| class | cases | meet the contract | skipped |", "|---|---|---|---|"]
-    for klass, c in res["classes"].items():
-        lines.append(f"| {klass} | {c['cases']} | {c['meet']} | {c['skipped']} |")
-    lines.append(f"| **all** | {res['cases']} | {res['meet']} | {res['skipped']} |")
-    lines += ["", "| class | command | arguments | exit | error line |", "|---|---|---|---|---|"]
-    for r in res["per_case"]:
+    lines = report.header("Bad inputs and faults", "python experiments/bad_inputs.py", prov=res.get(report.KEY))
+    lines += report.paragraph("Contract: one stderr line `<command>: error: ...`, no traceback, exit 2 (exit 1 for a "
+                              "fault mid-run).")
+    lines += report.table(["class", "cases", "meet the contract", "skipped"],
+                          [[k, c["cases"], c["meet"], c["skipped"]] for k, c in res["classes"].items()]
+                          + [["**all**", res["cases"], res["meet"], res["skipped"]]])
+
+    def case(r):
         args = " ".join(a if a else '""' for a in r["args"]).replace("|", "\\|")
-        tail = r.get("skipped") or (r["error"] or "").replace("|", "\\|")[:160]
         mark = "" if r.get("meets_contract", True) else " **(fails)**"
-        lines.append(f"| {r['class']} | {r['command']} | `{args}` | {r.get('exit', '-')}{mark} | {tail} |")
-    return "\n".join(lines) + "\n"
+        return [r["class"], r["command"], f"`{args}`", f"{r.get('exit', '-')}{mark}",
+                r.get("skipped") or (r["error"] or "").replace("|", "\\|")[:160]]
+
+    lines += [""] + report.table(["class", "command", "arguments", "exit", "error line"], map(case, res["per_case"]))
+    return report.document(lines)
 
 
 def main(argv=None) -> int:
@@ -289,10 +292,9 @@ def main(argv=None) -> int:
         c["cases"] += 1
         c["skipped"] += "skipped" in r
         c["meet"] += bool(r.get("meets_contract"))
-    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if "model name" in line), "?")
     res = {"cases": len(per_case), "meet": sum(c["meet"] for c in classes.values()),
            "skipped": sum(c["skipped"] for c in classes.values()), "classes": classes,
-           "cpu": f"{cpu}, {os.cpu_count()} cores", "seconds": time.perf_counter() - t0, "per_case": per_case}
+           "cpu": f"{cpu_model()}, {os.cpu_count()} cores", "seconds": time.perf_counter() - t0, "per_case": per_case}
     report.write(out / "bad_inputs.json", res, markdown)
     shutil.rmtree(work, ignore_errors=True)
     print(markdown(res).split("\n\n| class | command")[0])

@@ -269,26 +269,28 @@ def _three(block: dict, spec: str) -> str:
 def table(scen: dict) -> list[str]:
     """One scenario's rows: outcomes, median MSE, control rate, paired ratio to the strongest classical baseline."""
     best = scen["goal"]["best_classical"]
-    lines = [f"| row | base | tracked / heading_lost / diverged | median MSE x / y / psi | control rate x / y / psi "
-             f"| paired median ratio to {best} x / y / psi |", "|---|---|---|---|---|---|"]
-    for row in scen["rows"]:
-        vs = row["paired_vs_best"]
-        ratio = "1 (the base)" if vs is None else _three(vs["ratio"]["median"], ".3g")
-        lines.append(f"| {row['controller']}{' **(best classical)**' if row['controller'] == best else ''} | "
-                     f"{row['base'] or '-'} | " + " / ".join(str(row["outcomes"][o]) for o in OUTCOMES)
-                     + f" | {_three(row['mse_median'], '.3g')} | {_three(row['control_rate'], '.4g')} | {ratio} |")
-    return lines
+
+    def row(r):
+        vs = r["paired_vs_best"]
+        return [r["controller"] + (" **(best classical)**" if r["controller"] == best else ""), r["base"] or "-",
+                " / ".join(str(r["outcomes"][o]) for o in OUTCOMES), _three(r["mse_median"], ".3g"),
+                _three(r["control_rate"], ".4g"), "1 (the base)" if vs is None else _three(vs["ratio"]["median"], ".3g")]
+
+    return report.table(["row", "base", "tracked / heading_lost / diverged", "median MSE x / y / psi",
+                         "control rate x / y / psi", f"paired median ratio to {best} x / y / psi"],
+                        map(row, scen["rows"]))
 
 
 def markdown(res: dict) -> str:
     """The report."""
-    lines = ["# Strong baselines and residual TD3 on them", "", f"Command: `{res['command']}`  ",
-             f"Wall time {res['wall_s']:.0f} s, JAX backend `{res['backend']}`. Seeds {res['seeds']} (fresh), "
-             f"{res['eval_rollouts']} test rollouts per seed and row, the same scenarios for every row. Everything "
-             "that chooses (the grids, the best classical family) used the first seed's validation stream only; the "
-             "test streams are only reported. MSE in m² (x, y) and rad² (psi), control rate mean |dtau|/T in N/s, "
-             "N/s, N m/s; medians over non-diverged rollouts pooled over seeds; paired ratios per rollout over the "
-             "scenarios no row diverged on.", ""]
+    lines = report.header(
+        "Strong baselines and residual TD3 on them", res["command"],
+        f"Wall time {res['wall_s']:.0f} s, JAX backend `{res['backend']}`. Seeds {res['seeds']} (fresh), "
+        f"{res['eval_rollouts']} test rollouts per seed and row, the same scenarios for every row. Everything "
+        "that chooses (the grids, the best classical family) used the first seed's validation stream only; the "
+        "test streams are only reported. MSE in m² (x, y) and rad² (psi), control rate mean |dtau|/T in N/s, "
+        "N/s, N m/s; medians over non-diverged rollouts pooled over seeds; paired ratios per rollout over the "
+        "scenarios no row diverged on.", prov=res.get(report.KEY))
     for name, scen in res["scenarios"].items():
         g = scen["goal"]
         lines += [f"## Scenario `{name}`", "", f"Overrides of the paper preset: `{scen['overrides'] or 'none'}`. "
@@ -305,7 +307,7 @@ def markdown(res: dict) -> str:
                   "(x / y): " + ", ".join(f"{p['seed']}: {100 * p['reduction_median']['x']:.0f} / "
                                           f"{100 * p['reduction_median']['y']:.0f}%" for p in g["per_seed"]), ""]
     lines += ["Figure: `baselines_pareto.png` (median MSE against control rate, per axis and scenario)."]
-    return "\n".join(lines) + "\n"
+    return report.document(lines)
 
 
 def main(argv=None) -> int:

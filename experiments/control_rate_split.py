@@ -272,23 +272,23 @@ def one_run(policy, seed: int, stream: str, n: int, tiny: bool) -> dict:
 def markdown(res: dict) -> str:
     """The report: one table of rates per run."""
     g = lambda v: f"{v:.3g}"
-    lines = ["# Where the control rate comes from: tau split into the compensator and the nominal law's terms", "",
-             f"Command: `{res['command']}`  ", f"Wall time {res['wall_s']:.0f} s; stream `{res['stream']}`.", "",
-             "Control rate mean |x_k - x_{k-1}| / T per axis (x, y: N/s; psi: N m/s), over the rollouts that did not "
+    lines = report.header("Where the control rate comes from: tau split into the compensator and the nominal law's "
+                          "terms", res["command"], f"Wall time {res['wall_s']:.0f} s; stream `{res['stream']}`.",
+                          prov=res.get(report.KEY))
+    lines += ["Control rate mean |x_k - x_{k-1}| / T per axis (x, y: N/s; psi: N m/s), over the rollouts that did not "
              "diverge. `nominal` = `mass` + `coriolis` + `damping` (eq. 10 with the nominal model; the N component of "
              "`coriolis` is the Munk moment (M_y - M_x) u v); tau = nominal + compensator before saturation. "
              "The last rows: the vehicle's own rate mean |nu_k - nu_{k-1}| / T (u, v: m/s^2; r: rad/s^2).", ""]
     for name, r in res["runs"].items():
         lrl, oracle = r["LRL"], r["oracle"]
-        lines += [f"## `{name}` ({r['key']}; LRL kept {lrl['n']}, oracle kept {oracle['n']} of {r['rollouts']})", "",
-                  "| rate | x | y | psi |", "|---|---|---|---|"]
+        lines += [f"## `{name}` ({r['key']}; LRL kept {lrl['n']}, oracle kept {oracle['n']} of {r['rollouts']})", ""]
         rows = [("LRL: applied tau", lrl["tau"]), ("LRL: compensator", lrl["compensator"]),
                 ("LRL: nominal law", lrl["nominal"])]
         rows += [(f"LRL: nominal, {k} term", lrl["nominal_terms"][k]) for k in TERMS]
         rows += [("oracle: applied tau", oracle["tau"])]
-        lines += [f"| {label} | " + " | ".join(g(v[a]) for a in AXES) + " |" for label, v in rows]
-        lines += [f"| {label}: nu rate (u / v / r) | " + " | ".join(g(v[k]) for k in NU) + " |"
-                  for label, v in (("LRL", lrl["nu"]), ("oracle", oracle["nu"]))]
+        lines += report.table(["rate", *AXES], [[label, *(g(v[a]) for a in AXES)] for label, v in rows]
+                              + [[f"{label}: nu rate (u / v / r)", *(g(v[k]) for k in NU)]
+                                 for label, v in (("LRL", lrl["nu"]), ("oracle", oracle["nu"]))])
         edges = [f"{lo:g}-{hi:g}" if hi != float("inf") else f">{lo:g}" for lo, hi in zip(BANDS[:-1], BANDS[1:])]
         lines += ["", f"Where the jitter lives: the share of the power of the per-sample change in each band [rad/s], "
                   f"from {r['bands_from_s']:g} s on.", "", "| signal | " + " | ".join(edges) + " |",
@@ -325,7 +325,7 @@ def markdown(res: dict) -> str:
                     ("peak, largest", need["peak_max"]), ("share of samples over the scale", need["share_over_scale"])]
             lines += [f"| {label} | " + " | ".join(g(v[a]) for a in AXES) + " |" for label, v in rows]
         lines.append("")
-    return "\n".join(lines)
+    return report.document(lines)
 
 
 def main(argv=None) -> int:

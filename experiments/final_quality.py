@@ -252,40 +252,42 @@ def points(diff: dict) -> str:
 
 def format_markdown(res: dict) -> str:
     """The study as markdown: one row per candidate, validation only."""
-    env = res["environment"]
     base = ", ".join(f"{k}={json_value(v)}" for k, v in res["study_base"].items()) or "no field changed"
-    lines = [f"# Final quality: {res['title']}, after the full budget", "",
-             f"`{res['command']}` on {env['cpu_model']} ({env['cpu_count']} cores); each candidate's sweep command "
-             f"is in the JSON. The `paper` preset as it was when the study ran ({base}) with the change named, "
-             f"trained for the whole budget, development seeds {res['seeds']}; every figure is on the VALIDATION "
-             f"stream ({res['eval_rollouts']} rollouts per seed), nothing on test.", "",
-             "`reduction` is the paired median MSE reduction against L (per-rollout ratios, scenarios that diverged "
-             "under neither), mean over seeds; `vs base` is its difference to the base, paired by seed (mean, 95% CI "
-             "over seeds), in percentage points. `rate / oracle` is LRL's control rate over the oracle's on the same "
-             "scenarios and `sat` its compensator's saturation fraction (|a| > 0.99), per axis x / y / psi, means "
-             "over seeds (chatter costs what it buys; issue 12 asks for at most 2 and 0.05).", "",
-             "| candidate | change | reduction x / y / psi | vs base x | vs base y | vs base psi | rate / oracle | "
-             "sat | "
-             "LRL lost / diverged (all seeds) | train s per member |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in res["candidates"]:
+    lines = report.header(f"Final quality: {res['title']}, after the full budget", res["command"],
+                          prov=res.get(report.KEY))
+    lines += report.paragraph(
+        f"Each candidate's sweep command is in the JSON. The `paper` preset as it was when the study ran ({base}) "
+        f"with the change named, trained for the whole budget, development seeds {res['seeds']}; every figure is on "
+        f"the VALIDATION stream ({res['eval_rollouts']} rollouts per seed), nothing on test.")
+    lines += report.paragraph(
+        "`reduction` is the paired median MSE reduction against L (per-rollout ratios, scenarios that diverged under "
+        "neither), mean over seeds; `vs base` is its difference to the base, paired by seed (mean, 95% CI over "
+        "seeds), in percentage points. `rate / oracle` is LRL's control rate over the oracle's on the same scenarios "
+        "and `sat` its compensator's saturation fraction (|a| > 0.99), per axis x / y / psi, means over seeds "
+        f"(chatter costs what it buys; the goal asks for at most {GOAL_RATE:g} and {GOAL_SATURATION:g}).")
+
+    def row(r):
         m = r["mean"]
-        red = " / ".join(pct(m[f"red_median_{a}"]) for a in AXES)
-        vs = ["-" if r["name"] == res["base"] else points(r["vs_base"][a]) for a in AXES]
-        lost = sum(p["LRL_heading_lost"] for p in r["per_seed"])
-        div = sum(p["LRL_diverged"] for p in r["per_seed"])
-        change = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "(preset)"
-        rate = " / ".join(f"{m[f'rate_over_oracle_{a}']:.2f}" for a in AXES)
-        sat = " / ".join(f"{m[f'LRL_saturation_{a}']:.3f}" for a in AXES)
-        lines.append(f"| {r['name']} | {change} | {red} | {' | '.join(vs)} | {rate} | {sat} | {lost} / {div} | "
-                     f"{m['train_seconds_per_member']:.0f} |")
+        return [r["name"], ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "(preset)",
+                " / ".join(pct(m[f"red_median_{a}"]) for a in AXES),
+                *("-" if r["name"] == res["base"] else points(r["vs_base"][a]) for a in AXES),
+                " / ".join(f"{m[f'rate_over_oracle_{a}']:.2f}" for a in AXES),
+                " / ".join(f"{m[f'LRL_saturation_{a}']:.3f}" for a in AXES),
+                f"{sum(p['LRL_heading_lost'] for p in r['per_seed'])} / {sum(p['LRL_diverged'] for p in r['per_seed'])}",
+                f"{m['train_seconds_per_member']:.0f}"]
+
+    lines += report.table(["candidate", "change", "reduction x / y / psi", "vs base x", "vs base y", "vs base psi",
+                           "rate / oracle", "sat", "LRL lost / diverged (all seeds)", "train s per member"],
+                          map(row, res["candidates"]))
     if "chosen" in res:
-        lines += ["", f"Choice, by issue 12's goal (LRL control rate at most {GOAL_RATE:g}x the oracle's and "
-                  f"saturation at most {GOAL_SATURATION:g} on every axis, paired median reduction at least "
-                  f"{GOAL_REDUCTION:.0%} on x and y; medians over seeds) and the rule of `experiments/smoothness.py` "
-                  "(all of the goal first, then the reduction; then the fewest lost rollouts; then the lowest "
-                  f"worst-axis rate ratio): **{res['chosen']}**. Candidates meeting all of it: "
-                  + (", ".join(r["name"] for r in res["candidates"] if r["goal"]["feasible"]) or "none") + "."]
-    return "\n".join(lines) + "\n"
+        lines += [""] + report.paragraph(
+            f"Choice, by the goal (LRL control rate at most {GOAL_RATE:g}x the oracle's and saturation at most "
+            f"{GOAL_SATURATION:g} on every axis, paired median reduction at least {GOAL_REDUCTION:.0%} on x and y; "
+            "medians over seeds) and the rule of `experiments/smoothness.py` (all of the goal first, then the "
+            "reduction; then the fewest lost rollouts; then the lowest worst-axis rate ratio): "
+            f"**{res['chosen']}**. Candidates meeting all of it: "
+            + (", ".join(r["name"] for r in res["candidates"] if r["goal"]["feasible"]) or "none") + ".")
+    return report.document(lines)
 
 
 def parse(argv) -> argparse.Namespace:

@@ -68,31 +68,34 @@ def run_row(run: Path, seed: int, runs: dict) -> dict:
 
 def format_markdown(res: dict) -> str:
     """One table per run and the goal per run."""
-    env = res["environment"]
-    lines = ["# Fresh seeds: LRL against L, the strongest classical baseline and the oracle, on test", "",
-             f"`{res['command']}` on {env['cpu_model']} ({env['cpu_count']} cores). Per run, the test stream of its "
-             "seed; paired over the scenarios no row diverged on (`kept`); medians of the per-rollout MSE [m^2, m^2, "
-             "rad^2], the control rate mean |dtau|/T [N/s, N/s, N m/s] and LRL's compensator saturation over the "
-             "kept scenarios; `reduction` is 1 - the median per-rollout MSE ratio to L.", ""]
+    lines = report.header("Fresh seeds: LRL against L, the strongest classical baseline and the oracle, on test",
+                          res["command"], prov=res.get(report.KEY))
+    lines += report.paragraph(
+        "Per run, the test stream of its seed; paired over the scenarios no row diverged on (`kept`); medians of the "
+        "per-rollout MSE [m^2, m^2, rad^2], the control rate mean |dtau|/T [N/s, N/s, N m/s] and LRL's compensator "
+        "saturation over the kept scenarios; `reduction` is 1 - the median per-rollout MSE ratio to L.")
+
+    def row(name, r):
+        red = "" if r["reduction_median"] is None else " / ".join(pct(r["reduction_median"][a]) for a in AXES)
+        lost = r["outcomes_all"]
+        return [name, f"{lost['heading_lost']} / {lost['diverged']}",
+                " / ".join(f"{r['mse_median'][a]:.3g}" for a in AXES), red,
+                " / ".join(f"{r['control_rate'][a]:.4g}" for a in AXES), f"{r['saturation_fraction']['y']:.3f}"]
+
     for r in res["runs"]:
         g = r["goal"]
-        lines += [f"## `{r['run']}` (seed {r['seed']}; kept {r['paired_n']}, left out {r['excluded']})", "",
-                  "| row | heading lost / diverged (all scenarios) | median MSE x / y / psi | reduction vs L x / y / psi | control rate "
-                  "x / y / psi | saturation y |", "|---|---|---|---|---|---|"]
-        for name, row in r["rows"].items():
-            red = "" if row["reduction_median"] is None else " / ".join(pct(row["reduction_median"][a]) for a in AXES)
-            lost = row["outcomes_all"]
-            lines.append(f"| {name} | {lost['heading_lost']} / {lost['diverged']} | "
-                         + " / ".join(f"{row['mse_median'][a]:.3g}" for a in AXES) + f" | {red} | "
-                         + " / ".join(f"{row['control_rate'][a]:.4g}" for a in AXES)
-                         + f" | {row['saturation_fraction']['y']:.3f} |")
-        lines += ["", "Goal (LRL rate at most 2x the oracle's, saturation at most 0.05 on every axis, reduction at "
-                  "least 90% on x and y): rate / oracle " + " / ".join(f"{g['rate_over_oracle'][a]:.2f}" for a in AXES)
-                  + ", saturation " + " / ".join(f"{g['saturation_fraction'][a]:.3f}" for a in AXES)
-                  + f": **{'met' if g['feasible'] else 'not met'}**.", ""]
+        lines += [f"## `{r['run']}` (seed {r['seed']}; kept {r['paired_n']}, left out {r['excluded']})", ""]
+        lines += report.table(["row", "heading lost / diverged (all scenarios)", "median MSE x / y / psi",
+                               "reduction vs L x / y / psi", "control rate x / y / psi", "saturation y"],
+                              (row(name, x) for name, x in r["rows"].items()))
+        lines += [""] + report.paragraph(
+            "Goal (LRL rate at most 2x the oracle's, saturation at most 0.05 on every axis, reduction at least 90% on "
+            "x and y): rate / oracle " + " / ".join(f"{g['rate_over_oracle'][a]:.2f}" for a in AXES)
+            + ", saturation " + " / ".join(f"{g['saturation_fraction'][a]:.3f}" for a in AXES)
+            + f": **{'met' if g['feasible'] else 'not met'}**.")
     met = sum(r["goal"]["feasible"] for r in res["runs"])
     lines.append(f"Runs meeting the whole goal: {met} of {len(res['runs'])}.")
-    return "\n".join(lines) + "\n"
+    return report.document(lines)
 
 
 def parse(argv) -> argparse.Namespace:

@@ -154,9 +154,9 @@ def plot(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _counts_row(label: str, counts: dict) -> str:
-    """One markdown row of outcome counts and their total."""
-    return f"| {label} | " + " | ".join(str(counts[n]) for n in OUTCOMES) + f" | {sum(counts.values())} |"
+def _counts_row(label: str, counts: dict) -> list:
+    """One row of outcome counts and their total."""
+    return [label, *(counts[n] for n in OUTCOMES), sum(counts.values())]
 
 
 def markdown(res: dict) -> str:
@@ -164,28 +164,29 @@ def markdown(res: dict) -> str:
     th, sh, mse = res["threshold"], res["share_past_threshold"], res["psi_mse"]
     exact = "n/a" if sh["exact_uniform"] is None else f"{100 * sh['exact_uniform']:.1f} %"
     fmt = lambda v: "n/a" if v is None else f"{v:.3e}"
-    lines = ["# Heading bifurcation of the nominal law L", "",
-             f"Command: `{res['command']}`  ",
-             f"Scenarios: the `paper` preset's evaluation scenarios, {res['rollouts']} rollouts drawn from the test "
-             f"stream `{res['key']}`; horizon {res['horizon_s']:g} s, steady window from {res['steady_window_s'][0]:g}"
-             f" s; wall time {res['wall_s']:.0f} s.", "",
-             "The law cancels the nominal Munk moment (M_y - M_x) u v; moving sideways at U = radius omega on the "
+    lines = report.header(
+        "Heading bifurcation of the nominal law L", res["command"],
+        f"Scenarios: the `paper` preset's evaluation scenarios, {res['rollouts']} rollouts drawn from the test "
+        f"stream `{res['key']}`; horizon {res['horizon_s']:g} s, steady window from {res['steady_window_s'][0]:g}"
+        f" s; wall time {res['wall_s']:.0f} s.", prov=res.get(report.KEY))
+    lines += ["The law cancels the nominal Munk moment (M_y - M_x) u v; moving sideways at U = radius omega on the "
              "circle, a heading offset theta gives u v ~ U^2 theta, so the error delta(M_y - M_x) of the drawn plant "
              "adds a yaw stiffness delta U^2 to the loop's own M_psi k1 kv (derivation in the script's docstring). "
              f"Linearised threshold: delta(M_y - M_x) < -M_psi k1 kv / U^2 = -{th['m_psi']:g} x {th['k1_psi']:g} x "
              f"{th['kv_psi']:g} / {th['speed_U']:g}^2 = **{th['delta_kg']:.3f} kg**.", "",
              f"Share of draws past the threshold: {100 * sh['empirical']:.1f} % empirical, {exact} exact for the "
              "independent uniform mass errors.", "",
-             "## Outcomes by side of the threshold", "",
-             "| draws | " + " | ".join(OUTCOMES) + " | total |", "|---|---|---|---|---|",
-             _counts_row(f"past (delta < {th['delta_kg']:.2f} kg)", res["outcomes_by_side"]["past"]),
-             _counts_row("within", res["outcomes_by_side"]["within"]),
-             _counts_row("all", res["outcomes"]), "",
-             "## psi MSE of L", "", "| rollouts | n | mean | median |", "|---|---|---|---|"]
-    lines += [f"| {label} | {mse[k]['n']} | {fmt(mse[k]['mean'])} | {fmt(mse[k]['median'])} |"
-              for k, label in (("non_diverged", "all non-diverged"), ("tracked", "tracked only"))]
+             "## Outcomes by side of the threshold", ""]
+    lines += report.table(["draws", *OUTCOMES, "total"],
+                          [_counts_row(f"past (delta < {th['delta_kg']:.2f} kg)", res["outcomes_by_side"]["past"]),
+                           _counts_row("within", res["outcomes_by_side"]["within"]),
+                           _counts_row("all", res["outcomes"])])
+    lines += ["", "## psi MSE of L", ""]
+    lines += report.table(["rollouts", "n", "mean", "median"],
+                          ([label, mse[k]["n"], fmt(mse[k]["mean"]), fmt(mse[k]["median"])]
+                           for k, label in (("non_diverged", "all non-diverged"), ("tracked", "tracked only"))))
     lines += ["", f"Figure: `{res['figure']}`"]
-    return "\n".join(lines) + "\n"
+    return report.document(lines)
 
 
 def main(argv=None) -> int:

@@ -16,7 +16,6 @@ Writes kill_resume.json and kill_resume.md to --out.
 from __future__ import annotations
 
 import os
-import platform
 import shutil
 import signal
 import subprocess
@@ -31,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from auvjax import checkpoint, cli, files, report, train  # noqa: E402
+from auvjax.provenance import cpu_model  # noqa: E402
 
 FLAGS = ["--preset", "tiny", "--episodes", "400", "--num-chunks", "20", "--no-progress"]
 CHUNK_STEPS = 400 * 10 // 20  # 400 episodes of 10 steps (tiny: 1 s at dt 0.1) in 20 chunks
@@ -119,21 +119,20 @@ def trial(i: int, rng: np.random.Generator, ref: Path, chunk_s: float, work: Pat
 
 def markdown(res: dict) -> str:
     """The trial as a table."""
-    lines = ["# Kill-and-resume trial", "", f"Command: `python experiments/kill_resume.py --trials {res['trials']}`  ",
-             f"Machine: {res['cpu']}; an uninterrupted run takes {res['reference_wall_s']:.1f} s, a chunk "
-             f"{res['chunk_s']:.2f} s (`python -m auvjax.train "
-             f"{' '.join(FLAGS)}`).", "",
-             f"**{res['kills']} kills (SIGKILL) in {res['trials']} trials; {res['passed']} of {res['trials']} "
-             "resumed runs are identical to the uninterrupted one** (final checkpoint byte for byte, every log "
-             "line, eval.json). Kills landed: " + ", ".join(f"{v} {k}" for k, v in res["phases"].items()) + ".", "",
-             "| trial | killed after log line + delay [s] | chunks logged at each kill | completed by | identical |",
-             "|---|---|---|---|---|"]
-    for t in res["per_trial"]:
-        delays = ", ".join(f"{k['after_lines']} + {k['delay_s']:.2f}" for k in t["kills"])
-        lines.append(f"| {t['trial']} | {delays} | "
-                     f"{', '.join(str(k['chunks_logged']) for k in t['kills'])} | {t['completed_by']} | "
-                     f"{'yes' if t['passed'] else 'NO'} |")
-    return "\n".join(lines) + "\n"
+    lines = report.header(
+        "Kill-and-resume trial", f"python experiments/kill_resume.py --trials {res['trials']}",
+        f"An uninterrupted run takes {res['reference_wall_s']:.1f} s, a chunk {res['chunk_s']:.2f} s "
+        f"(`python -m auvjax.train {' '.join(FLAGS)}`).", prov=res.get(report.KEY))
+    lines += report.paragraph(
+        f"**{res['kills']} kills (SIGKILL) in {res['trials']} trials; {res['passed']} of {res['trials']} resumed runs "
+        "are identical to the uninterrupted one** (final checkpoint byte for byte, every log line, eval.json). Kills "
+        "landed: " + ", ".join(f"{v} {k}" for k, v in res["phases"].items()) + ".")
+    lines += report.table(
+        ["trial", "killed after log line + delay [s]", "chunks logged at each kill", "completed by", "identical"],
+        ([t["trial"], ", ".join(f"{k['after_lines']} + {k['delay_s']:.2f}" for k in t["kills"]),
+          ", ".join(str(k["chunks_logged"]) for k in t["kills"]), t["completed_by"], "yes" if t["passed"] else "NO"]
+         for t in res["per_trial"]))
+    return report.document(lines)
 
 
 def _phase(kill: dict, total: int) -> str:
@@ -173,12 +172,7 @@ def main(argv=None) -> int:
     res = {"trials": args.trials, "kills": sum(len(t["kills"]) for t in per_trial),
            "passed": sum(t["passed"] for t in per_trial), "phases": phases, "reference_wall_s": wall,
            "chunk_s": chunk_s,
-           "cpu": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores", "per_trial": per_trial}
-    try:
-        res["cpu"] = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if "model name" in line) \
-            + f", {os.cpu_count()} cores"
-    except (OSError, StopIteration):
-        pass
+           "cpu": f"{cpu_model()}, {os.cpu_count()} cores", "per_trial": per_trial}
     out = Path(args.out)
     report.write(out / "kill_resume.json", res, markdown)
     shutil.rmtree(work)

@@ -34,8 +34,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import (PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, fmt, grid_rollouts,  # noqa: E402
-                    pct, pool, split_cells, stack_keys)
+from common import (METRICS, PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, fmt,  # noqa: E402
+                    grid_rollouts, pct, pool, split_cells, stack_keys)
 
 from auvjax import checkpoint, cli, config, files, report, sharding  # noqa: E402
 from auvjax.env import obs_dim  # noqa: E402
@@ -294,13 +294,9 @@ def write_figures(cfg: TrainConfig, params0, seed: int, out: Path, metrics: dict
 
 def main_table(res: dict) -> list[str]:
     """The measured table: one row per controller, mean ± 95% CI across seeds."""
-    lines = ["| controller | MSE x | MSE y | MSE psi | steady x | steady y | steady psi | diverged |",
-             "|---|---|---|---|---|---|---|---|"]
-    for name, row in res["rows"].items():
-        cells = [fmt(row[m][a], row[m + "_ci95"][a]) for m in ("mse", "mse_steady") for a in AXES]
-        lines.append(f"| {res['labels'][name]} | " + " | ".join(cells)
-                     + f" | {row['diverged']}/{row['num_rollouts']} |")
-    return lines
+    return report.table(["controller", "MSE x", "MSE y", "MSE psi", "steady x", "steady y", "steady psi", "diverged"],
+                        ([res["labels"][name], *(fmt(row[m][a], row[m + "_ci95"][a]) for m in METRICS for a in AXES),
+                          f"{row['diverged']}/{row['num_rollouts']}"] for name, row in res["rows"].items()))
 
 
 def _iqr(block: dict, name: str, a: str, digits: int = 2) -> str:
@@ -310,26 +306,23 @@ def _iqr(block: dict, name: str, a: str, digits: int = 2) -> str:
 
 def outcome_table(res: dict) -> list[str]:
     """Outcome counts and the median MSE with quartiles of every row, pooled over seeds (all its rollouts)."""
-    lines = ["| controller | tracked | heading_lost | diverged | median MSE x [q25, q75] | y | psi | "
-             "mean MSE over tracked only x / y / psi |", "|---|---|---|---|---|---|---|---|"]
-    for name, row in res["rows"].items():
-        pooled, counts = row["pooled"], row["outcomes"]
-        tracked = " / ".join(fmt(pooled["tracked"]["mse"][a], digits=2) for a in AXES)
-        lines.append(f"| {res['labels'][name]} | " + " | ".join(str(counts[o]) for o in OUTCOMES) + " | "
-                     + " | ".join(_iqr(pooled, "mse", a) for a in AXES) + f" | {tracked} |")
-    return lines
+    def row(name, r):
+        pooled = r["pooled"]
+        return [res["labels"][name], *(r["outcomes"][o] for o in OUTCOMES), *(_iqr(pooled, "mse", a) for a in AXES),
+                " / ".join(fmt(pooled["tracked"]["mse"][a], digits=2) for a in AXES)]
+
+    return report.table(["controller", "tracked", "heading_lost", "diverged", "median MSE x [q25, q75]", "y", "psi",
+                         "mean MSE over tracked only x / y / psi"], (row(n, r) for n, r in res["rows"].items()))
 
 
 def control_table(res: dict) -> list[str]:
     """Control quality of every row over its non-diverged rollouts, pooled over seeds."""
-    lines = ["| row | control rate x / y / psi [N/s, N/s, N m/s] | power above the cutoff x / y / psi | "
-             "peak abs(tau) x / y / psi | compensator saturation x / y / psi |", "|---|---|---|---|---|"]
-    for name, row in res["rows"].items():
-        p = row["pooled"]
-        lines.append(f"| {res['labels'][name]} | {per_axis_text(p['control_rate'], '.4g')} | "
-                     f"{per_axis_text(p['hf_fraction'], '.3f')} | {per_axis_text(p['peak_tau'], '.4g')} | "
-                     f"{per_axis_text(p['saturation_fraction'], '.3f')} |")
-    return lines
+    return report.table(["row", "control rate x / y / psi [N/s, N/s, N m/s]", "power above the cutoff x / y / psi",
+                         "peak abs(tau) x / y / psi", "compensator saturation x / y / psi"],
+                        ([res["labels"][name], per_axis_text(p["control_rate"], ".4g"),
+                          per_axis_text(p["hf_fraction"], ".3f"), per_axis_text(p["peak_tau"], ".4g"),
+                          per_axis_text(p["saturation_fraction"], ".3f")]
+                         for name, p in ((n, r["pooled"]) for n, r in res["rows"].items())))
 
 
 def paired_table(block: dict, labels: dict) -> list[str]:
@@ -350,12 +343,10 @@ def paired_table(block: dict, labels: dict) -> list[str]:
 
 def reduction_table(res: dict) -> list[str]:
     """Reductions relative to L of every row, beside the paper's."""
-    lines = ["| row | x | y | psi | steady x | steady y | steady psi |", "|---|---|---|---|---|---|---|",
-             "| paper LRL (Table 1) | " + " | ".join(pct(PAPER_REDUCTION[a]) for a in AXES) + " | | | |"]
-    for name, r in res["reduction_vs_L"].items():
-        lines.append(f"| {res['labels'][name]} | " + " | ".join(pct(r[m][a]) for m in ("mse", "mse_steady")
-                                                                for a in AXES) + " |")
-    return lines
+    return report.table(["row", "x", "y", "psi", "steady x", "steady y", "steady psi"],
+                        [["paper LRL (Table 1)", *(pct(PAPER_REDUCTION[a]) for a in AXES), "", "", ""]]
+                        + [[res["labels"][name], *(pct(r[m][a]) for m in METRICS for a in AXES)]
+                           for name, r in res["reduction_vs_L"].items()])
 
 
 def td3_alone_verdict(res: dict) -> str:
@@ -406,12 +397,14 @@ def markdown(res: dict) -> str:
     """The report."""
     st = res["settings"]
     n_seeds, n_roll = len(res["seeds"]), res["eval_rollouts"]
-    lines = [f"# Table 1 reproduction ({res['preset']} preset)", "",
-             f"Command: `{res['command']}`  ", f"Wall time: {res['wall_s']['total']:.0f} s in all "
-             f"(training {res['wall_s']['train']:.0f} s for {n_seeds} seeds in one vmapped program"
-             + (f", TD3 alone {res['wall_s']['td3_alone']:.0f} s" if "td3_alone" in res["wall_s"] else "")
-             + f", evaluation and figures {res['wall_s']['eval']:.0f} s), JAX backend `{res['backend']}`.", "",
-             f"Seeds {', '.join(map(str, res['seeds']))}: fresh, never used while the preset was developed; each "
+    lines = report.header(
+        f"Table 1 reproduction ({res['preset']} preset)", res["command"],
+        f"Wall time: {res['wall_s']['total']:.0f} s in all (training {res['wall_s']['train']:.0f} s for {n_seeds} "
+        "seeds in one vmapped program"
+        + (f", TD3 alone {res['wall_s']['td3_alone']:.0f} s" if "td3_alone" in res["wall_s"] else "")
+        + f", evaluation and figures {res['wall_s']['eval']:.0f} s), JAX backend `{res['backend']}`.",
+        prov=res.get(report.KEY))
+    lines += [f"Seeds {', '.join(map(str, res['seeds']))}: fresh, never used while the preset was developed; each "
              f"trained on its train stream and evaluated on its TEST stream (`streams.stream_key(seed, 'test')`, "
              f"{n_roll} rollouts per seed, the same scenarios for every row). Nothing here was chosen on these "
              f"numbers: the retuned gains come from the validation stream. Whole horizon: 0-{st['eval_horizon_s']:g} "
@@ -516,7 +509,7 @@ def markdown(res: dict) -> str:
               "exploration noise, the first chunk includes the warm-up with the nominal law plus noise), so their "
               "MSE is not the test MSE of the table. The paper's absolute MSEs are not reachable with its stated "
               "gains and disturbance (see /work/shared/paper/NOTES.md); the comparison is by reduction."]
-    return "\n".join(lines) + "\n"
+    return report.document(lines)
 
 
 def main(argv=None) -> int:

@@ -162,27 +162,27 @@ def _counts(c: dict) -> str:
 
 def table(paths: dict) -> list[str]:
     """Markdown rows of one run's suite results."""
-    lines = ["| path | seen | n paired | paired median reduction x / y / psi | L tracked / lost / div. | "
-             "LRL tracked / lost / div. | median MSE L x / y | median MSE LRL x / y | meets goal |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for name, r in paths.items():
+    def row(name, r):
         red, med = r["paired"]["reduction_median"], r["mse_median"]
         mse = lambda c: " / ".join("n/a" if med[c][a] is None else f"{med[c][a]:.3g}" for a in ("x", "y"))
-        ok = "yes" if r["meets"]["reduction"] and r["meets"]["outcomes"] else "**no**"
-        lines.append(f"| {name} | {'yes' if r['seen'] else 'no'} | {r['paired']['n']} | "
-                     f"{' / '.join(pct(red[a]) for a in AXES)} | {_counts(r['outcomes']['L'])} | "
-                     f"{_counts(r['outcomes']['LRL'])} | {mse('L')} | {mse('LRL')} | {ok} |")
-    return lines
+        return [name, "yes" if r["seen"] else "no", r["paired"]["n"], " / ".join(pct(red[a]) for a in AXES),
+                _counts(r["outcomes"]["L"]), _counts(r["outcomes"]["LRL"]), mse("L"), mse("LRL"),
+                "yes" if r["meets"]["reduction"] and r["meets"]["outcomes"] else "**no**"]
+
+    return report.table(["path", "seen", "n paired", "paired median reduction x / y / psi", "L tracked / lost / div.",
+                         "LRL tracked / lost / div.", "median MSE L x / y", "median MSE LRL x / y", "meets goal"],
+                        (row(name, r) for name, r in paths.items()))
 
 
 def markdown(res: dict) -> str:
     """The report."""
     g = res["goal"]
-    lines = ["# Path suite: L against LRL on seen and held-out paths", "",
-             f"Command: `{res['command']}`  ", f"Scenarios: `{res['key']}`, {res['eval_rollouts']} per path, the "
-             f"same for every run and path; horizon {res['horizon_s']:g} s; model error and disturbance of the first "
-             f"run; wall time {res['wall_s']:.0f} s.", "",
-             "Paired (`auvjax.evaluation.comparison`): a scenario that diverged under L or LRL is left out for both "
+    lines = report.header(
+        "Path suite: L against LRL on seen and held-out paths", res["command"],
+        f"Scenarios: `{res['key']}`, {res['eval_rollouts']} per path, the same for every run and path; horizon "
+        f"{res['horizon_s']:g} s; model error and disturbance of the first run; wall time {res['wall_s']:.0f} s.",
+        prov=res.get(report.KEY))
+    lines += ["Paired (`auvjax.evaluation.comparison`): a scenario that diverged under L or LRL is left out for both "
              "(`n paired`); the reduction is 1 - the median of the per-rollout MSE ratios LRL / L. Outcomes count all "
              "scenarios: tracked / heading_lost / diverged. `seen`: the path's family and its size and speed ranges "
              "were in the run's training.", "", "## Paths", ""]
@@ -205,7 +205,7 @@ def markdown(res: dict) -> str:
         lines.append(f"Within {GOAL['circle_ratio']:g}x of every circle-only run in x and y: "
                      f"{'yes' if g['circle_within_2x'] else '**no**'}.")
     lines += ["", f"**Goal {'holds' if g['holds'] else 'does not hold'}.**"]
-    return "\n".join(lines) + "\n"
+    return report.document(lines)
 
 
 def main(argv=None) -> int:

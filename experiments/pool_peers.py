@@ -196,48 +196,46 @@ def _p(x) -> str:
 
 def markdown(report: dict) -> str:
     """The pooled report as Markdown."""
-    lines = ["# Peer benchmark pooled over seeds", "", f"`{report['command']}`", "",
-             "Per seed: the median over the seed's test scenarios of the per-rollout MSE ratio of the final "
-             "policies (below 1: auvjax tracks better; a scenario that diverged under either is left out). Across "
-             "seeds: the count above / below 1, the exact two-sided sign test, the geometric mean with its 95% "
-             "interval (Student t on the logs), the median and the range.", ""]
+    lines = reports.header("Peer benchmark pooled over seeds", report["command"], prov=report.get(reports.KEY))
+    lines += reports.paragraph(
+        "Per seed: the median over the seed's test scenarios of the per-rollout MSE ratio of the final policies "
+        "(below 1: auvjax tracks better; a scenario that diverged under either is left out). Across seeds: the count "
+        "above / below 1, the exact two-sided sign test, the geometric mean with its 95% interval (Student t on the "
+        "logs), the median and the range.")
     for block in report["pairings"].values():
         clip = block["sbx"].get("grad_clip_global_norm")
-        lines += [f"## {block['pairing']}", "",
-                  f"sbx's global-norm clip: {clip if clip is not None else 'none (stock Adam)'}"
-                  + (f"; auvjax-set's fields: {json.dumps(block['fields'])}" if block["fields"] else "")
-                  + f"; {len(block['seeds'])} seeds from " + ", ".join(f"`{s}`" for s in block["sources"]), "",
-                  "| seed | scenarios kept (left out) | ratio x | y | psi | steady ratio x | y | psi |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for r in block["per_seed"]:
-            lines.append(f"| {r['seed']} | {r['n']} ({r['excluded']}) | "
-                         + " | ".join(_g(r[m][a]) for m in METRICS for a in AXES) + " |")
-        lines += ["", "| metric | axis | seeds above 1 / below | sign test p | geometric mean [95%] | median | range |",
-                  "|---|---|---|---|---|---|---|"]
-        for m in METRICS:
-            for a in AXES:
-                s = block["across_seeds"][m][a]
-                lo, hi = s["ci95"]
-                lines.append(f"| {m} | {a} | {s['above_1']} / {s['below_1']} | {_p(s['sign_test_p'])} | "
-                             f"{_g(s['geometric_mean'])} [{_g(lo)}, {_g(hi)}] | {_g(s['median'])} | "
-                             f"{_g(s['min'])}-{_g(s['max'])} |")
-        lines.append("")
+        lines += [f"## {block['pairing']}", ""]
+        lines += reports.paragraph(
+            f"sbx's global-norm clip: {clip if clip is not None else 'none (stock Adam)'}"
+            + (f"; auvjax-set's fields: {json.dumps(block['fields'])}" if block["fields"] else "")
+            + f"; {len(block['seeds'])} seeds from " + ", ".join(f"`{s}`" for s in block["sources"]))
+        lines += reports.table(
+            ["seed", "scenarios kept (left out)", "ratio x", "y", "psi", "steady ratio x", "y", "psi"],
+            ([r["seed"], f"{r['n']} ({r['excluded']})", *(_g(r[m][a]) for m in METRICS for a in AXES)]
+             for r in block["per_seed"]))
+        stats = [(m, a, block["across_seeds"][m][a]) for m in METRICS for a in AXES]
+        lines += [""] + reports.table(
+            ["metric", "axis", "seeds above 1 / below", "sign test p", "geometric mean [95%]", "median", "range"],
+            ([m, a, f"{s['above_1']} / {s['below_1']}", _p(s["sign_test_p"]),
+              f"{_g(s['geometric_mean'])} [{_g(s['ci95'][0])}, {_g(s['ci95'][1])}]", _g(s["median"]),
+              f"{_g(s['min'])}-{_g(s['max'])}"] for m, a, s in stats)) + [""]
     b = report["bounds"]
-    lines += ["## Control effort of the final policies", "",
-              f"Per library over its seeds (test scenarios): LRL's control rate over the oracle's and the "
-              f"compensator's saturation fraction, median and largest per axis x / y / psi; within bounds: the seeds "
-              f"at most {b['rate_over_oracle']:g}x the oracle's rate and {b['saturation']:g} saturation on every "
-              f"axis (issue 12).", "",
-              "| library | seeds | rate / oracle, median | largest | saturation, median | largest | within bounds |",
-              "|---|---|---|---|---|---|---|"]
-    for lib, block in report["control_effort"].items():
-        s = block["across_seeds"]
-        cell = lambda name, k: " / ".join(_g(s[name][a][k]) for a in AXES)
-        lines.append(f"| {lib} | {s['seeds']} | {cell('rate_over_oracle', 'median')} | "
-                     f"{cell('rate_over_oracle', 'max')} | {cell('saturation', 'median')} | "
-                     f"{cell('saturation', 'max')} | {s['seeds_within_bounds']} of {s['seeds']} |")
-    lines.append("")
-    return "\n".join(lines)
+    lines += ["## Control effort of the final policies", ""]
+    lines += reports.paragraph(
+        "Per library over its seeds (test scenarios): LRL's control rate over the oracle's and the compensator's "
+        "saturation fraction, median and largest per axis x / y / psi; within bounds: the seeds at most "
+        f"{b['rate_over_oracle']:g}x the oracle's rate and {b['saturation']:g} saturation on every axis.")
+
+    def cell(s, name, k):
+        return " / ".join(_g(s[name][a][k]) for a in AXES)
+
+    lines += reports.table(
+        ["library", "seeds", "rate / oracle, median", "largest", "saturation, median", "largest", "within bounds"],
+        ([lib, s["seeds"], cell(s, "rate_over_oracle", "median"), cell(s, "rate_over_oracle", "max"),
+          cell(s, "saturation", "median"), cell(s, "saturation", "max"),
+          f"{s['seeds_within_bounds']} of {s['seeds']}"]
+         for lib, s in ((lib, block["across_seeds"]) for lib, block in report["control_effort"].items())))
+    return reports.document(lines)
 
 
 def parse(argv) -> argparse.Namespace:

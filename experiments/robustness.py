@@ -203,19 +203,17 @@ def _counts(summary: dict) -> str:
 def table(rows: list[dict]) -> list[str]:
     """Markdown rows: paired median LRL/L [q25, q75] per axis (whole, steady; bold > 1), paired n, ratio of means,
     outcome counts of L and LRL, the control rates of L and LRL and the compensator's saturation fraction."""
-    lines = ["| condition | n paired | x | y | psi | steady x | steady y | steady psi | of means x / y / psi | "
-             "steady of means x / y / psi | L tracked / lost / div. | LRL tracked / lost / div. | control rate L "
-             "x / y / psi | control rate LRL x / y / psi | LRL saturation x / y / psi |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
+    def row(r):
         pr = r["paired"]
-        cells = [_ratio_cell(pr[m], a) for m in METRICS for a in AXES]
-        means = [" / ".join(ratio_str(pr[m]["of_means"][a]) for a in AXES) for m in METRICS]
-        lines.append(f"| {r['label']} | {pr['n']} | " + " | ".join(cells + means) + f" | {_counts(r['L'])} | "
-                     f"{_counts(r['LRL'])} | {per_axis_text(r['L']['control_rate'], '.3g')} | "
-                     f"{per_axis_text(r['LRL']['control_rate'], '.3g')} | "
-                     f"{per_axis_text(r['LRL']['saturation_fraction'], '.2f')} |")
-    return lines
+        return [r["label"], pr["n"], *(_ratio_cell(pr[m], a) for m in METRICS for a in AXES),
+                *(" / ".join(ratio_str(pr[m]["of_means"][a]) for a in AXES) for m in METRICS), _counts(r["L"]),
+                _counts(r["LRL"]), per_axis_text(r["L"]["control_rate"], ".3g"),
+                per_axis_text(r["LRL"]["control_rate"], ".3g"), per_axis_text(r["LRL"]["saturation_fraction"], ".2f")]
+
+    return report.table(["condition", "n paired", "x", "y", "psi", "steady x", "steady y", "steady psi",
+                         "of means x / y / psi", "steady of means x / y / psi", "L tracked / lost / div.",
+                         "LRL tracked / lost / div.", "control rate L x / y / psi", "control rate LRL x / y / psi",
+                         "LRL saturation x / y / psi"], map(row, rows))
 
 
 def _heat(ax, mat, rows, cols, title):
@@ -305,13 +303,13 @@ def markdown(res: dict) -> str:
     """The report."""
     tc = res["training_conditions"]
     ck = res["checks"]["fixed_sinusoid_vs_paper"]
-    lines = ["# Robustness of the trained compensator (no retraining)", "",
-             f"Command: `{res['command']}`  ", f"Policy: `{res['run']}`; scenarios from the test stream "
-             f"`{res['key']}` (never used to train or choose), "
-             f"{res['eval_rollouts']} rollouts per condition, the same scenarios for L and LRL; horizon "
-             f"{res['horizon_s']:g} s, steady window {res['steady_window_s'][0]:g}-{res['steady_window_s'][1]:g} s; "
-             f"wall time {res['wall_s']['total']:.0f} s.", "",
-             f"Training conditions: model error eps_mass {tc['eps_mass']:g}, eps_damp {tc['eps_damp']:g} "
+    lines = report.header(
+        "Robustness of the trained compensator (no retraining)", res["command"],
+        f"Policy: `{res['run']}`; scenarios from the test stream `{res['key']}` (never used to train or choose), "
+        f"{res['eval_rollouts']} rollouts per condition, the same scenarios for L and LRL; horizon "
+        f"{res['horizon_s']:g} s, steady window {res['steady_window_s'][0]:g}-{res['steady_window_s'][1]:g} s; "
+        f"wall time {res['wall_s']['total']:.0f} s.", prov=res.get(report.KEY))
+    lines += [f"Training conditions: model error eps_mass {tc['eps_mass']:g}, eps_damp {tc['eps_damp']:g} "
              f"({tc['error_mode']}), disturbance `{tc['disturbance']}` (gain {tc['paper_gain']:g}), reference "
              f"`{tc['reference']}`, start `{tc['start']}`.", "",
              "Paired comparison (`auvjax.stats.paired`): a scenario that diverged under L or LRL is left out for "
@@ -344,7 +342,7 @@ def markdown(res: dict) -> str:
     lines += ["", "## References (training model error and disturbance)", ""]
     lines += table(res["reference"])
     lines += ["", "## Figures", ""] + [f"- `{f}`" for f in res["figures"]]
-    return "\n".join(lines) + "\n"
+    return report.document(lines)
 
 
 def main(argv=None) -> int:

@@ -106,32 +106,35 @@ def merge_rows(path: Path, rows: list[dict], seeds: list[int]) -> list[dict]:
 
 def format_markdown(rows: list[dict], meta: dict) -> str:
     """The study as a markdown table, ranked by the estimated training seconds to reach on validation."""
-    lines = [f"# Sample efficiency: TD3 variations on the {BASE_PRESET} preset", "",
-             f"Commands (one study, run in parts; each row records its own): `{meta['command']}`", f"Machine: {meta['environment']['cpu_model']}, "
-             f"{meta['environment']['cpu_count']} cores (1-minute load average at the start "
-             f"{meta['environment']['load_avg_1min_start']}, at the end {meta['environment']['load_avg_1min_end']})", "",
-             f"Development seeds {meta['seeds']}, {meta['validation_rollouts']} validation rollouts per chunk; the "
-             "stop rule of `bench train` (validation only). `steps` is a count of vector steps (the same on any "
-             "machine); `s/step` is this run's training time per vector step of the candidate's chunk (best of 3, "
-             "side by side: anything else running on the machine moves it); `est. train s` = median steps x "
-             "s/step, the ranking; `compile s` (init and chunk programs) is about the same program for every "
-             "candidate, but it is read from the persistent compilation cache when an earlier candidate compiled "
-             "the same program (a change of a traced field such as xi) and moves with the machine's load, so it "
-             "is shown apart and not ranked on; `reached s` is the measured clock at the stop (compile "
-             "included).", "",
-             "| candidate | change | seeds reached | steps to reach (per seed) | median steps | s/step (ms) | compile s "
-             "| est. train s | median reached s |", "|---|---|---|---|---|---|---|---|---|"]
-    order = sorted(rows, key=lambda r: (r["estimated_train_s"] is None, r["estimated_train_s"] or 0.0))
-    for r in order:
+    env = meta["environment"]
+    lines = report.header(
+        f"Sample efficiency: TD3 variations on the {BASE_PRESET} preset",
+        meta["command"], "One study, run in parts; each row records its own command. "
+        f"1-minute load average at the start {env['load_avg_1min_start']}, at the end {env['load_avg_1min_end']}.",
+        prov=meta.get(report.KEY))
+    lines += report.paragraph(
+        f"Development seeds {meta['seeds']}, {meta['validation_rollouts']} validation rollouts per chunk; the stop "
+        "rule of `bench train` (validation only). `steps` is a count of vector steps (the same on any machine); "
+        "`s/step` is this run's training time per vector step of the candidate's chunk (best of 3, side by side: "
+        "anything else running on the machine moves it); `est. train s` = median steps x s/step, the ranking; "
+        "`compile s` (init and chunk programs) is about the same program for every candidate, but it is read from "
+        "the persistent compilation cache when an earlier candidate compiled the same program (a change of a traced "
+        "field such as xi) and moves with the machine's load, so it is shown apart and not ranked on; `reached s` is "
+        "the measured clock at the stop (compile included).")
+    fmt = lambda x, f: "-" if x is None else format(x, f)
+
+    def row(r):
         per = " / ".join(str(p["vector_steps"]) if p["reached"] else f"never ({p['vector_steps']})"
                          for p in r["per_seed"])
-        change = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or f"({BASE_PRESET} preset)"
-        fmt = lambda x, f: "-" if x is None else format(x, f)
-        lines.append(f"| {r['name']} | {change} | {r['seeds_reached']}/{r['seeds']} | {per} | "
-                     f"{fmt(r['median_steps_to_reach'], '.0f')} | {1e3 * r['s_per_vector_step']:.2f} | "
-                     f"{r['compile_s']:.1f} | {fmt(r['estimated_train_s'], '.1f')} | "
-                     f"{fmt(r['median_reached_s'], '.1f')} |")
-    return "\n".join(lines) + "\n"
+        return [r["name"], ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or f"({BASE_PRESET} preset)",
+                f"{r['seeds_reached']}/{r['seeds']}", per, fmt(r["median_steps_to_reach"], ".0f"),
+                f"{1e3 * r['s_per_vector_step']:.2f}", f"{r['compile_s']:.1f}", fmt(r["estimated_train_s"], ".1f"),
+                fmt(r["median_reached_s"], ".1f")]
+
+    order = sorted(rows, key=lambda r: (r["estimated_train_s"] is None, r["estimated_train_s"] or 0.0))
+    lines += report.table(["candidate", "change", "seeds reached", "steps to reach (per seed)", "median steps",
+                           "s/step (ms)", "compile s", "est. train s", "median reached s"], map(row, order))
+    return report.document(lines)
 
 
 def parse(argv) -> argparse.Namespace:

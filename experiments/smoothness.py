@@ -269,11 +269,12 @@ def table(res: dict) -> list[str]:
 def markdown(res: dict) -> str:
     """The report."""
     c = res["chosen"]
-    lines = ["# Smooth compensation: smoothing method x weight", "",
-             f"Command: `{res['command']}`  ", f"Wall time {res['wall_s']['total']:.0f} s (sweep "
-             f"{res['wall_s']['sweep']:.0f} s on {res['devices']} devices); seeds {res['seeds']}; every member is "
-             f"the unsmoothed `{res['preset']}` preset with one smoothing setting.", "",
-             f"Choice, on the validation streams only: {res['criterion']}. Chosen: **{c['method']} "
+    lines = report.header(
+        "Smooth compensation: smoothing method x weight", res["command"],
+        f"Wall time {res['wall_s']['total']:.0f} s (sweep {res['wall_s']['sweep']:.0f} s on {res['devices']} "
+        f"devices); seeds {res['seeds']}; every member is the unsmoothed `{res['preset']}` preset with one smoothing "
+        "setting.", prov=res.get(report.KEY))
+    lines += [f"Choice, on the validation streams only: {res['criterion']}. Chosen: **{c['method']} "
              f"{c['weight']:g}**: on validation it {'meets' if c['meets_bounds'] else 'does NOT meet'} the rate and "
              f"saturation bounds and {'meets' if c['meets_reduction'] else 'does NOT meet'} the reduction. The "
              "test columns are reported, never chosen on; test numbers are pooled over the seeds, paired against L "
@@ -281,7 +282,7 @@ def markdown(res: dict) -> str:
              "(`members`).", ""]
     lines += table(res)
     lines += ["", "Figures: " + ", ".join(f"`{f}`" for f in res["figures"]), ""]
-    return "\n".join(lines) + "\n"
+    return report.document(lines)
 
 
 if __name__ == "__main__":
