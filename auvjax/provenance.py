@@ -1,10 +1,11 @@
 """Where a result came from: the git commit (and whether the tree had uncommitted changes), the machine, the versions.
 
-`record()` is what every results file carries under its `"provenance"` key (study JSON through
-`experiments/common.write_json`, the CLIs' eval.json, metrics.json and sweep.json) and what a Markdown report's
-provenance line is made from. Git is asked with a short timeout; without git, or outside a repository, the commit
-and dirty fields are null and nothing fails. "Dirty" counts changes to tracked files only (a run's own new outputs
-are untracked and do not make the tree dirty).
+`record()` is what every results file carries under its `"provenance"` key (written by `auvjax.report.write`: every
+study's JSON, the CLIs' eval.json, metrics.json and sweep.json, `auvjax.bench`'s reports) and what a Markdown
+report's provenance line is made from. Git is asked with a short timeout; without git, or outside a repository, the commit
+and dirty fields are null and nothing fails. "Dirty" counts changes to tracked files outside `experiments/results/`: a
+run's own new outputs are untracked, and a study that rewrites its committed results (one after another) would
+otherwise call the code dirty.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from pathlib import Path
 
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "numpy")
 GIT_TIMEOUT_S = 5.0
+RESULTS = "experiments/results"  # committed outputs: changes there do not make the code dirty
 
 
 def cpu_model() -> str | None:
@@ -50,7 +52,8 @@ def record(root: Path | str | None = None) -> dict:
     """The commit, dirty flag, machine and versions of this run; `root` is the repository (default: the package's)."""
     root = Path(__file__).resolve().parent if root is None else Path(root)
     sha = _git(root, "rev-parse", "HEAD")
-    status = _git(root, "status", "--porcelain", "--untracked-files=no") if sha is not None else None
+    status = None if sha is None else _git(root, "status", "--porcelain", "--untracked-files=no", "--",
+                                           f":(top,exclude){RESULTS}")
     return {"commit": sha.strip() if sha else None, "dirty": None if status is None else bool(status.strip()),
             "machine": {"cpu": cpu_model(), "cores": os.cpu_count(), "platform": platform.platform()},
             "versions": {"python": platform.python_version(), **{p: _version(p) for p in PACKAGES}}}

@@ -338,6 +338,11 @@ MUT = [
      'files.write_text(path.with_suffix(".md"), markdown(result))',
      'the Markdown report made from the result without its provenance',
      'tests/test_provenance.py::test_write_stamps_provenance_and_the_markdown_sees_it'),
+    ('auvjax/provenance.py',
+     'f":(top,exclude){RESULTS}"',
+     'f":(exclude){RESULTS}"',
+     "the results folder excluded relative to the package's folder (a rewritten committed result makes the code dirty)",
+     'tests/test_provenance.py::test_commit_is_the_repositorys_head_and_a_changed_file_makes_it_dirty'),
 ]
 
 

@@ -20,7 +20,9 @@ def _git(repo, *args):
 def repo(tmp_path):
     _git(tmp_path, "init", "-q")
     (tmp_path / "a.txt").write_text("one\n")
-    _git(tmp_path, "add", "a.txt")
+    (tmp_path / "experiments" / "results").mkdir(parents=True)
+    (tmp_path / "experiments" / "results" / "r.json").write_text("{}")
+    _git(tmp_path, "add", "a.txt", "experiments")
     _git(tmp_path, "commit", "-q", "-m", "first")
     return tmp_path
 
@@ -42,13 +44,15 @@ def test_record_has_every_field_with_its_type():
 
 @needs_git
 def test_commit_is_the_repositorys_head_and_a_changed_file_makes_it_dirty(repo):
-    """A clean tree is not dirty, an edited tracked file is, and a new untracked file (a run's own output) is not.
-    Catches the dirty flag read the wrong way round, the status call dropped, untracked files counted."""
+    """A clean tree is not dirty, an edited tracked file is; a new untracked file (a run's own output) and a rewritten
+    committed result under experiments/results/ are not. Catches the dirty flag read the wrong way round, untracked
+    files counted, the results folder not excluded."""
     head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     clean = provenance.record(repo)
     assert (clean["commit"], clean["dirty"]) == (head, False)
     (repo / "results.json").write_text("{}")
-    assert provenance.record(repo)["dirty"] is False
+    (repo / "experiments" / "results" / "r.json").write_text('{"again": 1}')
+    assert provenance.record(repo / "experiments")["dirty"] is False
     (repo / "a.txt").write_text("two\n")
     assert provenance.record(repo)["dirty"] is True
 
