@@ -4,6 +4,7 @@ import json
 import shutil
 import subprocess
 
+import numpy as np
 import pytest
 
 from auvjax import provenance, report
@@ -69,7 +70,6 @@ def test_no_git_or_no_repository_gives_nulls_and_never_fails(tmp_path, monkeypat
 def test_write_stamps_provenance_and_the_markdown_sees_it(tmp_path):
     """`report.write`: the JSON gains the provenance block (arrays as lists), the .md beside it is made from the stamped
     result. Catches the markdown given the unstamped result, the block left out of the JSON."""
-    np = pytest.importorskip("numpy")
     md = lambda res: report.document(report.header("T", "cmd", prov=res["provenance"]))
     stamped = report.write(tmp_path / "r.json", {"x": np.arange(3)}, md)
     saved = json.loads((tmp_path / "r.json").read_text())
