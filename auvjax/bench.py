@@ -98,10 +98,12 @@ def environment(load_at_start: float | None = None) -> dict:
             "load_avg_1min_start": load_at_start, "load_avg_1min_end": load_average()}
 
 
-def write_json(path, obj: dict) -> dict:
+def write_json(path, obj: dict) -> Path:
     """Write `obj` with its provenance as strict JSON (non-finite numbers as null) to `path` atomically, creating its
-    folder (`auvjax.report.write`); returns what was written."""
-    return reports.write(files.ensure_file_parent(path), obj)
+    folder (`auvjax.report.write`); returns the path."""
+    path = files.ensure_file_parent(path)
+    reports.write(path, obj)
+    return path
 
 
 def best_of(fn, repeats: int) -> tuple[float, list[float]]:

@@ -10,6 +10,7 @@ import jax
 import pytest
 
 from auvjax import bench, cli, config, files
+from auvjax import report as reports
 from auvjax.evaluation import compare
 from auvjax.metrics import AXES
 from auvjax.streams import stream_key
@@ -249,7 +250,9 @@ def test_ttq_json_keeps_the_peer_benchmarks_part(tmp_path):
     assert bench.write_time_to_quality(path, {"per_seed": [1]}) is False and "peers" not in _strict(path.read_text())
     files.write_json(path, {"per_seed": [0], "stale": True, "peers": {"sbx": {"per_seed": [{"seed": 500}]}}})
     assert bench.write_time_to_quality(path, {"per_seed": [2]}) is True
-    assert _strict(path.read_text()) == {"per_seed": [2], "peers": {"sbx": {"per_seed": [{"seed": 500}]}}}
+    written = _strict(path.read_text())
+    assert "commit" in written[reports.KEY]  # every results file records where it came from
+    assert reports.unstamped(written) == {"per_seed": [2], "peers": {"sbx": {"per_seed": [{"seed": 500}]}}}
     path.write_text("{not json")
     assert bench.write_time_to_quality(path, {"per_seed": [3]}) is False
-    assert _strict(path.read_text()) == {"per_seed": [3]}
+    assert reports.unstamped(_strict(path.read_text())) == {"per_seed": [3]}
