@@ -37,9 +37,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 
-from common import check_report_args, command_line, pct, write_json  # noqa: E402
+from common import check_report_args, command_line, pct  # noqa: E402
 
-from auvjax import cli, files  # noqa: E402
+from auvjax import cli, files, report  # noqa: E402
 from auvjax.checkpoint import load_policy, load_run  # noqa: E402
 from auvjax.config import config_to_dict  # noqa: E402
 from auvjax.evaluation import comparison, eval_sim, learned_rollout  # noqa: E402
@@ -207,29 +207,35 @@ def _counts(c: dict) -> str:
 
 def table(paths: dict) -> list[str]:
     """Markdown rows of one run's suite results."""
-    lines = ["| path | seen | n paired | paired median reduction x / y / psi | L tracked / lost / div. | "
-             "LRL tracked / lost / div. | median MSE L x / y | median MSE LRL x / y | meets goal | "
-             "paired median ratio LRL / classical x / y / psi |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, r in paths.items():
-        red, med = r["paired"]["reduction_median"], r["mse_median"]
+    def ratios(block) -> str:
+        return " / ".join("n/a" if block[a] is None else f"{block[a]:.3g}" for a in AXES)
+
+    def row(name, r):
+        red, med, rate = r["paired"]["reduction_median"], r["mse_median"], r["control_rate"]
         mse = lambda c: " / ".join("n/a" if med[c][a] is None else f"{med[c][a]:.3g}" for a in ("x", "y"))
-        ok = "yes" if r["meets"]["reduction"] and r["meets"]["outcomes"] else "**no**"
-        vs = "; ".join(f"{d}: " + " / ".join("n/a" if c["lrl_ratio"][a] is None else f"{c['lrl_ratio'][a]:.3g}"
-                                              for a in AXES) for d, c in r.get("classical", {}).items())
-        lines.append(f"| {name} | {'yes' if r['seen'] else 'no'} | {r['paired']['n']} | "
-                     f"{' / '.join(pct(red[a]) for a in AXES)} | {_counts(r['outcomes']['L'])} | "
-                     f"{_counts(r['outcomes']['LRL'])} | {mse('L')} | {mse('LRL')} | {ok} | {vs or '-'} |")
-    return lines
+        rate_ratio = {a: rate["LRL"][a] / rate["L"][a] if rate["L"][a] else None for a in AXES}
+        vs = "; ".join(f"{d}: {ratios(c['lrl_ratio'])}" for d, c in r.get("classical", {}).items())
+        return [name, "yes" if r["seen"] else "no", r["paired"]["n"], " / ".join(pct(red[a]) for a in AXES),
+                _counts(r["outcomes"]["L"]), _counts(r["outcomes"]["LRL"]), mse("L"), mse("LRL"),
+                ratios(rate_ratio), "yes" if r["meets"]["reduction"] and r["meets"]["outcomes"] else "**no**",
+                vs or "-"]
+
+    return report.table(["path", "seen", "n paired", "paired median reduction x / y / psi", "L tracked / lost / div.",
+                         "LRL tracked / lost / div.", "median MSE L x / y", "median MSE LRL x / y",
+                         "control rate LRL / L x / y / psi", "meets goal",
+                         "paired median ratio LRL / classical x / y / psi"],
+                        (row(name, r) for name, r in paths.items()))
 
 
 def markdown(res: dict) -> str:
     """The report."""
     g = res["goal"]
-    lines = ["# Path suite: L against LRL on seen and held-out paths", "",
-             f"Command: `{res['command']}`  ", f"Scenarios: `{res['key']}`, {res['eval_rollouts']} per path, the "
-             f"same for every run and path; horizon {res['horizon_s']:g} s; model error and disturbance of the first "
-             f"run; wall time {res['wall_s']:.0f} s.", "",
-             "Paired (`auvjax.evaluation.comparison`): a scenario that diverged under L or LRL is left out for both "
+    lines = report.header(
+        "Path suite: L against LRL on seen and held-out paths", res["command"],
+        f"Scenarios: `{res['key']}`, {res['eval_rollouts']} per path, the same for every run and path; horizon "
+        f"{res['horizon_s']:g} s; model error and disturbance of the first run; wall time {res['wall_s']:.0f} s.",
+        prov=res.get(report.KEY))
+    lines += ["Paired (`auvjax.evaluation.comparison`): a scenario that diverged under L or LRL is left out for both "
              "(`n paired`); the reduction is 1 - the median of the per-rollout MSE ratios LRL / L. Outcomes count all "
              "scenarios: tracked / heading_lost / diverged. `seen`: the path's family and its size and speed ranges "
              "were in the run's training.", "", "## Paths", ""]
@@ -252,7 +258,7 @@ def markdown(res: dict) -> str:
         lines.append(f"Within {GOAL['circle_ratio']:g}x of every circle-only run in x and y: "
                      f"{'yes' if g['circle_within_2x'] else '**no**'}.")
     lines += ["", f"**Goal {'holds' if g['holds'] else 'does not hold'}.**"]
-    return "\n".join(lines) + "\n"
+    return report.document(lines)
 
 
 def main(argv=None) -> int:
@@ -310,8 +316,7 @@ def main(argv=None) -> int:
            "run": policies[0][0], "paths": runs[0]["paths"], "runs": runs, "circle_vs_circle_only": circle_ratios,
            "goal": goal(runs[0]["paths"], circle_ratios), "wall_s": time.perf_counter() - t_all}
     with cli.writing(PROG, "--out", out):
-        write_json(out / f"{args.name}.json", res)
-        files.write_text(out / f"{args.name}.md", markdown(res))
+        report.write(out / f"{args.name}.json", res, markdown)
     for run in runs:
         print(f"{run['run']} (trained on {run['trained_on']})")
         print("\n".join(table(run["paths"])))
