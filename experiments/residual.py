@@ -44,10 +44,10 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from baselines import FAMILIES, run_cells, score, uniform  # noqa: E402
-from common import command_line, pool, write_json  # noqa: E402
+from common import command_line, pool  # noqa: E402
 from paper_table1 import parse_seeds, train_seeds  # noqa: E402
 
-from auvjax import cli, files, sharding  # noqa: E402
+from auvjax import cli, report, sharding  # noqa: E402
 from auvjax.closed_loop import SimConfig  # noqa: E402
 from auvjax.config import apply_updates, field_paths  # noqa: E402
 from auvjax.evaluation import eval_sim, learned_rollout  # noqa: E402
@@ -333,25 +333,25 @@ def _three(block, spec: str) -> str:
 
 def table(scen: dict) -> list[str]:
     """One scenario's rows."""
-    lines = ["| row | ablation | chosen | tracked / heading_lost / diverged | median MSE x / y / psi | control rate "
-             "x / y / psi | paired median ratio to its base x / y / psi |", "|---|---|---|---|---|---|---|"]
-    for r in scen["rows"]:
-        lines.append(f"| {r['controller']}{' (reference)' if r['reference'] else ''} | {r['ablation'] or '-'} | "
-                     f"{'**yes**' if r['chosen'] else '-'} | " + " / ".join(str(r["outcomes"][o]) for o in OUTCOMES)
-                     + f" | {_three(r['mse_median'], '.3g')} | {_three(r['control_rate'], '.4g')} | "
-                     f"{_three(r['paired_ratio_to_base'], '.3g')} |")
-    return lines
+    return report.table(
+        ["row", "ablation", "chosen", "tracked / heading_lost / diverged", "median MSE x / y / psi",
+         "control rate x / y / psi", "paired median ratio to its base x / y / psi"],
+        ([r["controller"] + (" (reference)" if r["reference"] else ""), r["ablation"] or "-",
+          "**yes**" if r["chosen"] else "-", " / ".join(str(r["outcomes"][o]) for o in OUTCOMES),
+          _three(r["mse_median"], ".3g"), _three(r["control_rate"], ".4g"), _three(r["paired_ratio_to_base"], ".3g")]
+         for r in scen["rows"]))
 
 
 def markdown(res: dict) -> str:
     """The report."""
-    lines = ["# Residual TD3 sized to its base", "", f"Command: `{res['command']}`  ",
-             f"Wall time {res['wall_s']:.0f} s, JAX backend `{res['backend']}`. Seeds {res['seeds']} (fresh), "
-             f"{res['eval_rollouts']} test rollouts per seed and row, the same scenarios for every row. Tuning, "
-             "sizing and the choice of each base's residual used validation streams only; the test streams are only "
-             "reported. MSE in m² (x, y) and rad² (psi), medians over non-diverged rollouts pooled over seeds; "
-             "control rate mean |dtau|/T in N/s, N/s, N m/s; a residual's ratio is the median of its per-scenario "
-             "MSE ratios to its own base, paired.", ""]
+    lines = report.header(
+        "Residual TD3 sized to its base", res["command"],
+        f"Wall time {res['wall_s']:.0f} s, JAX backend `{res['backend']}`. Seeds {res['seeds']} (fresh), "
+        f"{res['eval_rollouts']} test rollouts per seed and row, the same scenarios for every row. Tuning, sizing and "
+        "the choice of each base's residual used validation streams only; the test streams are only reported. MSE "
+        "in m² (x, y) and rad² (psi), medians over non-diverged rollouts pooled over seeds; control rate mean "
+        "|dtau|/T in N/s, N/s, N m/s; a residual's ratio is the median of its per-scenario MSE ratios to its own "
+        "base, paired.", prov=res.get(report.KEY))
     for name, scen in res["scenarios"].items():
         lines += [f"## Scenario `{name}`", "", f"Overrides of the paper preset: `{scen['overrides'] or 'none'}`.", ""]
         lines += table(scen)
@@ -367,7 +367,7 @@ def markdown(res: dict) -> str:
                          f"every axis: **{'yes' if g['ratio_at_most_1'] else 'no'}**.")
         lines.append("")
     lines += ["Figure: `residual_pareto.png` (median MSE against control rate, per axis and scenario)."]
-    return "\n".join(lines) + "\n"
+    return report.document(lines)
 
 
 def main(argv=None) -> int:
@@ -381,8 +381,7 @@ def main(argv=None) -> int:
            "eval_rollouts": args.eval_rollouts, "streams": {"select": "validation", "report": "test"},
            "scenarios": scenarios, "wall_s": time.perf_counter() - t0}
     with cli.writing(PROG, "--out", out):
-        write_json(out / "residual.json", res)
-        files.write_text(out / "residual.md", markdown(res))
+        report.write(out / "residual.json", res, markdown)
         pareto_plot(res, out / "residual_pareto.png")
     for name, scen in scenarios.items():
         print(f"## {name}\n" + "\n".join(table(scen)))

@@ -463,6 +463,16 @@ MUT = [
      'f":(exclude){RESULTS}"',
      "the results folder excluded relative to the package's folder (a rewritten committed result makes the code dirty)",
      'tests/test_provenance.py::test_commit_is_the_repositorys_head_and_a_changed_file_makes_it_dirty'),
+    ('experiments/residual.py',
+     '    ok = [k for k, v in validation.items() if within_bounds(v)]',
+     '    ok = list(validation)',
+     "the study's choice ignoring the control-rate and outcome bounds",
+     'tests/test_residual.py::test_study_choice_is_the_best_ratio_within_the_bounds'),
+    ('experiments/residual.py',
+     'rate = all(cmp["row"]["control_rate"][a] <= RATE_BOUND * cmp["base"]["control_rate"][a] for a in AXES)',
+     'rate = any(cmp["row"]["control_rate"][a] <= RATE_BOUND * cmp["base"]["control_rate"][a] for a in AXES)',
+     "the rate bound on any axis instead of every axis",
+     'tests/test_residual.py::test_study_choice_is_the_best_ratio_within_the_bounds'),
 ]
 
 

@@ -71,3 +71,49 @@ def test_observation_ends_with_the_thrust_estimate():
     np.testing.assert_allclose(obs[-3:], tau_hat / jnp.asarray([100.0, 200.0, 10.0]), rtol=1e-6)
     paper = env.replace(observation="paper")
     assert envlib.obs_dim(paper) == 11
+
+
+def _study():
+    """experiments/residual.py as a module."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import residual
+
+    return residual
+
+
+def test_study_designs_follow_the_scenario():
+    """dob always; dob+lead only where the thrusters lag, at their time constant; +kf only with noisy sensors (a lead
+    on a lag-free plant, or a filter with nothing to filter, is not the engineer's design)."""
+    study = _study()
+    from auvjax.scenarios import with_scenario
+
+    paper = study.designs(preset_config("paper").env.sim)
+    assert list(paper) == ["dob"]
+    realistic = study.designs(with_scenario(preset_config("paper"), "realistic").env.sim)
+    assert list(realistic) == ["dob", "dob+lead", "dob+kf", "dob+lead+kf"]
+    lead_sim, lead_grid = realistic["dob+lead"]
+    assert lead_sim.controller.actuator == "lead" and lead_sim.controller.lag_hat == (0.2,) * 3
+    assert {c["lead_filter"] for c in lead_grid} == set(study.LEAD_FILTERS)
+    assert realistic["dob+lead+kf"][0].nav.navigation == "kalman" and realistic["dob"][0].nav.navigation == "none"
+
+
+def _cmp(ratio, rate=1.0, lost=0):
+    """A validation comparison with the given paired ratio (all axes), yaw rate over the base's (the others equal)
+    and lost rollouts."""
+    block = lambda r: {a: r for a in ("x", "y", "psi")}
+    outcomes = lambda n: {"tracked": 10 - n, "heading_lost": n, "diverged": 0}
+    return {"ratio": block(ratio), "base": {"control_rate": block(100.0), "outcomes": outcomes(0)},
+            "row": {"control_rate": {"x": 100.0, "y": 100.0, "psi": 100.0 * rate}, "outcomes": outcomes(lost)}}
+
+
+def test_study_choice_is_the_best_ratio_within_the_bounds():
+    """The chosen setup is the lowest paired ratio among those within 1.2x the base's rate and no more lost
+    rollouts; a better ratio bought with 1.3x the rate, or with a lost rollout, is passed over; with none within
+    the bounds the lowest ratio is chosen and flagged (the bound holds on every axis: yaw alone can break it)."""
+    study = _study()
+    val = {"a": _cmp(0.5), "b": _cmp(0.2, rate=1.3), "c": _cmp(0.1, lost=1), "d": _cmp(0.6, rate=1.2)}
+    assert study.choose(val) == ("a", True)
+    assert study.choose({"b": val["b"], "c": val["c"]}) == ("c", False)
