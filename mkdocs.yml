@@ -48,7 +48,7 @@ nav:
   - Sweeps and scaling out: sweeps.md
   - Performance: performance.md
   - Notebooks: notebooks.md
-  # ecosystem.md (Gymnasium, ONNX, TensorBoard) is added here at merge time
+  - Navigation filter: navigation.md
   - Studies:
       - studies/index.md
       - The heading bifurcation: studies/heading_bifurcation.md
@@ -63,6 +63,6 @@ nav:
       - Against sbx: studies/peers.md
       - Kill and resume: studies/kill_resume.md
       - Bad inputs: studies/bad_inputs.md
-      # studies/residual.md (a new study) is added here at merge time
+          - Residual sized to its base: studies/residual.md
   - Decisions: decisions.md
   - API reference: api.md

@@ -316,6 +316,7 @@ def pareto_plot(res: dict, path: Path) -> None:
                 ax.annotate(label, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
             ax.set_xscale("log")
             ax.set_yscale("log")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # a narrow decade's labels overlap
             ax.set_xlabel(f"control rate {a} [{'N m' if a == 'psi' else 'N'}/s]")
             ax.set_ylabel(f"median MSE {a} [{'rad' if a == 'psi' else 'm'}²]")
             ax.set_title(f"{scen}: {a}")
