@@ -31,7 +31,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-from bench_peers import VARIANT, output_paths, pair_key, rate_over_oracle  # noqa: E402
+from bench_peers import VARIANT, output_paths, pair_key  # noqa: E402
+from peers.report import rate_over_oracle  # noqa: E402
 from smoothness import GOAL_RATE, GOAL_SATURATION  # noqa: E402
 
 from auvjax import cli, files  # noqa: E402

@@ -303,7 +303,7 @@ MUT = [
      'elif False:',
      'pooling keeping the first of two different results for one seed',
      'tests/test_pool_peers.py::test_refuses_a_seed_that_differs_between_reports'),
-    ('experiments/bench_peers.py',
+    ('experiments/peers/report.py',
      'return {a: rate[a] / floor[a] if floor[a] else None for a in AXES}',
      'return {a: rate[a] for a in AXES}',
      "the peer reports' control rate not divided by the oracle's",
@@ -313,11 +313,11 @@ MUT = [
      'within = any(over[a] is not None',
      "pooling's bounds met on any axis for every axis",
      'tests/test_pool_peers.py::test_control_effort_row_checks_every_axis_against_the_oracle'),
-    ('experiments/bench_peers.py',
-     'if self.common_clock and (self.counts["vector_steps"] + 1) % self.env_cfg.episode_steps == 0:',
-     'if self.common_clock and self.counts["vector_steps"] % self.env_cfg.episode_steps == 0:',
-     "the peer adapter's common episode boundary one vector step early",
-     'tests/test_bench_peers.py::test_vec_core_common_clock_truncates_every_environment_at_the_boundary'),
+    ('auvjax/gym.py',
+     'clock_end = self.common_clock and (self.steps + 1) % self.env_cfg.episode_steps == 0',
+     'clock_end = self.common_clock and self.steps % self.env_cfg.episode_steps == 0',
+     "the vector env's common episode boundary one vector step early",
+     'tests/test_gym.py::test_common_clock_truncates_every_environment_at_the_boundary'),
 ]
 
 

@@ -1,4 +1,4 @@
-"""experiments/bench_peers.py without training: the hyperparameter mapping, the adapter's logic, the pairing of the
+"""experiments/bench_peers.py without training: the hyperparameter mapping, the pairing of the
 two libraries, the time-to-quality merge and the one-line errors. None of it needs sbx; the two tests that do are
 skipped without the `peers` extra. Each test names the one-line mistake it is there to catch."""
 import importlib.util
@@ -25,6 +25,7 @@ def _load():
 
 
 bp = _load()
+setups = sys.modules["peers.setups"]  # the setups and their differences, imported by bench_peers
 
 
 def test_hyperparameters_follow_the_preset(monkeypatch):
@@ -62,8 +63,8 @@ def test_budget_and_grad_clip_defaults():
     assert "episode_clock" not in bp.sbx_hyperparameters(preset)
     assert bp.sbx_hyperparameters(preset, common_clock=True)["episode_clock"] == "common"
     sbx_side = lambda clock: {t: b for t, _, b in bp.differences(preset, clock)}["episode resets"]
-    assert sbx_side(False) == dict((t, b) for t, _, b in bp.DIFFERENCES)["episode resets"]
-    assert sbx_side(True) == bp.COMMON_CLOCK
+    assert sbx_side(False) == dict((t, b) for t, _, b in setups.DIFFERENCES)["episode resets"]
+    assert sbx_side(True) == setups.COMMON_CLOCK
 
 
 def test_differences_follow_the_config():
@@ -71,97 +72,23 @@ def test_differences_follow_the_config():
     # CAPS, with the targets moved every step or with sbx's halved critic loss, would still be reported as it is by
     # default)
     cfg = bp.bench_config()
-    assert [t for t, _, _ in bp.differences(cfg)] == [t for t, _, _ in bp.DIFFERENCES]
+    assert [t for t, _, _ in bp.differences(cfg)] == [t for t, _, _ in setups.DIFFERENCES]
     plain = cfg.replace(td3=cfg.td3.replace(max_grad_norm=0.0, caps_temporal=0.0, caps_spatial=0.0))
     rows = {t: a for t, a, _ in bp.differences(plain)}
     assert rows["gradient clip"].startswith("none") and rows["CAPS smoothness terms"].startswith("off")
     assert {t: a for t, a, _ in bp.differences(cfg)}["gradient clip"] == dict(
-        (t, a) for t, a, _ in bp.DIFFERENCES)["gradient clip"]
+        (t, a) for t, a, _ in setups.DIFFERENCES)["gradient clip"]
     sbx_like = cfg.replace(warmup_action="uniform", reset_diverged=True, td3=cfg.td3.replace(actor_init="default"))
     rows = {t: a for t, a, _ in bp.differences(sbx_like)}
     assert "uniform" in rows["warm-up"] and "flax default" in rows["actor output layer"]
     assert "reset at once" in rows["episode resets"]
-    assert {t: a for t, a, _ in bp.differences(cfg)}["warm-up"] == dict((t, a) for t, a, _ in bp.DIFFERENCES)["warm-up"]
+    assert {t: a for t, a, _ in bp.differences(cfg)}["warm-up"] == dict((t, a) for t, a, _ in setups.DIFFERENCES)["warm-up"]
     targets = {m: {t: a for t, a, _ in bp.differences(cfg.replace(td3=cfg.td3.replace(target_update=m)))}[
         "target networks"] for m in ("delayed", "critic-every-step", "every-step")}
     assert len(set(targets.values())) == 3 and "(target_update every-step)" in targets["every-step"]
     losses = {m: {t: a for t, a, _ in bp.differences(cfg.replace(td3=cfg.td3.replace(critic_loss=m)))}[
         "critic loss"] for m in ("sum", "half")}
-    assert losses["sum"] == dict((t, a) for t, a, _ in bp.DIFFERENCES)["critic loss"] and "0.5 x" in losses["half"]
-
-
-def test_step_infos_marks_only_time_limits_as_truncations():
-    # catches TimeLimit.truncated = truncated (a divergence at the time limit would then bootstrap) and
-    # done = truncated or done = terminated alone
-    terminated = np.array([True, False, True, False])
-    truncated = np.array([False, True, True, False])
-    obs = np.arange(8.0).reshape(4, 2)
-    dones, infos = bp.step_infos(terminated, truncated, obs)
-    assert dones.tolist() == [True, True, True, False]
-    assert [i.get("TimeLimit.truncated") for i in infos] == [False, True, False, None]
-    assert np.array_equal(infos[2]["terminal_observation"], obs[2]) and infos[3] == {}
-
-
-def test_sanitize_keeps_non_finite_values_out_of_the_buffer():
-    # catches a non-finite reward passed through, and the mask of changed transitions inverted
-    obs = np.array([[np.nan, np.inf, 1.0], [1.0, 2.0, 3.0], [-np.inf, 0.0, 0.0]], np.float32)
-    reward = np.array([np.nan, -1.0, -3.0], np.float32)
-    out, r, bad = (np.asarray(x) for x in bp.sanitize(obs, reward, 100.0))
-    assert np.isfinite(out).all() and out[0].tolist() == [0.0, bp.OBS_LIMIT, 1.0] and out[2, 0] == -bp.OBS_LIMIT
-    assert r.tolist() == [-200.0, -1.0, -3.0] and bad.tolist() == [True, False, True]
-
-
-def _tiny_env(**sim):
-    env = preset_config("tiny").env
-    return env.replace(sim=env.sim.replace(**sim))
-
-
-def test_vec_core_resets_at_the_time_limit_and_keeps_the_terminal_observation():
-    # catches a terminal_observation taken after the reset (it would equal the new episode's first observation)
-    # and a finished environment that is not reset (its step counter k would not be back at 0)
-    env = _tiny_env(horizon=0.3)  # 3 steps
-    core = bp.VecCore(env, 3, stream_key(0, "train"))
-    first = core.reset()
-    assert first.shape == (3, core.obs_dim) and first.dtype == np.float32
-    for _ in range(2):
-        obs, reward, dones, infos = core.step(np.zeros((3, 3), np.float32))
-        assert not dones.any() and infos == [{}, {}, {}]
-    obs, reward, dones, infos = core.step(np.zeros((3, 3), np.float32))
-    assert dones.all() and all(i["TimeLimit.truncated"] for i in infos)
-    assert all(not np.array_equal(i["terminal_observation"], o) for i, o in zip(infos, obs))
-    assert np.asarray(core.state.k).tolist() == [0, 0, 0]
-    assert core.counts == {"vector_steps": 3, "terminated": 0, "truncated": 3, "sanitized_transitions": 0}
-
-
-def test_vec_core_resets_a_diverged_environment_at_once():
-    # catches done = truncated only (a diverged environment would stay frozen until the time limit, as auvjax's
-    # trainer does, instead of SB3's immediate reset)
-    env = _tiny_env(horizon=0.3, err_max=1e-6)  # every start offset is beyond the bound: diverged at step 1
-    core = bp.VecCore(env, 3, stream_key(0, "train"))  # the programs of the test above (err_max is traced)
-    core.reset()
-    obs, reward, dones, infos = core.step(np.zeros((3, 3), np.float32))
-    assert dones.all() and not any(i["TimeLimit.truncated"] for i in infos)
-    assert np.asarray(core.state.k).tolist() == [0, 0, 0] and not np.asarray(core.state.loop.diverged).any()
-    assert (reward <= -env.diverge_penalty).all() and core.counts["terminated"] == 3
-
-
-def test_vec_core_common_clock_truncates_every_environment_at_the_boundary():
-    # catches --sbx-common-clock ignored (an environment reset mid-episode would run to its own time limit), the
-    # boundary off by one vector step, and every environment truncated at every step
-    env = _tiny_env(horizon=0.3)  # 3 steps: the common boundary is after vector step 3
-    cores = {clock: bp.VecCore(env, 3, stream_key(0, "train"), common_clock=clock) for clock in (False, True)}
-    dones = {}
-    for clock, core in cores.items():
-        core.reset()
-        obs, _, done, _ = core.step(np.zeros((3, 3), np.float32))
-        assert not done.any()
-        core._key, _, core.state = bp.vec_fresh(env, core._key, core.state, obs, np.array([True, False, False]))
-        assert np.asarray(core.state.k).tolist() == [0, 1, 1]  # environment 0 restarted, as after a divergence
-        assert not core.step(np.zeros((3, 3), np.float32))[2].any()
-        _, _, dones[clock], infos = core.step(np.zeros((3, 3), np.float32))
-        assert all(i["TimeLimit.truncated"] for i, d in zip(infos, dones[clock]) if d)
-    assert dones[False].tolist() == [False, True, True] and dones[True].tolist() == [True, True, True]
-    assert np.asarray(cores[True].state.k).tolist() == [0, 0, 0]
+    assert losses["sum"] == dict((t, a) for t, a, _ in setups.DIFFERENCES)["critic loss"] and "0.5 x" in losses["half"]
 
 
 def _fake_run(mse, diverged):
@@ -329,9 +256,9 @@ def test_unusable_outputs_exit_2_before_any_work(tmp_path, capsys, no_work):
 
 
 def test_differences_are_in_the_docstring():
-    # catches a difference added to the output (DIFFERENCES) but not documented in the script's docstring
-    doc = " ".join(bp.__doc__.split()).lower()
-    for topic, _, _ in bp.DIFFERENCES:
+    # catches a difference added to the output (DIFFERENCES) but not documented in the setups' docstring
+    doc = " ".join(setups.__doc__.split()).lower()
+    for topic, _, _ in setups.DIFFERENCES:
         assert f"- {topic.lower()}" in doc, topic
 
 
@@ -340,20 +267,6 @@ def peers():
     """The `peers` extra's packages, imported once (torch alone takes seconds); the tests using it are skipped
     without them (the project's own venv)."""
     return pytest.importorskip("stable_baselines3"), pytest.importorskip("sbx")
-
-
-def test_sb3_vec_env_wraps_the_core(peers):
-    # catches an adapter SB3 cannot use: wrong spaces, a step that does not go through step_async/step_wait
-    from stable_baselines3.common.vec_env import VecEnv
-
-    core = bp.VecCore(_tiny_env(horizon=0.3), 3, stream_key(0, "train"))
-    venv = bp.sb3_vec_env(core)
-    assert isinstance(venv, VecEnv) and venv.num_envs == 3
-    assert venv.observation_space.shape == (core.obs_dim,) and venv.action_space.shape == (3,)
-    assert venv.reset().shape == (3, core.obs_dim) and venv.get_attr("render_mode") == [None] * 3
-    obs, reward, dones, infos = venv.step(np.zeros((3, 3), np.float32))
-    assert obs.shape == (3, core.obs_dim) and reward.shape == (3,) and len(infos) == 3
-    assert venv.env_is_wrapped(object) == [False] * 3
 
 
 def test_sbx_takes_the_mapped_hyperparameters(peers):
