@@ -1,0 +1,96 @@
+"""Throughput of `auvjax.gym.AuvVectorEnv` against the raw jitted env: `python -m auvjax.gym_bench [--num-envs 64]
+[--steps 400] [--preset paper]`.
+
+Three ways to step the same `num_envs` environments with zero actions, each after a warm-up call (compilation
+excluded), in vector steps per second: `scan` (auvjax.env.step vmapped and scanned: the whole run is one device
+call, as the trainer steps), `jit` (the vmapped step jitted, called once per vector step from Python, arrays kept
+on the device) and `gym` (`AuvVectorEnv.step`: NumPy actions in, NumPy observations, rewards and infos out, with
+same-step autoreset). Prints one line per way and, with --json, writes them there.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from auvjax import cli, files
+from auvjax import env as envlib
+
+
+def _rate(run, steps: int) -> float:
+    """Vector steps per second of `run()` (which takes `steps` vector steps), after one warm-up call."""
+    run()
+    t = time.perf_counter()
+    run()
+    return steps / (time.perf_counter() - t)
+
+
+def measure(env_cfg: envlib.EnvConfig, num_envs: int, steps: int) -> dict:
+    """{"scan", "jit", "gym": vector steps per second} for `steps` vector steps of `num_envs` environments."""
+    from auvjax.gym import AuvVectorEnv
+
+    v_reset = jax.jit(jax.vmap(envlib.reset, in_axes=(0, None)))
+    v_step = jax.vmap(envlib.step, in_axes=(0, 0, 0, None))
+    keys = jax.random.split(jax.random.key(0), num_envs)
+    _, state0 = v_reset(keys, env_cfg)
+    action = jnp.zeros((num_envs, 3), state0.meas.nu.dtype)
+
+    @jax.jit
+    def scanned(state):
+        def one(s, k):
+            return v_step(jax.random.split(k, num_envs), s, action, env_cfg)[1], None
+        return jax.lax.scan(one, state, jax.random.split(jax.random.key(1), steps))[0]
+
+    stepped = jax.jit(v_step)
+
+    def jit_loop():
+        state, key = state0, jax.random.key(1)
+        for _ in range(steps):
+            key, k = jax.random.split(key)
+            state = stepped(jax.random.split(k, num_envs), state, action, env_cfg)[1]
+        jax.block_until_ready(state)
+
+    venv = AuvVectorEnv(num_envs, config=env_cfg)
+    zeros = np.zeros((num_envs, 3), np.dtype(env_cfg.sim.dtype))
+
+    def gym_loop():
+        venv.reset(seed=0)
+        for _ in range(steps):
+            venv.step(zeros)
+
+    return {"scan": _rate(lambda: jax.block_until_ready(scanned(state0)), steps), "jit": _rate(jit_loop, steps),
+            "gym": _rate(gym_loop, steps)}
+
+
+def main(argv=None) -> int:
+    """CLI entry point."""
+    from auvjax.train import PRESETS, preset_config
+
+    p = cli.ArgumentParser(prog="python -m auvjax.gym_bench", description=__doc__.splitlines()[0])
+    p.add_argument("--num-envs", type=cli.bounded(int, 1, 1 << 16), default=64, help="environments [default: 64]")
+    p.add_argument("--steps", type=cli.bounded(int, 1, 10**6), default=400,
+                   help="vector steps per timed run (the horizon's time limit resets them in gym) [default: 400]")
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="whose environment [default: paper]")
+    p.add_argument("--json", default=None, metavar="PATH", help="also write the figures to this JSON file")
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        import auvjax.gym  # noqa: F401
+    except ImportError as err:
+        cli.fail(p.prog, f"needs the optional extra gym (pip install -e \".[gym]\"): {err}")
+    out = cli.output_file(p.prog, "--json", args.json) if args.json else None
+    rates = measure(preset_config(args.preset).env, args.num_envs, args.steps)
+    for name, rate in rates.items():
+        print(f"{name:5s} {rate:12.1f} vector steps/s  {rate * args.num_envs:12.0f} env steps/s  "
+              f"({rates['jit'] / rate:.2f}x the jitted step's time)")
+    if out is not None:
+        files.write_json(out, {"num_envs": args.num_envs, "steps": args.steps, "preset": args.preset,
+                               "vector_steps_per_s": rates, "backend": jax.default_backend()})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
