@@ -14,7 +14,7 @@ from pathlib import Path
 
 import jax
 
-from auvjax import checkpoint, cli, config, files
+from auvjax import checkpoint, cli, config, files, tensorboard
 from auvjax.evaluation import compare, traces
 from auvjax.metrics import AXES
 from auvjax.rollout import format_control, format_table
@@ -134,9 +134,12 @@ def parse(argv):
                         "checkpoints (smaller files; a resumed run then restarts from an empty buffer and is not "
                         "bit-exact)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--tensorboard", default=None, metavar="DIR", help="also write each chunk's metrics to "
+                        "TensorBoard logs in DIR (the optional extra tensorboard; metrics.jsonl stays the record)")
     cli.add_compile_cache_flag(parser)
     cli.add_config_flags(parser, base)
     args = parser.parse_args(argv)
+    tensorboard.check(parser.prog, "--tensorboard", args.tensorboard)
     if args.resume is not None:
         given = [k for k, v in vars(args).items() if k.startswith("cfg__") and v is not None]
         given = [cli.flag_name(given[0].split("__")[-1])] if given else []
@@ -192,8 +195,9 @@ def _truncate_log(path: Path, chunks_done: int) -> None:
 
 
 def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save_buffer: bool = True,
-        progress: bool = True) -> dict:
-    """Train (or continue) in `out`, evaluate L against LRL, write all outputs; returns the evaluation.
+        progress: bool = True, tb_dir: str | None = None) -> dict:
+    """Train (or continue) in `out`, evaluate L against LRL, write all outputs (each chunk's metrics also to
+    TensorBoard logs in `tb_dir`, when given); returns the evaluation.
 
     The folder is locked while the run uses it. Each chunk appends its metrics line, then writes the checkpoint
     (atomically); a resume drops log lines past the checkpoint, so the log always matches the state.
@@ -221,6 +225,7 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
         bar = Progress(cfg.num_chunks, done, progress)
         warned = False
         saver = checkpoint.BackgroundSaver()
+        board = tensorboard.Boards(tb_dir)
         try:
             with open(out / METRICS, "a") as log:
                 for i in range(done, cfg.num_chunks):
@@ -228,6 +233,7 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
                     metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
                     metrics.update(chunk=i, vector_steps=int(state.step), wall_s=time.perf_counter() - t_start)
                     files.append_jsonl(log, metrics)
+                    board.write(metrics)
                     saver.save(out, state, cfg, include_buffer=save_buffer, seed=seed)
                     if metrics["skipped_updates"] and not warned:
                         print(f"\nwarning: chunk {i} skipped {int(metrics['skipped_updates'])} TD3 updates with a "
@@ -237,6 +243,7 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
                     bar.update(metrics)
         finally:  # a write in flight ends before the folder is unlocked, even when the loop was interrupted
             saver.join()
+            board.close()
         saver.wait()
         train_s = time.perf_counter() - t_start
         result = compare(cfg.env, cfg.td3, state.agent.actor_params, stream_key(seed, "test"), cfg.eval_rollouts,
@@ -264,7 +271,7 @@ def main(argv=None) -> int:
     out, seed = args.out, args.seed
     try:
         result = run(cfg, out, seed, resume=args.resume is not None, save_buffer=not args.no_save_buffer,
-                     progress=not args.no_progress)
+                     progress=not args.no_progress, tb_dir=args.tensorboard)
     except files.FileFormatError as err:  # e.g. a checkpoint of another config
         cli.fail("python -m auvjax.train", f"argument --resume: {err}")
     except files.OutputError as err:  # e.g. the folder is locked by another run

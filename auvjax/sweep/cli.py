@@ -13,7 +13,7 @@ from pathlib import Path
 
 import jax
 
-from auvjax import cli, files
+from auvjax import cli, files, tensorboard
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
 from auvjax.sweep import devices, outputs
@@ -75,6 +75,9 @@ def build_parser(base) -> cli.ArgumentParser:
                         "multiple of K) [default: every device; a CPU split into one device per core]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip reduction.png")
+    p.add_argument("--tensorboard", default=None, metavar="DIR", help="also write each member's chunk metrics to "
+                   "TensorBoard logs in DIR/member-NNNN (the optional extra tensorboard; curves.jsonl stays the "
+                   "record)")
     p.add_argument("--dry-run", action="store_true", help="list the members and the memory estimate, train nothing")
     p.add_argument("--distributed", action="store_true",
                    help="several processes (hosts): call jax.distributed.initialize() first and shard the "
@@ -134,6 +137,7 @@ def main(argv=None) -> int:
     spec, members, _, args = parse(argv)
     if args.out is not None and not args.out.strip():
         cli.fail(PROG, "argument --out: expected a folder, got an empty string")
+    tensorboard.check(PROG, "--tensorboard", args.tensorboard)
     cli.use_compile_cache(args.compile_cache, PROG)
     mesh = devices.population_mesh(args)  # before any other JAX operation
     lead = jax.process_index() == 0
@@ -166,7 +170,7 @@ def main(argv=None) -> int:
             print(plan_line, file=sys.stderr)
         with cli.writing(PROG, "--out"):
             result = train_and_write(spec, members, mesh, out if lead else None, not args.no_progress,
-                                     not args.no_plot)
+                                     not args.no_plot, args.tensorboard)
     if lead:
         print(format_summary(result, members, spec.select))
         print(f"{len(members)} members in {result.seconds:.1f} s; wrote {out}/members.csv, members.json, "

@@ -10,7 +10,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from auvjax import files, sharding
+from auvjax import files, sharding, tensorboard
 from auvjax.evaluation import compare
 from auvjax.streams import stream_key
 from auvjax.sweep import outputs
@@ -57,9 +57,10 @@ def run_sweep(spec: SweepSpec, members: list[Member], out: Path | None = None, m
 
 
 def train_and_write(spec: SweepSpec, members: list[Member], mesh, out: Path | None = None, progress: bool = False,
-                    plot: bool = True) -> SweepResult:
+                    plot: bool = True, tb_dir: str | None = None) -> SweepResult:
     """Train and evaluate every member, program by program, rank, evaluate the winner on its test stream, and
-    write the outputs into the claimed folder `out` (None on processes other than 0: nothing written)."""
+    write the outputs into the claimed folder `out` (None on processes other than 0: nothing written); with
+    `tb_dir`, each member's chunks also go to TensorBoard logs in tb_dir/member-NNNN."""
     plan = programs(members, spec.members_per_program)
     sizes = plan_sizes(plan, mesh)
     progress = progress and jax.process_index() == 0
@@ -68,6 +69,7 @@ def train_and_write(spec: SweepSpec, members: list[Member], mesh, out: Path | No
     rows, evals, actors, where = [], [], {}, {}
     t_start = time.perf_counter()
     log = open(out / outputs.CURVES, "a") if out is not None else None
+    boards = tensorboard.Boards(tb_dir if out is not None else None)
     try:
         for pi, prog_members in enumerate(plan):
             group = prog_members[0].group
@@ -86,8 +88,10 @@ def train_and_write(spec: SweepSpec, members: list[Member], mesh, out: Path | No
                 if log is not None:
                     steps = (c + 1) * program.cfg.chunk_steps
                     for i, m in enumerate(prog_members):
-                        files.append_jsonl(log, {"member": m.index, "program": pi, "chunk": c, "vector_steps": steps,
-                                                 "wall_s": wall, **{k: float(v[i]) for k, v in metrics.items()}})
+                        row = {"member": m.index, "program": pi, "chunk": c, "vector_steps": steps, "wall_s": wall,
+                               **{k: float(v[i]) for k, v in metrics.items()}}
+                        files.append_jsonl(log, row)
+                        boards.write(row, f"member-{m.index:04d}")
                 summary = {k: float(np.mean(v)) for k, v in metrics.items()}
                 summary["diverged"] = float(np.sum(metrics["diverged"]))
                 bar.update(summary)
@@ -108,6 +112,7 @@ def train_and_write(spec: SweepSpec, members: list[Member], mesh, out: Path | No
     finally:
         if log is not None:
             log.close()
+        boards.close()
     seconds = time.perf_counter() - t_start
     best, ranked = select_best(rows)
     by_member = {r["member"]: r for r in rows}
