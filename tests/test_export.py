@@ -112,8 +112,9 @@ def test_observation_layout_names_each_entry(exported):
          "cos(psi_d)": np.cos(meas.eta_d[2]), "x": meas.eta[0], "y": meas.eta[1], "sin(psi)": s, "cos(psi)": c}
     q.update(zip(("u", "v", "r"), meas.nu))
     q.update(zip(("u - u_c", "v - v_c", "r - r_c"), meas.nu - meas.trk.nu_c))
-    for name, vec in (("e", meas.trk.e), ("z", meas.z), ("eta_d_dot", meas.eta_d_dot), ("eta_d_ddot", meas.eta_d_ddot),
-                      ("tau_nominal", meas.tau_nominal), ("tau_extra_prev", meas.tau_extra_prev), ("d_hat", meas.d_hat)):
+    vectors = {"e": meas.trk.e, "z": meas.z, "eta_d_dot": meas.eta_d_dot, "eta_d_ddot": meas.eta_d_ddot,
+               "tau_nominal": meas.tau_nominal, "tau_extra_prev": meas.tau_extra_prev, "d_hat": meas.d_hat}
+    for name, vec in vectors.items():
         if vec is not None:
             for a, plain, rotated in zip(("x", "y", "psi"), vec, body(vec)):
                 q[f"{name}_{a}"], q[f"{name}_{a} (body)"] = plain, rotated
