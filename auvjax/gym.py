@@ -26,8 +26,10 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from auvjax import env as envlib
-from auvjax.config import check_fields, field_paths
+from auvjax.config import apply_updates, check_fields, field_paths
+from auvjax.rollout import validate
 from auvjax.streams import stream_key
+from auvjax.train import PRESETS, preset_config
 
 ACT_DIM = 3
 OBS_LIMIT = 1e6  # what an infinite entry of an observation becomes (NaN becomes 0)
@@ -39,9 +41,6 @@ RENDER_MODES = ("rgb_array",)
 def env_config(preset: str = "paper", config: envlib.EnvConfig | None = None, **fields) -> envlib.EnvConfig:
     """The environment of a training preset (`auvjax.train.preset_config(preset).env`), or `config`, with
     environment fields (by name, e.g. horizon=5.0) set; ValueError naming the argument for anything invalid."""
-    from auvjax.rollout import validate
-    from auvjax.train import PRESETS, preset_config
-
     if config is None:
         if preset not in PRESETS:
             raise ValueError(f"auvjax.gym: preset must be one of {', '.join(sorted(PRESETS))}, got {preset!r}")
@@ -53,13 +52,11 @@ def env_config(preset: str = "paper", config: envlib.EnvConfig | None = None, **
         if name not in paths:
             raise ValueError(f"auvjax.gym: {name!r} is not an environment field (the environment flags of "
                              "python -m auvjax.train --help, with _ for -)")
-    from auvjax.config import apply_updates
-
     config = apply_updates(config, {paths[k]: v for k, v in fields.items()})
     try:
         check_fields(config, envlib.EnvConfig())
         validate(config.sim)
-    except Exception as err:  # noqa: BLE001 - ValueError and cli.UsageError, both one line naming the flag
+    except ValueError as err:  # check_fields and validate (a cli.UsageError): one line naming the flag
         raise ValueError(f"auvjax.gym: {err}") from None
     return config
 
@@ -304,7 +301,6 @@ class AuvEnv(_Seeded, gymnasium.Env):
         self._key = self._reset_key(seed, options)
         self._key, k = jax.random.split(self._key)
         obs, self.state = _reset(k, self.env_cfg)
-        obs = sanitize(obs, jnp.zeros((), obs.dtype), 0.0)[0]
         if self.render_mode is not None:
             self._drawing = _Drawing(1)
             self._drawing.record(self.state, [True])

@@ -52,8 +52,10 @@ def test_check_env_passes_on_the_single_env():
 
 def test_vector_transitions_equal_auvjax_env_bit_for_bit():
     # catches the vector step's keys split in another order (or not split per environment), the action cast to
-    # another dtype, and the reward or the observation taken from another environment than auvjax.env's
-    env_cfg = _tiny_env(horizon=0.5)  # 5 steps: four transitions before the time limit
+    # another dtype, and the reward or the observation taken from another environment than auvjax.env's. With
+    # sensor noise, so that each step draws from its key.
+    env_cfg = ag.env_config(config=_tiny_env(horizon=0.5), sensor_noise=True, eta_white=(0.05, 0.05, 0.01),
+                            nu_white=(0.01, 0.01, 0.002))  # 5 steps: four transitions before the time limit
     actions = np.random.default_rng(0).uniform(-1, 1, (4, N, 3)).astype(np.float32)
     raw, _ = _raw(env_cfg, 7, actions)
     venv = ag.AuvVectorEnv(N, config=env_cfg)

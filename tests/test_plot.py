@@ -40,3 +40,14 @@ def test_bad_runs_are_one_line_and_exit_2(make, says, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert exc.value.code == 2 and len(err.splitlines()) == 1 and "argument RUN" in err and says in err
     assert not (tmp_path / "c.png").exists()
+
+
+@pytest.mark.parametrize("module", ["auvjax.plot", "auvjax.export", "auvjax.gym_bench"])
+def test_help_prints_without_the_extras(module, capsys):
+    # catches a CLI whose module imports its optional extra at the top (--help would fail without it) or whose
+    # help text carries a bare '%'
+    import importlib
+
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module(module).main(["--help"])
+    assert exc.value.code == 0 and capsys.readouterr().out.startswith("usage:")
