@@ -248,10 +248,9 @@ class AuvVectorEnv(_Seeded, gymnasium.vector.VectorEnv):
             raise ValueError(f"auvjax.gym: actions must have shape ({self.num_envs}, {ACT_DIM}), got "
                              f"{np.shape(actions)}")
         clock_end = self.common_clock and (self.steps + 1) % self.env_cfg.episode_steps == 0
-        self._key, obs, self.state, *out = vector_step(self.env_cfg, self._key, self.state, jnp.asarray(action),
-                                                       jnp.asarray(clock_end))
-        final_obs, reward, terminated, truncated, bad, sq_err = (np.asarray(x) for x in jax.device_get(out))
-        obs = np.asarray(obs)
+        self._key, obs, self.state, *out = vector_step(self.env_cfg, self._key, self.state, action,
+                                                       np.bool_(clock_end))
+        obs, final_obs, reward, terminated, truncated, bad, sq_err = jax.device_get((obs, *out))  # one transfer
         self.steps += 1
         done = terminated | truncated
         infos: dict[str, Any] = {"sq_err": sq_err, "_sq_err": np.ones(self.num_envs, bool),

@@ -1,11 +1,12 @@
 """Throughput of `auvjax.gym.AuvVectorEnv` against the raw jitted env: `python -m auvjax.gym_bench [--num-envs 64]
-[--steps 400] [--preset paper]`.
+[--steps 2000] [--preset paper] [--json PATH]`.
 
-Three ways to step the same `num_envs` environments with zero actions, each after a warm-up call (compilation
-excluded), in vector steps per second: `scan` (auvjax.env.step vmapped and scanned: the whole run is one device
-call, as the trainer steps), `jit` (the vmapped step jitted, called once per vector step from Python, arrays kept
-on the device) and `gym` (`AuvVectorEnv.step`: NumPy actions in, NumPy observations, rewards and infos out, with
-same-step autoreset). Prints one line per way and, with --json, writes them there.
+Three ways to step the same `num_envs` environments with zero actions, in vector steps per second, each the best
+of five timed runs after a warm-up call (compilation excluded; on a shared machine the best is the least
+disturbed): `scan` (auvjax.env.step vmapped and scanned: the whole run one device call, as the trainer steps),
+`jit` (the vmapped step and its key split jitted as one program, called once per vector step from Python, arrays
+kept on the device) and `gym` (`AuvVectorEnv.step`: NumPy actions in, NumPy observations, rewards and infos out,
+with same-step autoreset). Prints one line per way and, with --json, writes them there.
 """
 from __future__ import annotations
 
@@ -21,12 +22,16 @@ from auvjax import cli, files
 from auvjax import env as envlib
 
 
-def _rate(run, steps: int) -> float:
-    """Vector steps per second of `run()` (which takes `steps` vector steps), after one warm-up call."""
+def _rate(run, steps: int, repeats: int = 5) -> float:
+    """Vector steps per second of `run()` (which takes `steps` vector steps): the best of `repeats` timed calls
+    after one warm-up call (on a shared machine the best is the least disturbed)."""
     run()
-    t = time.perf_counter()
-    run()
-    return steps / (time.perf_counter() - t)
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - t)
+    return steps / best
 
 
 def measure(env_cfg: envlib.EnvConfig, num_envs: int, steps: int) -> dict:
@@ -45,13 +50,15 @@ def measure(env_cfg: envlib.EnvConfig, num_envs: int, steps: int) -> dict:
             return v_step(jax.random.split(k, num_envs), s, action, env_cfg)[1], None
         return jax.lax.scan(one, state, jax.random.split(jax.random.key(1), steps))[0]
 
-    stepped = jax.jit(v_step)
+    @jax.jit
+    def stepped(key, state):
+        key, k = jax.random.split(key)
+        return key, v_step(jax.random.split(k, num_envs), state, action, env_cfg)[1]
 
     def jit_loop():
-        state, key = state0, jax.random.key(1)
+        key, state = jax.random.key(1), state0
         for _ in range(steps):
-            key, k = jax.random.split(key)
-            state = stepped(jax.random.split(k, num_envs), state, action, env_cfg)[1]
+            key, state = stepped(key, state)
         jax.block_until_ready(state)
 
     venv = AuvVectorEnv(num_envs, config=env_cfg)
@@ -72,8 +79,8 @@ def main(argv=None) -> int:
 
     p = cli.ArgumentParser(prog="python -m auvjax.gym_bench", description=__doc__.splitlines()[0])
     p.add_argument("--num-envs", type=cli.bounded(int, 1, 1 << 16), default=64, help="environments [default: 64]")
-    p.add_argument("--steps", type=cli.bounded(int, 1, 10**6), default=400,
-                   help="vector steps per timed run (the horizon's time limit resets them in gym) [default: 400]")
+    p.add_argument("--steps", type=cli.bounded(int, 1, 10**6), default=2000,
+                   help="vector steps per timed run (the horizon's time limit resets them in gym) [default: 2000]")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="whose environment [default: paper]")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the figures to this JSON file")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
