@@ -23,6 +23,8 @@ import numpy as np
 from auvjax import checkpoint, cli, files
 from auvjax import env as envlib
 from auvjax.config import config_to_dict
+from auvjax.td3 import policy_apply
+from auvjax.train import PRESETS, preset_config
 from auvjax.trainer import ACT_DIM, TrainConfig
 
 PROG = "python -m auvjax.export"
@@ -83,6 +85,8 @@ def actor_layers(cfg: TrainConfig, actor_params) -> list[tuple[np.ndarray, np.nd
         if kernel is None or kernel.shape != (n_in, n_out) or bias.shape != (n_out,):
             raise files.FileFormatError(f"the checkpoint's actor layer {name} is not {n_in} -> {n_out} as this "
                                         "config's observation and actor_hidden need")
+        if not (np.isfinite(kernel).all() and np.isfinite(bias).all()):
+            raise files.FileFormatError(f"the checkpoint's actor layer {name} holds non-finite values")
         layers.append((kernel, bias))
     return layers
 
@@ -115,8 +119,6 @@ def build_model(layers, action_scale, metadata: dict):
 
 def preset_of(cfg: TrainConfig) -> str | None:
     """The preset whose config `cfg` equals, or None (a run with flags changed)."""
-    from auvjax.train import PRESETS, preset_config
-
     return next((name for name in sorted(PRESETS) if preset_config(name) == cfg), None)
 
 
@@ -167,7 +169,6 @@ def load_run(directory: Path) -> tuple[TrainConfig, list, dict]:
 def check_against_jax(model, cfg: TrainConfig, layers, num: int = 64) -> float:
     """The largest |onnxruntime - JAX actor| over `num` random observations (N(0, 1)), in action units."""
     import onnxruntime
-    from auvjax.td3 import policy_apply
 
     params = {"params": {name: {"kernel": k, "bias": b} for name, (k, b) in zip(
         [f"hidden_{i}" for i in range(len(layers) - 1)] + ["out"], layers)}}

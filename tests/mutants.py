@@ -418,6 +418,11 @@ MUT = [
      '    if False:\n',
      'an empty metrics.jsonl plotted as an empty figure',
      'tests/test_plot.py::test_bad_runs_are_one_line_and_exit_2'),
+    ('auvjax/export.py',
+     'if not (np.isfinite(kernel).all() and np.isfinite(bias).all()):',
+     'if False:',
+     'a non-finite actor (a diverged training) exported',
+     'tests/test_export.py::test_broken_run_folders_are_one_line_and_exit_2'),
 ]
 
 

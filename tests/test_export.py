@@ -24,13 +24,14 @@ from auvjax.trainer import make_trainer  # noqa: E402
 SEED = 3
 
 
-def _run(tmp_path_factory, preset):
-    """A run folder of `preset` whose actor has the preset's shapes, with weights at unit gain."""
+def _run(tmp_path_factory, preset, gain=1.0):
+    """A run folder of `preset` whose actor has the preset's shapes, with weights at `gain` (unit by default)."""
     cfg = preset_config(preset)
     state = make_trainer(cfg).init(stream_key(SEED, "train"), cfg)
     rng = np.random.default_rng(1)
-    gain = lambda x: jnp.asarray(rng.normal(size=x.shape) / np.sqrt(x.shape[0] if x.ndim == 2 else 10), x.dtype)
-    state = state.replace(agent=state.agent.replace(actor_params=jax.tree.map(gain, state.agent.actor_params)))
+    redraw = lambda x: jnp.asarray(rng.normal(size=x.shape) * gain / np.sqrt(x.shape[0] if x.ndim == 2 else 10),
+                                   x.dtype)
+    state = state.replace(agent=state.agent.replace(actor_params=jax.tree.map(redraw, state.agent.actor_params)))
     out = tmp_path_factory.mktemp(preset)
     checkpoint.save(out, state, cfg, include_buffer=False, seed=SEED)
     return out, cfg
@@ -132,8 +133,8 @@ def _fails(argv, capsys):
 
 
 def test_broken_run_folders_are_one_line_and_exit_2(tmp_path_factory, tmp_path, capsys):
-    # catches a corrupt checkpoint or a config whose actor does not fit the checkpoint's exported anyway (a model
-    # of the wrong shapes, or a traceback), and a missing folder not named
+    # catches a corrupt checkpoint, a config whose actor does not fit the checkpoint, or a non-finite actor
+    # exported anyway (a model of the wrong shapes or of NaNs, or a traceback), and a missing folder not named
     import shutil
 
     run, cfg = _run(tmp_path_factory, "tiny")
@@ -153,4 +154,6 @@ def test_broken_run_folders_are_one_line_and_exit_2(tmp_path_factory, tmp_path, 
     (mismatched / checkpoint.CONFIG).write_text(json.dumps(config))
     err = _fails([str(mismatched), "--out", out], capsys)
     assert "argument RUN" in err and "-> 32" in err
+    diverged, _ = _run(tmp_path_factory, "tiny", gain=float("nan"))  # a run whose training went non-finite
+    assert "non-finite" in _fails([str(diverged), "--out", out], capsys)
     assert not (tmp_path / "p.onnx").exists()

@@ -201,3 +201,18 @@ def test_sb3_vec_env_wraps_the_vector_env():
     assert obs.shape == (N, envlib.obs_dim(env_cfg)) and reward.shape == (N,) and dones.all()
     assert all(i["TimeLimit.truncated"] for i in infos) and venv.env_is_wrapped(object) == [False] * N
     assert venv.counts == {"vector_steps": 3, "terminated": 0, "truncated": 3, "sanitized_transitions": 0}
+
+
+@pytest.mark.slow
+def test_gym_bench_writes_the_three_rates(tmp_path, capsys):
+    # catches a way of stepping left out of the figures (or written under another name) and --json ignored
+    import json
+
+    from auvjax import gym_bench
+
+    out = tmp_path / "bench.json"
+    assert gym_bench.main(["--num-envs", "2", "--steps", "3", "--preset", "tiny", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert set(data["vector_steps_per_s"]) == {"scan", "jit", "gym"} and data["num_envs"] == 2
+    assert all(rate > 0 for rate in data["vector_steps_per_s"].values())
+    assert capsys.readouterr().out.count("vector steps/s") == 3
