@@ -120,6 +120,18 @@ def test_common_clock_truncates_every_environment_at_the_boundary():
     assert dones[False].tolist() == [False, True, True] and dones[True].tolist() == [True, True, True]
 
 
+def test_vector_render_draws_one_frame_per_environment():
+    # catches render drawing only the first environment, and a trace that is not restarted with a new episode
+    venv = ag.AuvVectorEnv(2, config=_tiny_env(horizon=0.3), render_mode="rgb_array")
+    assert ag.AuvVectorEnv(2, config=_tiny_env(horizon=0.3)).render() is None
+    venv.reset(seed=0)
+    for _ in range(3):  # the third step ends the episode: the traces start again at the fresh pose
+        venv.step(np.zeros((2, 3), np.float32))
+    frames = venv.render()
+    assert len(frames) == 2 and all(f.ndim == 3 and f.dtype == np.uint8 for f in frames)
+    assert [len(t) for t in venv._drawing.eta] == [1, 1]
+
+
 def test_sanitize_keeps_non_finite_values_out_of_the_space():
     # catches a non-finite reward passed through, and the mask of changed transitions inverted
     obs = np.array([[np.nan, np.inf, 1.0], [1.0, 2.0, 3.0], [-np.inf, 0.0, 0.0]], np.float32)
