@@ -143,6 +143,15 @@ def vector_step(env_cfg: envlib.EnvConfig, key, state, action, clock_end):
     return key, obs, state, final_obs, reward, terminated, truncated, bad, info["sq_err"]
 
 
+@jax.jit
+def _host_step(env_cfg: envlib.EnvConfig, key, state, action, clock_end):
+    """`vector_step` with what goes to the host packed into one array (one transfer): (key, state, columns of obs,
+    final_obs, reward, terminated, truncated, sanitized, sq_err)."""
+    key, obs, state, final_obs, *rest, sq_err = vector_step(env_cfg, key, state, action, clock_end)
+    flat = [x.astype(obs.dtype)[:, None] for x in rest]
+    return key, state, jnp.concatenate([obs, final_obs, *flat, sq_err.astype(obs.dtype)], axis=1)
+
+
 def stored_transitions(obs, terminated, truncated, infos) -> tuple[np.ndarray, np.ndarray]:
     """(next_obs, terminal) a replay buffer stores for one vector step of `AuvVectorEnv`, as auvjax's trainer does:
     next_obs the true last observation where an episode ended (`infos["final_obs"]`), else the returned one;
@@ -248,9 +257,11 @@ class AuvVectorEnv(_Seeded, gymnasium.vector.VectorEnv):
             raise ValueError(f"auvjax.gym: actions must have shape ({self.num_envs}, {ACT_DIM}), got "
                              f"{np.shape(actions)}")
         clock_end = self.common_clock and (self.steps + 1) % self.env_cfg.episode_steps == 0
-        self._key, obs, self.state, *out = vector_step(self.env_cfg, self._key, self.state, action,
-                                                       np.bool_(clock_end))
-        obs, final_obs, reward, terminated, truncated, bad, sq_err = jax.device_get((obs, *out))  # one transfer
+        self._key, self.state, host = _host_step(self.env_cfg, self._key, self.state, action, np.bool_(clock_end))
+        d = self.single_observation_space.shape[0]
+        columns = np.split(np.asarray(host), np.cumsum([d, d, 1, 1, 1, 1]), axis=1)
+        obs, final_obs, reward, terminated, truncated, bad, sq_err = (np.ascontiguousarray(c) for c in columns)
+        reward, terminated, truncated, bad = reward[:, 0], *(x[:, 0] > 0.5 for x in (terminated, truncated, bad))
         self.steps += 1
         done = terminated | truncated
         infos: dict[str, Any] = {"sq_err": sq_err, "_sq_err": np.ones(self.num_envs, bool),
