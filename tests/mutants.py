@@ -423,6 +423,16 @@ MUT = [
      'if False:',
      'a non-finite actor (a diverged training) exported',
      'tests/test_export.py::test_broken_run_folders_are_one_line_and_exit_2'),
+    ('auvjax/gym.py',
+     'flat = [x.astype(obs.dtype)[:, None] for x in rest]',
+     'flat = [x.astype(obs.dtype)[:, None] for x in rest[::-1]]',
+     "the vector env's packed host columns in another order than they are split",
+     'tests/test_gym.py::test_vector_transitions_equal_auvjax_env_bit_for_bit'),
+    ('auvjax/gym.py',
+     '                     for i in range(self.num_envs))',
+     '                     for i in range(1))',
+     'the vector env rendering its first environment only',
+     'tests/test_gym.py::test_vector_render_draws_one_frame_per_environment'),
 ]
 
 
