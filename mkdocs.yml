@@ -49,6 +49,7 @@ nav:
   - Performance: performance.md
   - Notebooks: notebooks.md
   - Navigation filter: navigation.md
+  - Gymnasium, ONNX, TensorBoard: ecosystem.md
   - Studies:
       - studies/index.md
       - The heading bifurcation: studies/heading_bifurcation.md
@@ -63,6 +64,6 @@ nav:
       - Against sbx: studies/peers.md
       - Kill and resume: studies/kill_resume.md
       - Bad inputs: studies/bad_inputs.md
-          - Residual sized to its base: studies/residual.md
+      - Residual sized to its base: studies/residual.md
   - Decisions: decisions.md
   - API reference: api.md
