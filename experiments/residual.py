@@ -49,7 +49,7 @@ from paper_table1 import parse_seeds, train_seeds  # noqa: E402
 
 from auvjax import cli, report, sharding  # noqa: E402
 from auvjax.closed_loop import SimConfig  # noqa: E402
-from auvjax.config import apply_updates, field_paths  # noqa: E402
+from auvjax.config import apply_updates, config_fields, field_paths  # noqa: E402
 from auvjax.evaluation import eval_sim, learned_rollout  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
 from auvjax.outcomes import OUTCOMES  # noqa: E402
@@ -87,6 +87,9 @@ def parse(argv) -> argparse.Namespace:
                    help=f"comma list of scenarios out of {', '.join(SCENARIOS)} [paper,realistic]")
     p.add_argument("--budgets", default="2", help="comma list of budget multiples (integers 2 to 16) for the "
                    "chosen setup on dob, or 'none' [2]")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change a config field of every scenario (repeatable; a diagnostic, e.g. sensor_noise=false: "
+                   "the scenario without its sensor noise), parsed as its flag is")
     p.add_argument("--tiny", action="store_true", help="smoke-test size: the `tiny` preset, short horizons")
     p.add_argument("--out", default="experiments/results",
                    help="output folder, checked writable before any work [experiments/results]")
@@ -107,7 +110,28 @@ def parse(argv) -> argparse.Namespace:
     if any(not 2 <= b <= 16 for b in budgets) or len(set(budgets)) != len(budgets):
         p.error(f"argument --budgets: expected distinct integers 2 to 16 or 'none', got {args.budgets!r}")
     args.budgets = budgets
+    args.set = parse_sets(p, args.set)
     return args
+
+
+def parse_sets(p: argparse.ArgumentParser, items: list[str]) -> dict:
+    """{field: value} of the --set items, each value parsed and bounded as its flag is (one line and exit 2 else)."""
+    base = preset_config("paper")
+    fields = {f.name: (f, default) for _, f, default in config_fields(base)}
+    out = {}
+    for item in items:
+        name, _, text = item.partition("=")
+        if name not in fields or not text:
+            p.error(f"argument --set: expected FIELD=VALUE with a config field name, got {item!r}")
+        f, default = fields[name]
+        try:
+            out[name] = cli.value_parser(default, dict(f.metadata))(text)
+        except argparse.ArgumentTypeError as err:
+            p.error(f"argument --set: {name}: {err}")
+        choices = f.metadata.get("choices")
+        if choices and out[name] not in choices:
+            p.error(f"argument --set: {name}: must be one of {', '.join(choices)}, got {text!r}")
+    return out
 
 
 def scenario_config(name: str, tiny: bool) -> TrainConfig:
@@ -225,7 +249,7 @@ def row(controller: str, base, ablation, s: dict, ratio=None, chosen=False, refe
 
 def scenario_study(name: str, args) -> dict:
     """Tune, train, choose and evaluate every row of one scenario."""
-    cfg = scenario_config(name, args.tiny)
+    cfg = with_fields(scenario_config(name, args.tiny), args.set)
     cfg = cfg.replace(eval_rollouts=args.eval_rollouts)
     sim = eval_sim(cfg.env, cfg.eval_horizon)
     mesh = sharding.rollout_mesh(args.eval_rollouts, 1)
@@ -273,7 +297,7 @@ def scenario_study(name: str, args) -> dict:
                                        "q_weight": list(info["config"].env.q_weight),
                                        "episodes": info["config"].episodes}
         training[f"{b} chosen"] = {"ablation": chosen, "within_bounds": bounded}
-    return {"rows": rows, "tuning": tuning, "training": training, "overrides": SCENARIOS[name],
+    return {"rows": rows, "tuning": tuning, "training": training, "overrides": {**SCENARIOS[name], **args.set},
             "eval_horizon": cfg.eval_horizon, "goals": goals(rows, tuning["best"])}
 
 
