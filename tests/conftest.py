@@ -40,6 +40,12 @@ SLOW_FIRST = ("test_experiments.py", "test_notebooks.py", "test_path_suite.py", 
 
 
 def pytest_collection_modifyitems(config, items):
-    """Run the slowest modules first (a stable sort: the order within a module is kept)."""
+    """Leave the `benchmark` tests out unless the -m expression names them (so `-m "not slow"` does not bring them
+    in), and run the slowest modules first (a stable sort: the order within a module is kept)."""
+    if "benchmark" not in (config.option.markexpr or ""):
+        benchmarks = [item for item in items if item.get_closest_marker("benchmark")]
+        if benchmarks:
+            config.hook.pytest_deselected(items=benchmarks)
+            items[:] = [item for item in items if not item.get_closest_marker("benchmark")]
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))

@@ -3,8 +3,9 @@
     python tests/mutants.py [INDEX ...]
 
 Copies the repository (without .venv, runs, .git) to a temporary folder, applies one mutation at a time, runs
-the test that exists to catch it (with the copy first on PYTHONPATH) and prints CAUGHT or MISSED. Not collected by
-pytest (it runs one test per mutation); run it after changing a test or the code a mutation names.
+the test that exists to catch it (with the copy first on PYTHONPATH) and prints CAUGHT or MISSED. Each named test
+is of the quick tier (-m "not slow"), so the quick tests catch every mutation here. Not collected by pytest (it runs
+one test per mutation); run it after changing a test or the code a mutation names.
 """
 import os
 import shutil
@@ -35,7 +36,7 @@ MUT = [
      'jax.random.split(threefry.with_lowering(key, cfg.threefry), 3)',
      'jax.random.split(key, 3)',
      "the trainer's init never converting its key (the rolled loop stays in every chunk)",
-     'tests/test_threefry.py::test_trainer_chunk_same_bits_either_lowering'),
+     'tests/test_threefry.py::test_trainer_init_converts_its_key'),
     ('auvjax/threefry.py',
      'wrap_like(jnp.asarray(x), t) if is_key(t)',
      'jax.random.wrap_key_data(jnp.asarray(x)) if is_key(t)',
@@ -242,7 +243,7 @@ MUT = [
     ('auvjax/trainer.py',
      'jax.random.normal(k_warm, policy_action.shape,\n                                                                        policy_action.dtype)',
      'jax.random.normal(k_warm, policy_action.shape)',
-     'untyped warm-up noise', 'tests/test_resume.py::test_training_with_x64_enabled'),
+     'untyped warm-up noise', 'tests/test_resume.py::test_the_chunk_keeps_its_dtypes_with_x64_enabled'),
     ('auvjax/td3.py',
      'state.actor_opt_state, config, factor)\n        return (',
      'state.actor_opt_state, config)\n        return (',
@@ -334,10 +335,13 @@ def main(only: list[str]) -> int:
             raise SystemExit(f"mutation {i} ({name}): {old!r} is no longer in {path}; update MUT")
         (dst / path).write_text(text.replace(old, new))
         env = {**os.environ, "PYTHONPATH": str(dst)}
-        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test],
-                           cwd=dst, env=env, capture_output=True, text=True)
-        caught = r.returncode != 0
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-m", "not slow",
+                            test], cwd=dst, env=env, capture_output=True, text=True)
         shutil.rmtree(dst.parent, ignore_errors=True)
+        if r.returncode == 5:  # pytest collected nothing: the test is gone or marked slow
+            raise SystemExit(f"mutation {i} ({name}): {test} is not a test of the quick tier (-m 'not slow'); "
+                             "update MUT")
+        caught = r.returncode != 0
         results.append((name, caught))
         print(f"{'CAUGHT' if caught else 'MISSED'}  {name}  ({test})", flush=True)
     print(sum(c for _, c in results), "of", len(results), "caught")

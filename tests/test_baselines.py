@@ -9,6 +9,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from auvjax import closed_loop as cl
 from auvjax import observer
@@ -135,6 +136,7 @@ def test_metrics_use_the_true_error_under_a_position_bias():
     assert 0.5 * 0.09 < mse_x.mean() < 1.6 * 0.09  # E[b^2] = 0.3^2
 
 
+@pytest.mark.slow
 def test_realistic_preset_and_the_rollout_cli_accept_the_new_laws(tmp_path):
     """Mistakes caught: the realistic preset not switching sensor noise on, `dob` missing from --controller, the
     rollout CLI ignoring --scenario."""

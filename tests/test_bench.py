@@ -25,6 +25,7 @@ def _strict(text):
     return json.loads(text, parse_constant=bad)
 
 
+@pytest.mark.slow
 def test_sim_quick_writes_report(tmp_path):
     out = tmp_path / "sim.json"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -146,6 +147,7 @@ def ttq():
     return cfg, block, calls
 
 
+@pytest.mark.slow
 def test_stops_on_validation_and_reports_test(ttq):
     """The stop rule is given the validation stream's comparison and the reported numbers are the test stream's,
     at the stop chunk's parameters (catches: stopping on the test key, reporting the validation numbers, or
@@ -181,6 +183,7 @@ def test_stops_on_validation_and_reports_test(ttq):
     assert summary["median_reached_s"] is None  # two of three never reached: the median is not reached
 
 
+@pytest.mark.slow
 def test_ttq_json_names_and_strict(ttq, tmp_path):
     """The standalone JSON has the machine-read names, stops on validation, has >= 3 seeds and is strict JSON with
     any non-finite number written as null (catches renamed fields, a missing seed, NaN or Infinity tokens)."""

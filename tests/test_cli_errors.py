@@ -198,6 +198,7 @@ def test_experiments_refuse_devices_that_do_not_divide(tmp_path, monkeypatch, ca
         assert flag in _one_error_line(capsys, "--devices")
 
 
+@pytest.mark.slow
 def test_default_devices_are_the_largest_divisor_of_the_count(tmp_path):
     """By default the host's cores, reduced to the largest count that divides the rollouts; an explicit count that
     does not divide is refused (catches the old default of one device, min() or gcd() for the largest divisor,
@@ -313,6 +314,7 @@ def _compile_in_fresh_process(env_updates: dict, args: list[str], cwd: Path) -> 
                             stderr=subprocess.PIPE, text=True)
 
 
+@pytest.mark.slow
 def test_compile_cache_is_honoured(tmp_path):
     """A tiny jitted function compiled in a fresh process writes cache entries into the folder the flag or
     AUVJAX_COMPILE_CACHE names, and none anywhere with 'off', not even in JAX's own JAX_COMPILATION_CACHE_DIR

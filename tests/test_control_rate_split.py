@@ -59,6 +59,7 @@ def test_split_of_the_nominal_law(nominal_trace):
     assert control_rate_split.split(diverged, sim.dt, model)["n"] == res["n"] - 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("checkpoint", [None, b"not a checkpoint"], ids=["missing", "corrupt"])
 def test_a_bad_run_folder_is_one_line_and_exit_2(tmp_path, checkpoint):
     """Fails if a run folder without a checkpoint, or with a corrupt one, ends in a traceback instead of one line

@@ -20,6 +20,8 @@ from auvjax.rollout import draw_batch
 from auvjax.streams import stream_key
 from auvjax.train import preset_config
 
+pytestmark = pytest.mark.slow  # each study script end to end on tiny settings
+
 ROOT = Path(__file__).resolve().parents[1]
 AXES = ("x", "y", "psi")
 SEEDS = [100, 101]  # fresh seeds, as the script defaults to

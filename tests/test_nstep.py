@@ -143,6 +143,7 @@ class Interrupted(Exception):
     """Stands in for a kill between chunks."""
 
 
+@pytest.mark.slow
 def test_a_resume_mid_episode_restores_the_window(tiny_cfg, tmp_path, monkeypatch):
     """With 3-step returns and a chunk boundary inside an episode, a run killed after its first chunk and resumed
     ends byte-identical to one never interrupted. Catches a window left out of the checkpoint (restored empty)."""

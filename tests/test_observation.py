@@ -50,6 +50,7 @@ def _observations(observation: str, key, estimate: bool = False):
     return np.asarray(out[0]), np.asarray(out[1])
 
 
+@pytest.mark.slow
 def test_relative_observation_is_invariant_to_moving_the_mission():
     """Fails if an absolute position, heading or the mission time sneaks into the relative observation (e.g. the
     error in the earth frame instead of the body frame, or eta[:2] / pos_scale appended); the extended observation,
@@ -70,6 +71,7 @@ def test_relative_observation_is_invariant_to_moving_the_mission():
         assert np.abs(a[1:, -3:]).max() > 1e-2
 
 
+@pytest.mark.slow
 def test_a_vmapped_batch_mixes_families_and_trains():
     """Fails if every environment of the batch follows one family (a path drawn once for the whole batch) or the
     trainer cannot step a batch of mixed paths with the relative observation."""

@@ -15,6 +15,8 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 import path_suite  # noqa: E402
 
+pytestmark = pytest.mark.slow  # the path suite trained and flown end to end
+
 
 def _suite_ref(name: str) -> ReferenceConfig:
     return ReferenceConfig().replace(**path_suite.SUITE[name][0])

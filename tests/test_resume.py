@@ -23,6 +23,13 @@ def _cli(*args, cwd, env=None):
                           timeout=300, env=env)
 
 
+def _parse(*args, capsys):
+    """`python -m auvjax.train` up to its checks, in this process (where every refusal is made, before any work)."""
+    with pytest.raises(SystemExit) as stop:
+        train.parse(list(args))
+    return subprocess.CompletedProcess(args, stop.value.code, "", capsys.readouterr().err)
+
+
 def _one_line(done, *words):
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2, done.stderr
@@ -99,6 +106,7 @@ def test_kill_between_log_and_checkpoint_leaves_no_duplicate_line(tiny_cfg, unin
     _same_run(tmp_path, uninterrupted)
 
 
+@pytest.mark.slow
 def test_the_cli_resumes_a_finished_run_to_the_same_result(uninterrupted, tmp_path):
     """`--resume` through the command line (its checks on the abstract state included) on a finished run evaluates
     it again, identically. Catches a resume path that only works in-process."""
@@ -135,25 +143,26 @@ def _flip_byte(path, at):
         (d / checkpoint.CONFIG).read_text().replace('"gamma": 0.99', '"gamma": 5.0')), ["--gamma", "config.json"]),
     (lambda d: (d / checkpoint.RUN).write_text('{"seed": "x"}'), ["seed"]),
 ])
-def test_a_broken_run_folder_is_one_line_and_exit_2(uninterrupted, tmp_path, damage, words):
+def test_a_broken_run_folder_is_one_line_and_exit_2(uninterrupted, tmp_path, capsys, damage, words):
     """A corrupt, truncated, empty or foreign checkpoint or config, or a config with an out-of-range value, is one
     line and exit 2 before any training. Catches a checksum that is stored but never checked, and a resume that
     skips the validation a fresh run gets (gamma 5.0 trained with)."""
     d = _copy_run(uninterrupted, tmp_path / "run")
     damage(d)
-    _one_line(_cli("--resume", str(d), "--no-progress", cwd=tmp_path), "--resume", *words)
+    _one_line(_parse("--resume", str(d), "--no-progress", capsys=capsys), "--resume", *words)
 
 
-def test_a_checkpoint_of_another_config_is_refused(uninterrupted, tmp_path):
+def test_a_checkpoint_of_another_config_is_refused(uninterrupted, tmp_path, capsys):
     """A checkpoint whose shapes do not fit the config (here: other hidden widths) is one line, not a traceback
     or a silent restore into the wrong structure."""
     d = _copy_run(uninterrupted, tmp_path / "run")
     cfg = json.loads((d / checkpoint.CONFIG).read_text())
     cfg["td3"]["actor_hidden"] = [8, 8]
     (d / checkpoint.CONFIG).write_text(json.dumps(cfg))
-    _one_line(_cli("--resume", str(d), "--no-progress", cwd=tmp_path), "--resume", "does not match")
+    _one_line(_parse("--resume", str(d), "--no-progress", capsys=capsys), "--resume", "does not match")
 
 
+@pytest.mark.slow
 def test_an_existing_run_is_refused_and_a_locked_folder_too(uninterrupted, tmp_path):
     """--out on a finished run is refused unless --overwrite; a folder in use by another process is refused at once.
 
@@ -174,28 +183,45 @@ def test_an_existing_run_is_refused_and_a_locked_folder_too(uninterrupted, tmp_p
     (["--preset", "tiny", "--actor-hidden", ""], ["--actor-hidden"]),
     (["--preset", "tiny", "--critic-hidden", ","], ["--critic-hidden"]),
 ])
-def test_nonsense_is_refused(args, words, tmp_path):
+def test_nonsense_is_refused(args, words, tmp_path, capsys, monkeypatch):
     """Inputs that used to be accepted silently: empty paths, an evaluation of 0 steps, a linear actor."""
-    _one_line(_cli(*args, cwd=tmp_path), *words)
+    monkeypatch.chdir(tmp_path)
+    _one_line(_parse(*args, capsys=capsys), *words)
 
 
 @pytest.mark.parametrize("extra", [["--seed", "4"], ["--out", "elsewhere"], ["--gamma", "0.9"], ["--preset", "paper"]])
-def test_flags_given_with_resume_are_refused(uninterrupted, tmp_path, extra):
+def test_flags_given_with_resume_are_refused(uninterrupted, capsys, extra):
     """--seed, --out, --preset or a config flag given with --resume would be ignored: refuse them by name."""
-    _one_line(_cli("--resume", str(uninterrupted), *extra, cwd=tmp_path), "--resume", extra[0])
+    _one_line(_parse("--resume", str(uninterrupted), *extra, capsys=capsys), "--resume", extra[0])
 
 
 @pytest.mark.parametrize("where", ["file", "under-file", "read-only"])
-def test_unwritable_out_is_one_line_before_any_work(tmp_path, where):
+def test_unwritable_out_is_one_line_before_any_work(tmp_path, capsys, where):
     """An --out that is a file, lies under a file, or is read-only fails at once, naming --out."""
     if where == "read-only" and os.geteuid() == 0:
         pytest.skip("root ignores folder permissions")
     target = {"file": tmp_path / "f", "under-file": tmp_path / "f" / "run", "read-only": tmp_path / "ro" / "run"}
     (tmp_path / "f").write_text("x")
     (tmp_path / "ro").mkdir(mode=0o500)
-    _one_line(_cli("--preset", "tiny", "--out", str(target[where]), cwd=tmp_path), "--out")
+    _one_line(_parse("--preset", "tiny", "--out", str(target[where]), capsys=capsys), "--out")
 
 
+def test_the_chunk_keeps_its_dtypes_with_x64_enabled(tiny_cfg):
+    """With 64-bit types on, a float32 trainer's chunk traces: its scan carry keeps its dtypes (catches the warm-up
+    noise drawn untyped, float64 under x64, which the carry refuses)."""
+    import jax
+
+    from auvjax.streams import stream_key
+    from auvjax.trainer import make_trainer
+
+    with jax.enable_x64(True):
+        trainer = make_trainer(tiny_cfg)
+        state = jax.eval_shape(trainer.init, stream_key(3, "train"), tiny_cfg)
+        after, _ = jax.eval_shape(trainer.chunk, state, tiny_cfg)
+    assert after.obs.dtype == state.obs.dtype == np.dtype("float32")
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_training_with_x64_enabled(tmp_path, dtype):
     """JAX_ENABLE_X64=1 trains and evaluates with either simulation dtype: the scan carry keeps its dtypes (the

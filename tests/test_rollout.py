@@ -222,6 +222,7 @@ def test_cli_bad_flag_one_line_exit_2(flag, value, tmp_path, capsys):
     assert not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
 def test_cli_writes_metrics_and_plot(tmp_path):
     good = _cli(["--horizon", "2", "--num-rollouts", "4", "--out", "tmp"], tmp_path)
     # one bad flag through a real process too: nothing else (warnings, tracebacks) reaches stderr
@@ -252,6 +253,7 @@ def test_cli_writes_metrics_and_plot(tmp_path):
     assert metrics["config"]["plant"]["tau_max"] == ["inf", "inf", "inf"]
 
 
+@pytest.mark.slow
 def test_cli_split_over_two_devices_gives_the_same_results(tmp_path):
     # stochastic disturbances (per-rollout keys) and model error, on one device and split over two CPU devices
     common = ["--horizon", "3", "--steady-t0", "1", "--num-rollouts", "8", "--disturbance", "paper+noise+current",

@@ -50,9 +50,10 @@ def spec_file(tmp_path_factory):
     return path
 
 
-@pytest.fixture(scope="module", autouse=True)
+@pytest.fixture(scope="module")
 def sharded(spec_file, tmp_path_factory):
-    """The CLI on the host CPU split into 4 devices, started first so it compiles while the other tests run."""
+    """The CLI on the host CPU split into 4 devices, started by the first slow test so it compiles while the other
+    tests run."""
     out = tmp_path_factory.mktemp("sharded") / "sweep"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen([sys.executable, "-m", "auvjax.sweep", "--spec", str(spec_file), "--out", str(out),
@@ -162,6 +163,8 @@ def test_memory_estimate_and_refusal(tiny_cfg, capsys):
     assert exc.value.code == 2 and "--members-per-program 1 " in err, err
 
 
+@pytest.mark.slow
+@pytest.mark.usefixtures("sharded")
 def test_population_member_equals_member_trained_alone(unsharded, tiny_cfg):
     """Mistakes: member i trained with another member's config or seed (a wrong vmap axis), or evaluated on the
     train stream instead of its validation stream."""
@@ -202,6 +205,7 @@ def test_population_member_equals_member_trained_alone(unsharded, tiny_cfg):
             assert sum(r[f"{ctrl}_{o}"] for o in OUTCOMES) == r["eval_rollouts"] == m.cfg.eval_rollouts, (r, ctrl)
 
 
+@pytest.mark.slow
 def test_sharded_4_devices_equals_unsharded(sharded, unsharded):
     """Mistakes: --devices ignored (the run on 1 device), padding members leaking into the outputs, or the shards
     put in the wrong order (members swapped)."""
@@ -222,6 +226,7 @@ def test_sharded_4_devices_equals_unsharded(sharded, unsharded):
             np.testing.assert_allclose(x, y, rtol=TOL, atol=TOL)
 
 
+@pytest.mark.slow
 def test_cli_writes_outputs_and_loadable_best_config(sharded, unsharded):
     """Mistakes: best/ saved from another member than the best, a missing output, curves.jsonl with padding
     members, best/ written without the run.json that train --resume needs."""
@@ -279,6 +284,7 @@ def test_selection_scores_paired_medians_after_fewest_extra_divergences(tiny_cfg
     assert best["member"] == 2 and [s["setting"] for s in ranked] == [2, 1, 0]
 
 
+@pytest.mark.slow
 def test_reported_winner_numbers_come_from_the_test_stream(unsharded):
     """Mistake: the winner reported on the validation stream it was chosen on (the numbers would flatter it)."""
     spec, members, result, out = unsharded
@@ -315,6 +321,7 @@ def _strict(text: str):
     return json.loads(text, parse_constant=refuse)
 
 
+@pytest.mark.slow
 def test_every_json_output_is_strict(sharded):
     """Mistakes: a json.dumps without allow_nan=False (NaN steady metrics of the tiny preset, the spec's
     tau_max=inf would be written as NaN / Infinity), or a file written around auvjax.files."""
@@ -334,6 +341,7 @@ def test_every_json_output_is_strict(sharded):
     assert not list(out.glob(".*.tmp"))  # no temporary file of an atomic write left behind
 
 
+@pytest.mark.slow
 def test_settings_outputs_and_summary_show_the_confidence_intervals(sharded):
     """Mistakes: settings.csv/json computed over members instead of settings, a CI over seeds of the wrong
     setting, or the printed summary dropping the CI and the indistinguishable mark."""

@@ -118,6 +118,7 @@ def test_a_locked_sweep_folder_is_refused_even_with_overwrite(tmp_path, capsys):
     assert "in use by another process" in err
 
 
+@pytest.mark.slow
 def test_a_disk_that_fills_up_during_the_run_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
     """Mistake: an OSError of the final writes escaping as a traceback (or exit 2, which says 'bad input')."""
     real = files.write_bytes
@@ -136,6 +137,7 @@ def test_a_disk_that_fills_up_during_the_run_is_one_line_and_exit_1(tmp_path, ca
     assert not any("Traceback" in line for line in err)
 
 
+@pytest.mark.slow
 def test_distributed_without_or_with_an_unreachable_coordinator_is_one_line():
     """Mistakes: jax.distributed.initialize's ValueError escaping as a traceback, or an unreachable coordinator
     waited on until jax aborts the process from C++ (minutes, then a core dump)."""
@@ -151,6 +153,7 @@ def test_distributed_without_or_with_an_unreachable_coordinator_is_one_line():
     assert "Traceback" not in lost.stderr and "Check failure" not in lost.stderr
 
 
+@pytest.mark.slow
 def test_default_splits_the_host_cpu_into_one_device_per_core():
     """Mistake: the sweep left on JAX's single CPU device (half of a 2-core machine idle)."""
     done = _cli("--preset", "tiny", "--dry-run", "--seeds", "3", timeout=60)
@@ -159,6 +162,7 @@ def test_default_splits_the_host_cpu_into_one_device_per_core():
     assert len(done.stdout.splitlines()) == 3  # the member list
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_an_earlier_sweep_and_every_json_is_strict(tmp_path, capsys):
     """Mistakes: --overwrite leaving the earlier sweep's files (a stale reduction.png beside new numbers), or a
     swept tau_max=inf (the documented 'no saturation' default) written as Infinity into members.json,

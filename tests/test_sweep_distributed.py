@@ -14,9 +14,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from flax import serialization
 
 from tests.test_sweep import TOL, _close, _leaves
+
+pytestmark = pytest.mark.slow  # a sweep in two processes
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = ["--preset", "tiny", "--grid", "actor_lr=1e-3,5e-3", "--seeds", "3", "--no-progress", "--no-plot"]

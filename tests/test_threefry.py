@@ -114,11 +114,9 @@ print(json.dumps(all(np.array_equal(a, b) for a, b in zip(states["unrolled"], st
 """
 
 
-def test_trainer_chunk_same_bits_either_lowering(tiny_cfg):
+def test_trainer_init_converts_its_key(tiny_cfg):
     """The default's train key is the unrolled one (catches init never converting its key, which keeps the rolled
-    loop in every chunk), and at XLA's default flags (a fresh process without the suite's fast-compile flags, under
-    which the two fuse differently) the tiny trainer's state after a chunk has the same bits with either lowering;
-    paths and realistic keep the rolled loop (their committed runs regenerate)."""
+    loop in every chunk); paths and realistic keep the rolled loop (their committed runs regenerate)."""
     assert tiny_cfg.threefry == "unrolled"
     key = stream_key(5, "train")
     for lowering in threefry.LOWERINGS:
@@ -126,6 +124,12 @@ def test_trainer_chunk_same_bits_either_lowering(tiny_cfg):
         state = jax.eval_shape(make_trainer(cfg).init, key, cfg)
         assert state.key.dtype == threefry.with_lowering(key, lowering).dtype
     assert [preset_config(p).threefry for p in ("paper", "paths", "realistic")] == ["unrolled", "rolled", "rolled"]
+
+
+@pytest.mark.slow
+def test_trainer_chunk_same_bits_either_lowering():
+    """At XLA's default flags (a fresh process without the suite's fast-compile flags, under which the two fuse
+    differently) the tiny trainer's state after a chunk has the same bits with either lowering."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")
     done = subprocess.run([sys.executable, "-c", SAME_BITS], env=env, capture_output=True, text=True, timeout=600)

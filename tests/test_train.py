@@ -115,6 +115,7 @@ def _cli(*args, cwd):
                           timeout=300)
 
 
+@pytest.mark.slow
 def test_cli_end_to_end(tmp_path):
     out = tmp_path / "run"
     done = _cli("--preset", "tiny", "--out", str(out), "--no-progress", cwd=tmp_path)
@@ -157,11 +158,17 @@ def test_cli_end_to_end(tmp_path):
     (["--num-chunks", "7"], "--num-chunks"),
     (["--resume", "/nonexistent"], "--resume"),
 ])
-def test_cli_bad_flags_exit_2_with_one_line(args, flag, tmp_path):
-    done = _cli(*args, cwd=tmp_path)
-    assert done.returncode == 2
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and flag in lines[0], done.stderr
+def test_cli_bad_flags_exit_2_with_one_line(args, flag, tmp_path, capsys, monkeypatch):
+    """The CLI's checks (in this process: they all run before any work) name the flag on one line, exit 2."""
+    from auvjax.train import parse
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as stop:
+        parse(args)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and flag in lines[0], err
 
 
 def test_make_train_is_the_scanned_train(tiny_cfg, jitted):
