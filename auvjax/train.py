@@ -17,67 +17,15 @@ import jax
 from auvjax import checkpoint, cli, config, files
 from auvjax.evaluation import compare, traces
 from auvjax.metrics import AXES
+from auvjax.presets import DEFAULT_PRESET, PRESETS, preset_config  # noqa: F401 (re-exported)
 from auvjax.rollout import format_control, format_table
-from auvjax.scenarios import SCENARIOS
 from auvjax.streams import stream_key
 from auvjax.rollout import validate as validate_sim
 from auvjax.trainer import TrainConfig, compile_trainer, make_trainer
 from auvjax.trainer import validate as validate_train
 
-# Presets: field name -> value, applied on top of TrainConfig() (names are unique across the nested config).
-PRESETS: dict[str, dict] = {
-    # The paper's model, disturbance, gains, learning rates and reward; what it leaves open is chosen here and
-    # documented in the README. The observation adds the tracking errors to the paper's state: with the paper's
-    # literal state (preset paper-state) the compensator does not beat the nominal law within this budget.
-    # Global-norm gradient clipping at 1 keeps the paper's high actor learning rate from wrecking some seeds.
-    # CAPS smoothness terms (temporal and spatial, weight 0.1 each) in the actor loss, chosen on validation by
-    # experiments/smoothness.py (README), keep the compensator from chattering between its limits.
-    # TD3's published minibatch (256) and target rate (xi 0.005): the preset of the Table 1, smoothness and
-    # robustness studies, which use it, so their results stay regenerable.
-    "paper-td3": {"observation": "extended", "gamma": 0.95, "actor_hidden": (64, 64), "critic_hidden": (64, 64),
-                  "updates_per_step": 2, "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0,
-                  "caps_temporal": 0.1, "caps_spatial": 0.1},
-    # The same with the paper's literal state {x_d, y_d, psi_d, x, y, psi, u, v, r} as the observation.
-    "paper-state": {"gamma": 0.95, "actor_hidden": (64, 64), "critic_hidden": (64, 64), "updates_per_step": 2,
-                    "episodes": 100, "num_chunks": 20, "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1},
-    # One compensator for many paths: the paper preset with the relative observation (no absolute position, heading
-    # or time) and a path drawn per episode from the training families (random size, speed, direction, rotation).
-    # The relative observation cannot read the disturbance's phase off the position on one circle, so the
-    # disturbance observer's estimate d_hat (bandwidth 10 rad/s, the DOB baseline's choice on validation) rides in
-    # it; with 128x128 networks. Chosen on validation (README, many paths).
-    "paths": {"observation": "relative", "reference": "mix", "random_path": True, "estimate_disturbance": True,
-              "dob_bandwidth": (10.0, 10.0, 10.0), "gamma": 0.95, "actor_hidden": (128, 128),
-              "critic_hidden": (128, 128), "updates_per_step": 2, "episodes": 100, "num_chunks": 20,
-              "max_grad_norm": 1.0, "caps_temporal": 0.1, "caps_spatial": 0.1, "threefry": "rolled"},
-    # Seconds, for smoke tests.
-    "tiny": {"num_envs": 4, "episodes": 2, "horizon": 1.0, "actor_hidden": (16, 16), "critic_hidden": (16, 16),
-             "batch_size": 16, "warmup_steps": 5, "num_chunks": 2, "buffer_size": 1000, "eval_rollouts": 4,
-             "eval_horizon": 2.0},
-}
-# The default: paper-td3 with minibatches of 128 and target rate xi 0.02, chosen on validation by
-# experiments/sample_efficiency.py (README, sample efficiency): the paper's reductions in fewer vector steps, each
-# cheaper; and the actor ascending min(Q1, Q2) (as sbx does), chosen on validation by experiments/final_quality.py
-# (README, final quality): the best of sbx's differences after the full budget, and fewer median steps to reach;
-# and the actor's learning rate 3e-4 (the paper's 5e-3 in paper-td3), chosen on validation by
-# `experiments/final_quality.py --study authority` (README, smooth compensation) by the smoothing issue's rule: of
-# its 16 changes only 3e-4 and 1e-4 meet the goal on validation (heading rate within 2x the oracle's, saturation
-# under 5%), and 3e-4 tracks x and y better.
-PRESETS["paper"] = {**PRESETS["paper-td3"], "batch_size": 128, "xi": 0.02, "actor_q": "min", "actor_lr": 3e-4}
-# The paper preset in the realistic scenario: sensor noise, thrust limits and lag, a current (auvjax/scenarios.py).
-PRESETS["realistic"] = {**PRESETS["paper-td3"], **SCENARIOS["realistic"], "threefry": "rolled"}
-# paths and realistic keep JAX's rolled threefry: the unrolled one (auvjax/threefry.py, the default elsewhere, the
-# same bits in the chunks of the other presets) moves their float results at rounding, so their committed runs
-# would no longer regenerate to the digit.
-DEFAULT_PRESET = "paper"
 METRICS = "metrics.jsonl"
 EVAL = "eval.json"
-
-
-def preset_config(name: str) -> TrainConfig:
-    """TrainConfig() with a preset's overrides applied."""
-    base = TrainConfig()
-    paths = config.field_paths(base)
-    return config.apply_updates(base, {paths[k]: v for k, v in PRESETS[name].items()})
 
 
 class Progress:

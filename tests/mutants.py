@@ -319,6 +319,16 @@ MUT = [
      'if self.common_clock and self.counts["vector_steps"] % self.env_cfg.episode_steps == 0:',
      "the peer adapter's common episode boundary one vector step early",
      'tests/test_bench_peers.py::test_vec_core_common_clock_truncates_every_environment_at_the_boundary'),
+    ('auvjax/presets.py',
+     '"caps_spatial": 0.1, "batch_size": 128',
+     '"caps_spatial": 0.2, "batch_size": 128',
+     "the paper preset's shared value edited apart from paper-td3's",
+     'tests/test_presets.py::test_paper_is_paper_td3_with_the_four_choices_made_on_validation'),
+    ('auvjax/presets.py',
+     '"caps_spatial": 0.1, **SCENARIOS["realistic"]',
+     '"caps_spatial": 0.0, **SCENARIOS["realistic"]',
+     "the realistic preset's training edited apart from paper-td3's",
+     'tests/test_presets.py::test_realistic_is_paper_td3_trained_in_the_realistic_scenario'),
 ]
 
 
