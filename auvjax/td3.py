@@ -213,19 +213,78 @@ def q1_apply(config: TD3Config, critic_params, obs, action) -> jax.Array:
     return QNetwork(config.critic_hidden, config.critic_layer_norm).apply(q1_params, obs, action)
 
 
+def critic_target(key: jax.Array, config: TD3Config, state: TD3State, batch: Transition) -> jax.Array:
+    """y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', smoothed a') of the target networks (gamma^m for an m-step
+    batch: `batch.discount`), without gradient."""
+    next_action = smoothed_target_action(key, config, state.target_actor_params, batch.next_obs)
+    tq1, tq2 = _critic(config).apply(state.target_critic_params, batch.next_obs, next_action)
+    discount = config.gamma if batch.discount is None else batch.discount
+    return jax.lax.stop_gradient(batch.reward + discount * (1.0 - batch.terminal) * jnp.minimum(tq1, tq2))
+
+
+def critic_step(config: TD3Config, state: TD3State, batch: Transition, y: jax.Array, factor):
+    """The twin critic's `guarded_step` on MSE(Q1, y) + MSE(Q2, y) (half that with `critic_loss` half):
+    (params, opt_state, ok, loss, q_mean), q_mean the mean of Q1 and Q2 on the batch before the step."""
+    critic = _critic(config)
+
+    def loss_fn(params):
+        q1, q2 = critic.apply(params, batch.obs, batch.action)
+        loss = jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2)
+        return 0.5 * loss if config.critic_loss == "half" else loss, 0.5 * (jnp.mean(q1) + jnp.mean(q2))
+
+    (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic_params)
+    params, opt_state, ok = guarded_step(loss, grads, state.critic_params, state.critic_opt_state, config, factor)
+    return params, opt_state, ok, loss, q_mean
+
+
+def actor_loss(config: TD3Config, actor_params, critic_params, batch: Transition, key: jax.Array) -> jax.Array:
+    """-mean Q(s, pi(s)), Q = Q1 or min(Q1, Q2) (`actor_q`), plus the CAPS terms (`caps_actions`, on the one-step
+    next observation, drawn from `key` folded with 1) when a CAPS weight is on."""
+    actor = _actor(config, actor_params)
+    apply = lambda obs: actor.apply(actor_params, obs)
+    step_next_obs = batch.next_obs if batch.step_next_obs is None else batch.step_next_obs  # CAPS: one step on
+    # the CAPS passes only when a CAPS weight is on (a real branch for one config; a select in a sweep)
+    a, penalty = jax.lax.cond((config.caps_temporal > 0) | (config.caps_spatial > 0),
+                              lambda: caps_actions(config, apply, batch.obs, step_next_obs, jax.random.fold_in(key, 1)),
+                              lambda: (apply(batch.obs), jnp.zeros((), batch.obs.dtype)))
+    if config.actor_q == "q1":
+        q = q1_apply(config, critic_params, batch.obs, a)
+    else:
+        q = jnp.minimum(*_critic(config).apply(critic_params, batch.obs, a))
+    return -jnp.mean(q) + penalty.astype(q.dtype)
+
+
+def targets_after_critic_step(config: TD3Config, state: TD3State, critic_params) -> tuple:
+    """(target actor, target critic) as `target_update` moves them after every critic step: the target critic
+    toward the updated critic (critic-every-step, every-step), the target actor toward the actor as it was before
+    this step's actor update (every-step); unchanged otherwise."""
+    critic_every_step = config.target_update in ("critic-every-step", "every-step")
+    actor_every_step = config.target_update == "every-step"
+    target_critic = soft_update(state.target_critic_params, critic_params, config.xi) if critic_every_step \
+        else state.target_critic_params
+    target_actor = soft_update(state.target_actor_params, state.actor_params, config.xi) if actor_every_step \
+        else state.target_actor_params
+    return target_actor, target_critic
+
+
+def targets_after_actor_step(config: TD3Config, state: TD3State, actor_params, critic_params, moved) -> tuple:
+    """(target actor, target critic) on an actor step: each target that `targets_after_critic_step` left in place
+    (`moved` its result) soft-updated now, the target actor toward the updated actor."""
+    target_actor, target_critic = moved
+    if config.target_update != "every-step":
+        target_actor = soft_update(state.target_actor_params, actor_params, config.xi)
+    if config.target_update == "delayed":
+        target_critic = soft_update(state.target_critic_params, critic_params, config.xi)
+    return target_actor, target_critic
+
+
 def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Config,
                progress=0.0) -> tuple[TD3State, dict]:
-    """One TD3 step: a twin-critic update, then every `policy_delay`-th step the actor and all target updates.
-
-    Critic target y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', smoothed a') (gamma^m for an m-step batch:
-    `batch.discount`); loss = MSE(Q1, y) + MSE(Q2, y), or half that with `critic_loss` half.
-    When (step + 1) % policy_delay == 0 (a `lax.cond`), the actor takes a step on -mean Q(s, pi(s)) with Q = Q1 or
-    min(Q1, Q2) (`actor_q`; plus the CAPS smoothness terms, `caps_penalty`, with the key folded with 1) using the
-    just-updated critic, and the target actor and target twin critic are soft-updated; otherwise actor params,
-    actor optimiser state and targets are returned unchanged bit for bit. With `target_update` critic-every-step the
-    target critic is soft-updated after every critic step instead (the target actor still moves with the actor);
-    with every-step both are, the target actor toward the actor as it was before this step's actor update (sbx's
-    order: critic step, both targets, then the delayed actor step).
+    """One TD3 step, top to bottom: the critic's target y (`critic_target`), the twin critic's step
+    (`critic_step`), the targets `target_update` moves after every critic step (`targets_after_critic_step`), then,
+    when (step + 1) % policy_delay == 0 (a `lax.cond`), the actor's step on `actor_loss` against the just-updated
+    critic and the targets left for it (`targets_after_actor_step`);
+    otherwise actor params, actor optimiser state and the targets not yet moved are returned unchanged bit for bit.
 
     Both steps are taken at the learning rates times `lr_factor(config, progress)` (`progress`: the fraction of
     the training budget done; the constant schedule ignores it).
@@ -240,82 +299,30 @@ def td3_update(state: TD3State, batch: Transition, key: jax.Array, config: TD3Co
     the predicate stays unbatched and `lax.cond` remains a real branch; a batched step still gives the same
     results, but vmap then turns the cond into a select that runs both branches.
     """
-    critic = _critic(config)
     # static: the constant schedule's program has no multiply at all
     factor = None if config.lr_schedule == "constant" else lr_factor(config, progress)
-    next_action = smoothed_target_action(key, config, state.target_actor_params, batch.next_obs)
-    tq1, tq2 = critic.apply(state.target_critic_params, batch.next_obs, next_action)
-    discount = config.gamma if batch.discount is None else batch.discount
-    y = jax.lax.stop_gradient(batch.reward + discount * (1.0 - batch.terminal) * jnp.minimum(tq1, tq2))
-
-    def critic_loss_fn(params):
-        q1, q2 = critic.apply(params, batch.obs, batch.action)
-        loss = jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2)
-        return 0.5 * loss if config.critic_loss == "half" else loss, 0.5 * (jnp.mean(q1) + jnp.mean(q2))
-
-    (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
-    critic_params, critic_opt_state, critic_ok = guarded_step(critic_loss, grads, state.critic_params,
-                                                              state.critic_opt_state, config, factor)
+    y = critic_target(key, config, state, batch)
+    critic_params, critic_opt_state, critic_ok, critic_loss, q_mean = critic_step(config, state, batch, y, factor)
     step = state.step + 1
-    critic_every_step = config.target_update in ("critic-every-step", "every-step")
-    critic_target = soft_update(state.target_critic_params, critic_params, config.xi) if critic_every_step \
-        else state.target_critic_params
-    actor_every_step = config.target_update == "every-step"
-    actor_target = soft_update(state.target_actor_params, state.actor_params, config.xi) if actor_every_step \
-        else state.target_actor_params
-
-    step_next_obs = batch.next_obs if batch.step_next_obs is None else batch.step_next_obs  # CAPS: one step on
+    moved = targets_after_critic_step(config, state, critic_params)
 
     def actor_and_targets(_):
-        actor = _actor(config, state.actor_params)
-
-        def actor_loss_fn(params):
-            apply = lambda obs: actor.apply(params, obs)
-            # the CAPS passes only when a CAPS weight is on (a real branch for one config; a select in a sweep)
-            a, penalty = jax.lax.cond((config.caps_temporal > 0) | (config.caps_spatial > 0),
-                                      lambda: caps_actions(config, apply, batch.obs, step_next_obs,
-                                                           jax.random.fold_in(key, 1)),
-                                      lambda: (apply(batch.obs), jnp.zeros((), batch.obs.dtype)))
-            if config.actor_q == "q1":
-                q = q1_apply(config, critic_params, batch.obs, a)
-            else:
-                q = jnp.minimum(*critic.apply(critic_params, batch.obs, a))
-            return -jnp.mean(q) + penalty.astype(q.dtype)
-
-        actor_loss, a_grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
-        actor_params, actor_opt_state, actor_ok = guarded_step(actor_loss, a_grads, state.actor_params,
-                                                               state.actor_opt_state, config, factor)
-        return (
-            actor_params,
-            actor_opt_state,
-            actor_target if actor_every_step else soft_update(state.target_actor_params, actor_params, config.xi),
-            critic_target if critic_every_step else soft_update(state.target_critic_params, critic_params, config.xi),
-            actor_loss.astype(critic_loss.dtype),
-            (~actor_ok).astype(critic_loss.dtype),
-        )
+        loss, grads = jax.value_and_grad(lambda params: actor_loss(config, params, critic_params, batch, key))(
+            state.actor_params)
+        actor_params, actor_opt_state, ok = guarded_step(loss, grads, state.actor_params, state.actor_opt_state,
+                                                         config, factor)
+        targets = targets_after_actor_step(config, state, actor_params, critic_params, moved)
+        return actor_params, actor_opt_state, *targets, loss.astype(critic_loss.dtype), (~ok).astype(critic_loss.dtype)
 
     def keep(_):
-        return (
-            state.actor_params,
-            state.actor_opt_state,
-            actor_target,
-            critic_target,
-            jnp.zeros((), critic_loss.dtype),
-            jnp.zeros((), critic_loss.dtype),
-        )
+        zero = jnp.zeros((), critic_loss.dtype)
+        return state.actor_params, state.actor_opt_state, *moved, zero, zero
 
-    actor_params, actor_opt_state, target_actor, target_critic, actor_loss, actor_skipped = jax.lax.cond(
-        step % config.policy_delay == 0, actor_and_targets, keep, None
-    )
-    new_state = TD3State(
-        actor_params=actor_params,
-        critic_params=critic_params,
-        target_actor_params=target_actor,
-        target_critic_params=target_critic,
-        actor_opt_state=actor_opt_state,
-        critic_opt_state=critic_opt_state,
-        step=step,
-    )
-    metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "q_mean": q_mean, "target_mean": jnp.mean(y),
+    actor_params, actor_opt_state, target_actor, target_critic, loss, actor_skipped = jax.lax.cond(
+        step % config.policy_delay == 0, actor_and_targets, keep, None)
+    new_state = TD3State(actor_params=actor_params, critic_params=critic_params, target_actor_params=target_actor,
+                         target_critic_params=target_critic, actor_opt_state=actor_opt_state,
+                         critic_opt_state=critic_opt_state, step=step)
+    metrics = {"critic_loss": critic_loss, "actor_loss": loss, "q_mean": q_mean, "target_mean": jnp.mean(y),
                "skipped": (~critic_ok).astype(critic_loss.dtype) + actor_skipped}
     return new_state, metrics
