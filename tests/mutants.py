@@ -269,7 +269,7 @@ MUT = [
      '        if True:\n            return x\n',
      'keys left typed in the data a state is saved as',
      'tests/test_threefry.py::test_key_data_round_trip_keeps_each_implementation'),
-    ('experiments/profile_chunk.py',
+    ('experiments/xla_profile.py',
      '            or any(UNROLLED_HASH in i.op_name for i in fused):',
      '            or False:',
      "the profile filing the trainer's unrolled hash under elementwise work",

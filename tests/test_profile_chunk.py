@@ -1,6 +1,6 @@
-"""experiments/profile_chunk.py: the trace parser groups a known synthetic trace correctly and attributes td3.py's
-functions, the component programs have the trainer's shapes, the pre-change actor loss it keeps for comparison equals
-the one built from td3.py's `caps_actions` and `q1_apply`, and that one is the loss `td3_update` computes."""
+"""experiments/profile_chunk.py: the trace parser (experiments/xla_profile.py) groups a known synthetic trace
+correctly and the chunk's components attribute td3.py's functions; the component programs
+(experiments/chunk_programs.py) have the trainer's shapes."""
 import gzip
 import importlib.util
 import json
@@ -9,15 +9,17 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 from auvjax import env as envlib
 from auvjax.buffer import Transition
-from auvjax.td3 import td3_init, td3_update
 from auvjax.trainer import ACT_DIM, make_trainer
 
 PATH = Path(__file__).resolve().parents[1] / "experiments" / "profile_chunk.py"
+sys.path.insert(0, str(PATH.parent))
+
+import chunk_programs as cp  # noqa: E402
+import xla_profile as xp  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -132,12 +134,12 @@ def _check(agg):
 
 def test_parser_groups_a_synthetic_trace(pc):
     """The HLO index resolves stack frames, and `aggregate` sorts a known trace into categories and components."""
-    index = pc.parse_hlo(HLO)
+    index = xp.parse_hlo(HLO)
     assert index.instrs["while.3"].opcode == "while" and index.instrs["p.6"].shape == "(s32[], u32[4]{0})"
-    chain = pc.frame_chain(index, 3)
+    chain = xp.frame_chain(index, 3)
     assert [fn for _, fn, _ in chain] == ["caps_penalty", "td3_update", "make_trainer.<locals>.vector_step"]
-    assert [fn for _, fn, _ in pc.frame_chain(index, 4)] == ["buffer_add", "make_trainer.<locals>.vector_step"]
-    _check(pc.aggregate(EVENTS, index))
+    assert [fn for _, fn, _ in xp.frame_chain(index, 4)] == ["buffer_add", "make_trainer.<locals>.vector_step"]
+    _check(xp.aggregate(EVENTS, index, pc.component_of, pc.COMPONENTS))
 
 
 UNROLLED_HLO = """HloModule jit_chunk, is_scheduled=true
@@ -163,13 +165,13 @@ ENTRY %main.1 (p.1: u32[8]) -> (u32[2,8], u32[2,8]) {
 """
 
 
-def test_unrolled_hash_fused_into_its_consumer_is_rng(pc):
+def test_unrolled_hash_fused_into_its_consumer_is_rng():
     """A fusion named after its root (a stack of key words) is RNG when it holds ops of auvjax/threefry.py's named
     hash, and only then (catches a profile that files the trainer's unrolled hash under elementwise work, as the
     fusion's own name suggests)."""
-    index = pc.parse_hlo(UNROLLED_HLO)
-    assert pc.op_category(index, index.instrs["hash_fusion"]) == "RNG (threefry)"
-    assert pc.op_category(index, index.instrs["other_fusion"]) == "elementwise fusion"
+    index = xp.parse_hlo(UNROLLED_HLO)
+    assert xp.op_category(index, index.instrs["hash_fusion"]) == "RNG (threefry)"
+    assert xp.op_category(index, index.instrs["other_fusion"]) == "elementwise fusion"
 
 
 def test_components_recognise_td3_functions(pc):
@@ -191,9 +193,9 @@ def test_trace_json_reader(pc, tmp_path):
     path = tmp_path / "t.trace.json.gz"
     with gzip.open(path, "wt") as f:
         json.dump(trace, f)
-    events = pc.events_from_trace_json(path)
+    events = xp.events_from_trace_json(path)
     assert [e[1] for e in events] == [e[1] for e in EVENTS]
-    _check(pc.aggregate(events, pc.parse_hlo(HLO)))
+    _check(xp.aggregate(events, xp.parse_hlo(HLO), pc.component_of, pc.COMPONENTS))
 
 
 def _shapes(tree):
@@ -208,49 +210,17 @@ def test_component_programs_have_the_trainers_shapes(pc, tiny_cfg):
     state = jax.eval_shape(trainer.init, jax.random.key(0), cfg)
     after = state  # a chunk's scan carries the state with these shapes and dtypes
     n, e, u, b = cfg.chunk_steps, cfg.num_envs, cfg.updates_per_step, cfg.td3.batch_size
-    key = lambda *shape: jax.eval_shape(lambda k: pc._keys(k, *shape), jax.random.key(0))
+    key = lambda *shape: jax.eval_shape(lambda k: cp.split_keys(k, *shape), jax.random.key(0))
     f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
-    env_state, obs, _ = jax.eval_shape(pc.env_program(cfg), state.env, state.obs, state.step, f32(e, ACT_DIM),
+    env_state, obs, _ = jax.eval_shape(cp.env_program(cfg), state.env, state.obs, state.step, f32(e, ACT_DIM),
                                        key(n, e), key(n, e), cfg)
     assert _shapes(env_state) == _shapes(after.env) and _shapes(obs) == _shapes(after.obs)
     d = envlib.obs_dim(cfg.env)
-    buf = jax.eval_shape(pc.add_program(cfg), state.buffer, f32(n, e, d), f32(n, e, ACT_DIM), f32(n, e), f32(n, e, d),
+    buf = jax.eval_shape(cp.add_program(cfg), state.buffer, f32(n, e, d), f32(n, e, ACT_DIM), f32(n, e), f32(n, e, d),
                          f32(n, e), jax.ShapeDtypeStruct((n, e), bool))
     assert _shapes(buf) == _shapes(after.buffer)
     pool = Transition(f32(64, d), f32(64, ACT_DIM), f32(64), f32(64, d), f32(64))
-    agent, _ = jax.eval_shape(pc.update_program(cfg), state.agent, pool, key(n, u), cfg.td3)
+    agent, _ = jax.eval_shape(cp.update_program(cfg), state.agent, pool, key(n, u), cfg.td3)
     assert _shapes(agent) == _shapes(after.agent)
-    assert jax.eval_shape(pc.sample_program(cfg), state.buffer, key(n, u)).shape == ()
+    assert jax.eval_shape(cp.sample_program(cfg), state.buffer, key(n, u)).shape == ()
     assert b <= 64
-
-
-def test_actor_losses_agree_with_td3_update(pc, tiny_cfg):
-    """The pre-change loss (`actor_loss_before`), suggestion 1 alone and the loss from td3.py's `caps_actions` and
-    `q1_apply` give the same loss and gradient, CAPS on; the last is the actor loss `td3_update` reports."""
-    c = tiny_cfg.td3.replace(caps_temporal=0.3, caps_spatial=0.2, policy_delay=1)  # CAPS on, the actor every step
-    d, k = envlib.obs_dim(tiny_cfg.env), jax.random.split(jax.random.key(2), 3)
-    state = jax.jit(td3_init, static_argnums=(2, 3))(jax.random.key(1), c, d, ACT_DIM)
-    # a trained-looking actor: scale the near-zero output layer up so the CAPS terms are not ~0
-    state = state.replace(actor_params=jax.tree_util.tree_map_with_path(
-        lambda p, x: x * 1e3 if "out" in jax.tree_util.keystr(p) else x, state.actor_params))
-    batch = Transition(jax.random.normal(k[0], (16, d)), jnp.zeros((16, ACT_DIM)), jnp.zeros(16),
-                       jax.random.normal(k[1], (16, d)), jnp.zeros(16))
-    nocaps = c.replace(caps_temporal=0.0, caps_spatial=0.0)
-
-    @jax.jit
-    def all_losses(state):
-        # td3_update's actor step uses the critic it has just updated: evaluate the losses with that one
-        new, metrics = td3_update(state, batch, k[2], c)
-        grad = lambda fn, cc: jax.value_and_grad(lambda q: fn(cc, q, new.critic_params, batch, k[2]))(
-            state.actor_params)
-        return ([grad(pc.ACTOR_LOSSES[n], c) for n in ("before", "batched", "batched_q1")],
-                pc.actor_loss_before(nocaps, state.actor_params, new.critic_params, batch, k[2]),
-                metrics["actor_loss"])
-
-    results, loss_nocaps, td3_loss = all_losses(state)
-    (ref_loss, ref_grad), others = results[0], results[1:]
-    assert abs(float(ref_loss - loss_nocaps)) > 1e-4  # the CAPS terms count
-    for name, (loss, g) in zip(("batched", "batched_q1"), others):
-        np.testing.assert_allclose(float(loss), float(ref_loss), rtol=1e-5)
-        assert pc.max_rel_diff(ref_grad, g) < 1e-4, name
-    np.testing.assert_allclose(float(td3_loss), float(others[-1][0]), rtol=1e-6)
