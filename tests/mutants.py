@@ -71,7 +71,7 @@ MUT = [
      '',
      'a program JAX serves never compiled afresh (the cache left without its entry for good)',
      'tests/test_programs.py::test_a_program_jax_served_is_compiled_again_and_never_stored'),
-    ('auvjax/bench.py',
+    ('auvjax/bench/train.py',
      'files.write_json(path, report if peers is None else {**report, "peers": peers})',
      'files.write_json(path, report)',
      'bench train dropping the peer benchmark\'s part of the time-to-quality JSON',

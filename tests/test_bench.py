@@ -10,6 +10,7 @@ import jax
 import pytest
 
 from auvjax import bench, cli, config, files
+from auvjax.bench import train as bench_train
 from auvjax.evaluation import compare
 from auvjax.metrics import AXES
 from auvjax.streams import stream_key
@@ -142,7 +143,7 @@ def ttq():
         return len(calls) == 1
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(bench, "beats_paper", spy)
+        mp.setattr(bench_train, "beats_paper", spy)
         block = bench.time_to_quality(cfg, [100, 101, 102], N_EVAL, N_EVAL)
     return cfg, block, calls
 

@@ -16,6 +16,8 @@ import jax
 import pytest
 
 from auvjax import bench, cli, files, rollout, sharding
+from auvjax.bench import sim as bench_sim
+from auvjax.bench import train as bench_train
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
@@ -46,9 +48,9 @@ def _no_work(*_, **__):
 CLIS = [
     ("rollout", rollout.main, ["--horizon", "1", "--num-rollouts", "2", "--devices", "1"], "dir",
      (rollout, "make_rollout")),
-    ("bench sim", bench.main, ["sim", "--quick", "--devices", "1"], "file", (bench, "check_agreement")),
-    ("bench train", bench.main, ["train", "--quick"], "file", (bench, "quick_config")),
-    ("bench ttq", bench.main, ["ttq", "--quick"], "file", (bench, "quick_config")),
+    ("bench sim", bench.main, ["sim", "--quick", "--devices", "1"], "file", (bench_sim, "check_agreement")),
+    ("bench train", bench.main, ["train", "--quick"], "file", (bench_train, "quick_config")),
+    ("bench ttq", bench.main, ["ttq", "--quick"], "file", (bench_train, "quick_config")),
     ("paper_table1", paper_table1.main, ["--tiny", "--devices", "1"], "dir", (paper_table1, "train_seeds")),
     ("robustness", robustness.main, ["--tiny", "--devices", "1"], "dir", (robustness, "load_or_train")),
     ("heading_bifurcation", heading_bifurcation.main, ["--tiny", "--devices", "1"], "dir",
@@ -114,7 +116,7 @@ def test_read_only_out_one_line_exit_2(name, main, argv, kind, compute, tmp_path
 def test_bench_train_bad_ttq_out(tmp_path, monkeypatch, capsys):
     """`bench train --ttq-out` is checked before the work as well, and the line names --ttq-out, not --out (catches
     a check of --out alone, or an empty --ttq-out taken as 'not given')."""
-    monkeypatch.setattr(bench, "quick_config", _no_work)
+    monkeypatch.setattr(bench_train, "quick_config", _no_work)
     (tmp_path / "a_dir").mkdir()
     for bad in (str(tmp_path / "a_dir"), ""):
         with pytest.raises(SystemExit) as exc:
@@ -167,7 +169,7 @@ def test_rollout_and_bench_sim_refuse_the_same_devices(tmp_path, monkeypatch, ca
     flag, the count and the allowed values (catches bench skipping the rows instead, or different rules)."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(rollout, "make_rollout", _no_work)
-    monkeypatch.setattr(bench, "check_agreement", _no_work)
+    monkeypatch.setattr(bench_sim, "check_agreement", _no_work)
     lines = []
     for main, argv in ((rollout.main, ["--num-rollouts", "16", "--devices", "3", "--out", "unused"]),
                        (bench.main, ["sim", "--jax-n", "1,16", "--devices", "3", "--out", "unused.json"])):
@@ -287,8 +289,8 @@ def test_use_compile_cache_sets_jax_options(tmp_path, monkeypatch, capsys):
 
 @pytest.mark.parametrize("main,argv,compute", [
     (rollout.main, ["--devices", "1", "--out", "o"], (rollout, "make_rollout")),
-    (bench.main, ["sim", "--quick", "--devices", "1", "--out", "o.json"], (bench, "check_agreement")),
-    (bench.main, ["train", "--quick", "--out", "o.json"], (bench, "quick_config")),
+    (bench.main, ["sim", "--quick", "--devices", "1", "--out", "o.json"], (bench_sim, "check_agreement")),
+    (bench.main, ["train", "--quick", "--out", "o.json"], (bench_train, "quick_config")),
     (heading_bifurcation.main, ["--tiny", "--devices", "1", "--out", "o"], (heading_bifurcation, "make_rollout")),
 ], ids=["rollout", "bench sim", "bench train", "heading_bifurcation"])
 def test_clis_take_the_compile_cache_flag(main, argv, compute, tmp_path, monkeypatch, capsys):
