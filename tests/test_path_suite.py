@@ -15,8 +15,6 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 import path_suite  # noqa: E402
 
-pytestmark = pytest.mark.slow  # the path suite trained and flown end to end
-
 
 def _suite_ref(name: str) -> ReferenceConfig:
     return ReferenceConfig().replace(**path_suite.SUITE[name][0])
@@ -53,6 +51,7 @@ def suite(tmp_path_factory):
     return json.loads((out / "path_suite.json").read_text()), proc.stdout, out
 
 
+@pytest.mark.slow
 def test_suite_json_carries_the_machine_read_names(suite):
     """Fails if a name the issue makes machine-read is missing or misplaced (paths.<name>.seen, paired.
     reduction_median per axis, outcomes of L and LRL), or the outcome counts do not cover every scenario."""
@@ -73,15 +72,16 @@ def test_suite_json_carries_the_machine_read_names(suite):
     assert (out / "path_suite.md").read_text().startswith("# Path suite") and "goal" in stdout
 
 
-def test_run_without_checkpoint_is_one_line_and_exit_2(tmp_path):
+def test_run_without_checkpoint_is_one_line_and_exit_2(tmp_path, capsys):
     """Fails if a run folder without a checkpoint reaches JAX (a traceback) instead of one line and exit code 2."""
-    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "path_suite.py"), "--run", str(tmp_path),
-                           "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
+    with pytest.raises(SystemExit) as stop:
+        path_suite.main(["--run", str(tmp_path), "--out", str(tmp_path)])
+    assert stop.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "--run" in lines[0]
 
 
+@pytest.mark.slow
 def test_control_rate_split_on_a_trained_run(suite):
     """experiments/control_rate_split.py end to end on the tiny circle run. Fails if the applied rate exceeds the sum
     of the nominal law's and the compensator's (saturation only shrinks changes), if a trained compensator reports
