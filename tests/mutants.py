@@ -3,8 +3,9 @@
     python tests/mutants.py [INDEX ...]
 
 Copies the repository (without .venv, runs, .git) to a temporary folder, applies one mutation at a time, runs
-the test that exists to catch it (with the copy first on PYTHONPATH) and prints CAUGHT or MISSED. Not collected by
-pytest (it runs one test per mutation); run it after changing a test or the code a mutation names.
+the test that exists to catch it (with the copy first on PYTHONPATH) and prints CAUGHT or MISSED. Each named test
+is of the quick tier (-m "not slow"), so the quick tests catch every mutation here. Not collected by pytest (it runs
+one test per mutation); run it after changing a test or the code a mutation names.
 """
 import os
 import shutil
@@ -35,7 +36,7 @@ MUT = [
      'jax.random.split(threefry.with_lowering(key, cfg.threefry), 3)',
      'jax.random.split(key, 3)',
      "the trainer's init never converting its key (the rolled loop stays in every chunk)",
-     'tests/test_threefry.py::test_trainer_chunk_same_bits_either_lowering'),
+     'tests/test_threefry.py::test_trainer_init_converts_its_key'),
     ('auvjax/threefry.py',
      'wrap_like(jnp.asarray(x), t) if is_key(t)',
      'jax.random.wrap_key_data(jnp.asarray(x)) if is_key(t)',
@@ -70,7 +71,7 @@ MUT = [
      '',
      'a program JAX serves never compiled afresh (the cache left without its entry for good)',
      'tests/test_programs.py::test_a_program_jax_served_is_compiled_again_and_never_stored'),
-    ('auvjax/bench.py',
+    ('auvjax/bench/train.py',
      'write_json(path, report if peers is None else {**report, "peers": peers})',
      'write_json(path, report)',
      'bench train dropping the peer benchmark\'s part of the time-to-quality JSON',
@@ -157,12 +158,12 @@ MUT = [
      'if config.actor_q == "nope":',
      'actor loss on min(Q1,Q2) where Q1 was asked', 'tests/test_td3.py::test_actor_gradient_is_that_of_the_chosen_q_of_the_updated_critic'),
     ('auvjax/td3.py',
-     'q = jnp.minimum(*critic.apply(critic_params, batch.obs, a))',
+     'q = jnp.minimum(*_critic(config).apply(critic_params, batch.obs, a))',
      'q = q1_apply(config, critic_params, batch.obs, a)',
      'actor_q min ignored', 'tests/test_td3.py::test_actor_gradient_is_that_of_the_chosen_q_of_the_updated_critic'),
     ('auvjax/td3.py',
-     'q = q1_apply(config, critic_params, batch.obs, a)',
-     'q = q1_apply(config, state.critic_params, batch.obs, a)',
+     'actor_loss(config, params, critic_params, batch,',
+     'actor_loss(config, params, state.critic_params, batch,',
      'actor loss on the pre-update critic', 'tests/test_td3.py::test_actor_gradient_is_that_of_the_chosen_q_of_the_updated_critic'),
     ('auvjax/td3.py',
      'critic_every_step = config.target_update in ("critic-every-step", "every-step")',
@@ -174,8 +175,8 @@ MUT = [
      'target_update every-step ignored for the target actor',
      'tests/test_td3.py::test_both_targets_every_step_in_sbx_order'),
     ('auvjax/td3.py',
-     'actor_target if actor_every_step else soft_update(state.target_actor_params, actor_params, config.xi)',
-     'soft_update(actor_target, actor_params, config.xi)',
+     '    if config.target_update != "every-step":\n        target_actor = soft_update(state.target_actor_params, actor_params',
+     '    if True:\n        target_actor = soft_update(target_actor, actor_params',
      'every-step: the target actor moved again toward the updated actor on actor steps',
      'tests/test_td3.py::test_both_targets_every_step_in_sbx_order'),
     ('auvjax/td3.py',
@@ -242,10 +243,10 @@ MUT = [
     ('auvjax/trainer.py',
      'jax.random.normal(k_warm, policy_action.shape,\n                                                                        policy_action.dtype)',
      'jax.random.normal(k_warm, policy_action.shape)',
-     'untyped warm-up noise', 'tests/test_resume.py::test_training_with_x64_enabled'),
+     'untyped warm-up noise', 'tests/test_resume.py::test_the_chunk_keeps_its_dtypes_with_x64_enabled'),
     ('auvjax/td3.py',
-     'state.actor_opt_state, config, factor)\n        return (',
-     'state.actor_opt_state, config)\n        return (',
+     'state.actor_opt_state,\n                                                         config, factor)',
+     'state.actor_opt_state,\n                                                         config)',
      'a learning-rate schedule that reaches the critic only',
      'tests/test_td3.py::test_lr_schedule_scales_both_steps_exactly'),
     ('auvjax/td3.py',
@@ -268,7 +269,7 @@ MUT = [
      '        if True:\n            return x\n',
      'keys left typed in the data a state is saved as',
      'tests/test_threefry.py::test_key_data_round_trip_keeps_each_implementation'),
-    ('experiments/profile_chunk.py',
+    ('experiments/xla_profile.py',
      '            or any(UNROLLED_HASH in i.op_name for i in fused):',
      '            or False:',
      "the profile filing the trainer's unrolled hash under elementwise work",
@@ -593,6 +594,16 @@ MUT = [
      '                     for i in range(1))',
      'the vector env rendering its first environment only',
      'tests/test_gym.py::test_vector_render_draws_one_frame_per_environment'),
+    ('auvjax/presets.py',
+     '"caps_spatial": 0.1, "batch_size": 128',
+     '"caps_spatial": 0.2, "batch_size": 128',
+     "the paper preset's shared value edited apart from paper-td3's",
+     'tests/test_presets.py::test_paper_is_paper_td3_with_the_four_choices_made_on_validation'),
+    ('auvjax/presets.py',
+     '"caps_spatial": 0.1, **SCENARIOS["realistic"]',
+     '"caps_spatial": 0.0, **SCENARIOS["realistic"]',
+     "the realistic preset's training edited apart from paper-td3's",
+     'tests/test_presets.py::test_realistic_is_paper_td3_trained_in_the_realistic_scenario'),
 ]
 
 
@@ -609,10 +620,13 @@ def main(only: list[str]) -> int:
             raise SystemExit(f"mutation {i} ({name}): {old!r} is no longer in {path}; update MUT")
         (dst / path).write_text(text.replace(old, new))
         env = {**os.environ, "PYTHONPATH": str(dst)}
-        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test],
-                           cwd=dst, env=env, capture_output=True, text=True)
-        caught = r.returncode != 0
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-m", "not slow",
+                            test], cwd=dst, env=env, capture_output=True, text=True)
         shutil.rmtree(dst.parent, ignore_errors=True)
+        if r.returncode == 5:  # pytest collected nothing: the test is gone or marked slow
+            raise SystemExit(f"mutation {i} ({name}): {test} is not a test of the quick tier (-m 'not slow'); "
+                             "update MUT")
+        caught = r.returncode != 0
         results.append((name, caught))
         print(f"{'CAUGHT' if caught else 'MISSED'}  {name}  ({test})", flush=True)
     print(sum(c for _, c in results), "of", len(results), "caught")

@@ -11,6 +11,7 @@ import pytest
 
 from auvjax import bench, cli, config, files
 from auvjax import report as reports
+from auvjax.bench import train as bench_train
 from auvjax.evaluation import compare
 from auvjax.metrics import AXES
 from auvjax.streams import stream_key
@@ -26,6 +27,7 @@ def _strict(text):
     return json.loads(text, parse_constant=bad)
 
 
+@pytest.mark.slow
 def test_sim_quick_writes_report(tmp_path):
     out = tmp_path / "sim.json"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -142,11 +144,12 @@ def ttq():
         return len(calls) == 1
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(bench, "beats_paper", spy)
+        mp.setattr(bench_train, "beats_paper", spy)
         block = bench.time_to_quality(cfg, [100, 101, 102], N_EVAL, N_EVAL)
     return cfg, block, calls
 
 
+@pytest.mark.slow
 def test_stops_on_validation_and_reports_test(ttq):
     """The stop rule is given the validation stream's comparison and the reported numbers are the test stream's,
     at the stop chunk's parameters (catches: stopping on the test key, reporting the validation numbers, or
@@ -182,6 +185,7 @@ def test_stops_on_validation_and_reports_test(ttq):
     assert summary["median_reached_s"] is None  # two of three never reached: the median is not reached
 
 
+@pytest.mark.slow
 def test_ttq_json_names_and_strict(ttq, tmp_path):
     """The standalone JSON has the machine-read names, stops on validation, has >= 3 seeds and is strict JSON with
     any non-finite number written as null (catches renamed fields, a missing seed, NaN or Infinity tokens)."""
