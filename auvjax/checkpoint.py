@@ -12,7 +12,7 @@ import numpy as np
 from flax import serialization
 
 from auvjax import files, threefry
-from auvjax.config import config_from_dict, config_to_dict
+from auvjax.config import check_fields, config_from_dict, config_to_dict
 from auvjax.td3 import policy_apply
 from auvjax.trainer import TrainConfig
 
@@ -22,25 +22,31 @@ RUN = "run.json"
 MAGIC = b"AUVJAX-CHECKPOINT 1\n"  # then the payload's sha256 in hex and a newline, then the msgpack payload
 
 
+def save_config(directory: Path, cfg, seed: int | None = None, include_buffer: bool = True) -> None:
+    """Write `config.json` (only when its content changes) and, given `seed`, `run.json` (the seed and whether the
+    checkpoints hold the replay buffer), atomically."""
+    config_text = files.dumps(config_to_dict(cfg)) + "\n"
+    config_path = Path(directory) / CONFIG
+    if not config_path.exists() or config_path.read_text(errors="replace") != config_text:
+        files.write_text(config_path, config_text)
+    if seed is not None:
+        files.write_json(Path(directory) / RUN, {"seed": int(seed), "save_buffer": bool(include_buffer)})
+
+
 def save(directory: Path, state, cfg, include_buffer: bool = True, seed: int | None = None) -> Path:
     """Write `config.json`, the checksummed train state (buffer contents optional) and, given `seed`, `run.json`.
 
     Every file goes through a temporary file, fsync and rename (`auvjax.files`): a crash at any moment leaves the
-    previous complete checkpoint or the new one. `config.json` is rewritten only when its content changes.
+    previous complete checkpoint or the new one.
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)  # callers prove --out writable up front (files.ensure_dir)
-    config_text = files.dumps(config_to_dict(cfg)) + "\n"
-    config_path = directory / CONFIG
-    if not config_path.exists() or config_path.read_text(errors="replace") != config_text:
-        files.write_text(config_path, config_text)
+    save_config(directory, cfg, seed, include_buffer)
     if not include_buffer:
         state = state.replace(buffer=None)
     state = jax.device_get(threefry.keys_as_data(state))
     payload = serialization.to_bytes(serialization.to_state_dict(state))
     files.write_bytes(directory / CHECKPOINT, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
-    if seed is not None:
-        files.write_json(directory / RUN, {"seed": int(seed), "save_buffer": bool(include_buffer)})
     return directory / CHECKPOINT
 
 
@@ -157,15 +163,97 @@ def _check_like(template, raw, path: str, where=()) -> None:
                                     f"expected {dtype}{list(shape)}")
 
 
-def _matched(directory: Path, template_state) -> dict:
-    """The checkpoint's raw state dict, checked leaf by leaf against `template_state` (concrete or abstract)."""
-    path = Path(directory) / CHECKPOINT
+def _check_finite(raw, path: str, where=()) -> None:
+    """Raise FileFormatError at the first floating leaf of `raw` (a state dict) that holds NaN or Inf."""
+    if isinstance(raw, dict):
+        for k, v in raw.items():
+            _check_finite(v, path, where + (str(k),))
+        return
+    if raw is not None and np.issubdtype(np.asarray(raw).dtype, np.floating) and not np.all(np.isfinite(raw)):
+        raise files.FileFormatError(f"{path}: {'/'.join(where)} holds non-finite values (NaN or Inf)")
+
+
+def _check_counters(raw: dict, cfg: TrainConfig, path: str) -> None:
+    """Raise FileFormatError unless the step counters and the buffer's pointer lie where `cfg` lets them."""
+    step, total, per_chunk = int(raw["step"]), cfg.total_steps, cfg.chunk_steps
+    if not (0 <= step <= total and step % per_chunk == 0):
+        raise files.FileFormatError(f"{path}: step is {step}, expected a multiple of {per_chunk} (a chunk's vector "
+                                    f"steps) from 0 to {total}")
+    updates, most = int(raw["agent"]["step"]), max(0, step - cfg.warmup_steps) * cfg.updates_per_step
+    if not 0 <= updates <= most:
+        raise files.FileFormatError(f"{path}: agent/step is {updates}, expected 0 to {most} TD3 updates after "
+                                    f"{step} vector steps")
+    buf = raw["buffer"]
+    if buf is not None:
+        ptr, size, cap = int(buf["ptr"]), int(buf["size"]), cfg.buffer_size
+        if not (0 <= ptr < cap and 0 <= size <= cap):
+            raise files.FileFormatError(f"{path}: buffer/ptr {ptr} and buffer/size {size} must lie in [0, {cap}) "
+                                        f"and [0, {cap}] (--buffer-size {cap})")
+
+
+def _matched(directory: Path, template_state, cfg: TrainConfig | None = None) -> dict:
+    """The one check of a checkpoint, shared by `--resume`, `restore` and `load_policy` (evaluate): its checksum,
+    the keys, shapes and dtypes of `template_state` (concrete or abstract), finite agent parameters and counters
+    within `cfg` (else the folder's config.json). Returns the raw state dict; a saved state without its replay
+    buffer (--no-save-buffer, a sweep's best/) gets an empty one. Anything else is a one-line `FileFormatError`."""
+    directory = Path(directory)
+    path = directory / CHECKPOINT
     raw = read_state_dict(path)
+    cfg = load_config(directory, TrainConfig()) if cfg is None else cfg
     template = serialization.to_state_dict(threefry.keys_as_data(template_state))
-    if raw.get("buffer") is None:
-        raw["buffer"] = jax.device_get(template["buffer"])
-    _check_like(template, raw, str(path))
+    saved_buffer, raw["buffer"] = raw.get("buffer"), None  # checked on its own below, or filled in empty
+    _check_like({**template, "buffer": None}, raw, str(path))
+    if saved_buffer is None:
+        raw["buffer"] = jax.tree.map(lambda s: np.zeros(np.shape(s), s.dtype), template["buffer"])
+    else:
+        _check_like(template["buffer"], saved_buffer, str(path), ("buffer",))
+        raw["buffer"] = saved_buffer
+    _check_finite(raw["agent"], str(path), ("agent",))
+    _check_counters({**raw, "buffer": saved_buffer}, cfg, str(path))
     return raw
+
+
+def check_config(cfg: TrainConfig, path) -> None:
+    """Raise a one-line `FileFormatError` naming the file and the flag unless a saved config passes the checks the
+    command line gives a fresh run (bounds, choices, the fields that must fit together)."""
+    from auvjax.rollout import validate as validate_sim  # lazily: `python -m auvjax.rollout` imports this first
+    from auvjax.trainer import validate as validate_train
+
+    try:
+        check_fields(cfg, TrainConfig())
+        validate_train(cfg)
+        validate_sim(cfg.env.sim)
+    except ValueError as err:  # cli.UsageError is a ValueError
+        raise files.FileFormatError(f"{path}: {err}") from None
+
+
+class Run(NamedTuple):
+    """A checked run folder: its config, seed, whether checkpoints hold the buffer, the raw checkpoint (None for
+    a run stopped before its first checkpoint)."""
+
+    config: TrainConfig
+    seed: int
+    save_buffer: bool
+    raw: dict
+
+
+def check_run(directory: Path) -> Run:
+    """Check a run folder the one way every reader does (train --resume, evaluate, load_policy): config.json
+    passes the command line's checks, run.json holds a seed, and the checkpoint fits the config's state (shapes
+    only, through `jax.eval_shape`: nothing compiles) when there is one. Anything wrong is a one-line `FileFormatError`."""
+    from auvjax.streams import stream_key
+    from auvjax.trainer import make_trainer
+
+    directory = Path(directory)
+    if not (directory / CHECKPOINT).exists() and not (directory / CONFIG).exists():
+        raise files.FileFormatError(f"no {CHECKPOINT} in {directory}")
+    cfg = load_config(directory, TrainConfig())
+    check_config(cfg, directory / CONFIG)
+    meta = load_run(directory)
+    if not (directory / CHECKPOINT).exists():  # a run stopped before its first checkpoint
+        return Run(cfg, meta["seed"], meta["save_buffer"], None)
+    shapes = jax.eval_shape(make_trainer(cfg).init, stream_key(meta["seed"], "train"), cfg)
+    return Run(cfg, meta["seed"], meta["save_buffer"], _matched(directory, shapes, cfg))
 
 
 def check_restorable(directory: Path, template_state) -> None:
@@ -175,8 +263,9 @@ def check_restorable(directory: Path, template_state) -> None:
 
 
 def restore(directory: Path, template_state):
-    """Load the saved train state into the structure of `template_state` (keeps the template's buffer if none was
-    saved); a checkpoint of another shape, or a corrupt one, is a one-line `FileFormatError`."""
+    """Load the saved train state into the structure of `template_state` (an empty buffer if none was saved); a
+    checkpoint of another shape, with non-finite parameters or counters out of range, or a corrupt one, is a
+    one-line `FileFormatError`."""
     raw = _matched(directory, template_state)
     restored = serialization.from_state_dict(threefry.keys_as_data(template_state), raw)
     return threefry.data_as_keys(restored, template_state)
@@ -198,8 +287,9 @@ def load_policy(path) -> Policy:
     directory = Path(path)
     if directory.is_file():
         directory = directory.parent
-    cfg = load_config(directory, TrainConfig())
-    raw = read_state_dict(directory / CHECKPOINT)
-    actor_params = jax.tree.map(jnp.asarray, raw["agent"]["actor_params"])
+    run = check_run(directory)
+    if run.raw is None:
+        raise files.FileFormatError(f"no {CHECKPOINT} in {directory}")
+    cfg, actor_params = run.config, jax.tree.map(jnp.asarray, run.raw["agent"]["actor_params"])
     return Policy(cfg, actor_params, lambda obs: policy_apply(cfg.td3, actor_params, obs),
                   compensator(cfg.env, cfg.td3, actor_params))

@@ -190,6 +190,17 @@ def ensure_file_parent(path: Path | str) -> Path:
     return path
 
 
+def remove_temporaries(directory: Path | str, names) -> list[Path]:
+    """Remove the temporary files (`.NAME.*.tmp`) that atomic writes of the files `names` in `directory` left when
+    their process was killed; call it only while holding the folder's `RunLock` (no write of ours is in flight)."""
+    removed = []
+    for name in names:
+        for tmp in Path(directory).glob(f".{name}.*.tmp"):
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
+
+
 class RunLock:
     """An exclusive, non-blocking lock on a run folder (`.lock`, flock): a second user fails at once with one line.
 
@@ -201,7 +212,12 @@ class RunLock:
         self._fd: int | None = None
 
     def __enter__(self) -> "RunLock":
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except IsADirectoryError:
+            raise OutputError(f"{self.path} is a folder, not the lock file (remove it)") from None
+        except OSError as err:
+            raise OutputError(f"{self.path} cannot be opened ({_why(err)})") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import jax
 
-from auvjax import checkpoint, cli, config, files
+from auvjax import checkpoint, cli, config, entry, files
 from auvjax.evaluation import compare, traces
 from auvjax.metrics import AXES
 from auvjax.rollout import format_control, format_table
@@ -108,6 +108,12 @@ class Progress:
 RUN_FILES = (checkpoint.CONFIG, checkpoint.CHECKPOINT, checkpoint.RUN, METRICS, EVAL)
 
 
+def holds_run(out: Path) -> bool:
+    """Whether `out` holds a run worth keeping: a checkpoint or an evaluation (a run stopped before its first
+    checkpoint has saved nothing, so a fresh run may take the folder without --overwrite)."""
+    return any((Path(out) / name).exists() for name in (checkpoint.CHECKPOINT, EVAL))
+
+
 def _directory(text: str, flag: str, prog: str) -> Path:
     if not text.strip():
         cli.fail(prog, f"argument {flag}: expected a folder, got an empty string")
@@ -147,36 +153,28 @@ def parse(argv):
             cli.fail(parser.prog, f"argument --resume: {given[0]} cannot be combined with --resume (the run's own "
                      "config, seed and folder are used)")
         out = _directory(args.resume, "--resume", parser.prog)
-        if not (out / checkpoint.CHECKPOINT).exists():
-            cli.fail(parser.prog, f"argument --resume: no {checkpoint.CHECKPOINT} in {out}")
-        try:
-            cfg = checkpoint.load_config(out, TrainConfig())
-            args.seed = checkpoint.load_run(out)["seed"]
-            checkpoint.read_state_dict(out / checkpoint.CHECKPOINT)
+        if not any((out / name).exists() for name in (checkpoint.CHECKPOINT, checkpoint.CONFIG)):
+            cli.fail(parser.prog, f"argument --resume: no {checkpoint.CHECKPOINT} in {out} (nothing to resume: start "
+                     f"the run again with --out {out})")
+        try:  # the one check every reader of a run folder makes
+            run = checkpoint.check_run(out)
         except files.FileFormatError as err:
             cli.fail(parser.prog, f"argument --resume: {err}")
-        what = f"argument --resume: {out / checkpoint.CONFIG}: "
+        cfg, args.seed = run.config, run.seed
     else:
         cfg = cli.config_from_args(base, args)
         args.seed = 0 if args.seed is None else args.seed
         out = _directory(args.out, "--out", parser.prog) if args.out is not None else \
             Path(f"runs/{args.preset}-{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
-        if not args.overwrite and any((out / name).exists() for name in RUN_FILES):
+        if not args.overwrite and holds_run(out):
             cli.fail(parser.prog, f"argument --out: {out} already holds a run (continue it with --resume {out}, or "
                      "replace it with --overwrite)")
-        what = ""
-    try:  # a resumed config passes the same checks as a fresh one
-        config.check_fields(cfg, TrainConfig())
-        validate_train(cfg)
-        validate_sim(cfg.env.sim)
-    except (ValueError, cli.UsageError) as err:
-        cli.fail(parser.prog, what + str(err))
-    if args.resume is not None:  # the checkpoint must fit this config's state (shapes only: nothing compiles)
-        shapes = jax.eval_shape(make_trainer(cfg).init, stream_key(args.seed, "train"), cfg)
         try:
-            checkpoint.check_restorable(out, shapes)
-        except files.FileFormatError as err:
-            cli.fail(parser.prog, f"argument --resume: {err}")
+            config.check_fields(cfg, TrainConfig())
+            validate_train(cfg)
+            validate_sim(cfg.env.sim)
+        except (ValueError, cli.UsageError) as err:
+            cli.fail(parser.prog, str(err))
     try:
         files.ensure_dir(out)
     except files.OutputError as err:
@@ -204,18 +202,24 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
               file=sys.stderr)
         trainer = make_trainer(cfg)
         t_start = time.perf_counter()
+        files.remove_temporaries(out, RUN_FILES)  # left by a write its process did not live to finish
         init, chunk, _ = compile_trainer(trainer, stream_key(seed, "train"), cfg)
         state = init(stream_key(seed, "train"), cfg)
         if resume:
             save_buffer = checkpoint.load_run(out)["save_buffer"]
-            state = checkpoint.restore(out, state)
-            if not save_buffer:
-                print(f"warning: {out} was saved without its replay buffer (--no-save-buffer): the resumed run "
-                      "restarts from an empty buffer, so it is NOT identical to an uninterrupted run",
+            if (out / checkpoint.CHECKPOINT).exists():
+                state = checkpoint.restore(out, state)
+                if not save_buffer and int(state.step) < cfg.total_steps:
+                    print(f"warning: {out} was saved without its replay buffer (--no-save-buffer): the resumed run "
+                          "restarts from an empty buffer, so it is NOT identical to an uninterrupted run",
+                          file=sys.stderr)
+            else:
+                print(f"note: {out} was stopped before its first checkpoint: training from the start",
                       file=sys.stderr)
         else:
             for name in RUN_FILES:
                 (out / name).unlink(missing_ok=True)
+            checkpoint.save_config(out, cfg, seed, save_buffer)  # so a run stopped before its first checkpoint resumes
         done = int(state.step) // cfg.chunk_steps
         _truncate_log(out / METRICS, done)
         bar = Progress(cfg.num_chunks, done, progress)
@@ -257,21 +261,34 @@ def write_figures(cfg: TrainConfig, actor_params, seed: int, out: Path) -> None:
     plot_forces(tr["LRL"], out / "forces.png", cfg.env.sim.plant.tau_max, "LRL forces")
 
 
+def continue_hint(out: Path) -> str:
+    """What a stopped run in `out` has kept and how to go on, for its last line."""
+    if (out / checkpoint.CHECKPOINT).exists():
+        return f"the last complete checkpoint is kept: continue with --resume {out}"
+    if (out / checkpoint.CONFIG).exists() and (out / checkpoint.RUN).exists():
+        return f"no checkpoint was written yet: --resume {out} starts it again from the beginning"
+    return "nothing was saved: run the same command again"
+
+
 def main(argv=None) -> int:
-    """CLI entry point."""
-    cfg, args = parse(sys.argv[1:] if argv is None else argv)
-    cli.use_compile_cache(args.compile_cache, "python -m auvjax.train")
-    out, seed = args.out, args.seed
+    """CLI entry point; SIGINT and SIGTERM (`entry.Stopped`) end in one line and exit 130 / 143."""
+    prog, out = "python -m auvjax.train", None
     try:
+        cfg, args = parse(sys.argv[1:] if argv is None else argv)
+        cli.use_compile_cache(args.compile_cache, prog)
+        out, seed = args.out, args.seed
         result = run(cfg, out, seed, resume=args.resume is not None, save_buffer=not args.no_save_buffer,
                      progress=not args.no_progress)
+    except entry.Stopped as stop:
+        hint = continue_hint(out) if out is not None else "nothing was saved"
+        print(f"{chr(10) if sys.stderr.isatty() else ''}{prog}: stopped by {stop.signal}; {hint}", file=sys.stderr)
+        return stop.code
     except files.FileFormatError as err:  # e.g. a checkpoint of another config
-        cli.fail("python -m auvjax.train", f"argument --resume: {err}")
+        cli.fail(prog, f"argument --resume: {err}")
     except files.OutputError as err:  # e.g. the folder is locked by another run
-        cli.fail("python -m auvjax.train", f"argument {'--resume' if args.resume is not None else '--out'}: {err}")
+        cli.fail(prog, f"argument {'--resume' if args.resume is not None else '--out'}: {err}")
     except OSError as err:  # the disk filled or went away mid-run: the last checkpoint is intact
-        print(f"python -m auvjax.train: error: writing {out} failed ({err.strerror or err}); the last complete "
-              f"checkpoint is kept, continue with --resume {out}", file=sys.stderr)
+        print(f"{prog}: error: writing {out} failed ({err.strerror or err}); {continue_hint(out)}", file=sys.stderr)
         return 1
     print(format_report(result))
     print(f"test stream of seed {seed}, {cfg.eval_rollouts} rollouts; training {result['train_seconds']:.1f} s; "

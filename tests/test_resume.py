@@ -279,3 +279,187 @@ def test_evaluate_repeats_eval_json_on_test_and_differs_on_validation(uninterrup
     with pytest.raises(SystemExit) as stop:
         evaluate.main([str(tmp_path)])
     assert stop.value.code == 2
+
+
+# --- second pass (issue 36): runs without their buffer, signals, runs stopped early, one checkpoint check ---------
+
+def _rewrite(path, raw):
+    """Write the state dict `raw` as a checkpoint with a valid checksum (a hand edit that the checksum cannot see)."""
+    import hashlib
+
+    from flax import serialization
+
+    payload = serialization.msgpack_serialize(raw)
+    path.write_bytes(checkpoint.MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+
+
+def _stop_after_first_chunk(cfg, out, monkeypatch, **kwargs):
+    def stop(self, metrics):
+        raise Interrupted
+
+    with monkeypatch.context() as m:
+        m.setattr(train.Progress, "update", stop)
+        with pytest.raises(Interrupted):
+            run(cfg, out, seed=3, progress=False, **kwargs)
+
+
+def test_a_run_without_its_buffer_resumes_with_a_warning(tiny_cfg, tmp_path, monkeypatch, capsys):
+    """A --no-save-buffer run stopped after chunk 0 passes the command line's check and resumes to the end, from
+    an empty buffer, with the warning that it is not exact. Catches a check that requires the buffer a checkpoint
+    left out on purpose (every such run, and a sweep's best/, used to be refused)."""
+    _stop_after_first_chunk(tiny_cfg, tmp_path, monkeypatch, save_buffer=False)
+    assert checkpoint.read_state_dict(tmp_path / checkpoint.CHECKPOINT)["buffer"] is None
+    assert checkpoint.check_run(tmp_path).save_buffer is False  # what `--resume` checks first
+    cfg, args = train.parse(["--resume", str(tmp_path)])
+    capsys.readouterr()
+    run(cfg, tmp_path, seed=3, resume=True, progress=False)
+    assert "NOT identical" in capsys.readouterr().err
+    assert _chunks(tmp_path) == [0, 1] and (tmp_path / train.EVAL).exists()
+
+
+def test_a_run_stopped_before_its_first_checkpoint_resumes_or_restarts(tiny_cfg, uninterrupted, tmp_path,
+                                                                       monkeypatch):
+    """A run stopped before its first checkpoint has its config and seed on disk: `--resume` trains it from the
+    start (to the uninterrupted result) and a fresh run may take the folder without --overwrite; a temporary file a
+    killed write left behind is removed. Catches the loop of refusals (--resume: no checkpoint; --out: holds a run),
+    a config written only with the first checkpoint, and stale temporaries kept for ever."""
+    def no_checkpoint(self, *args, **kwargs):
+        raise Interrupted
+
+    with monkeypatch.context() as m:
+        m.setattr(checkpoint.BackgroundSaver, "save", no_checkpoint)
+        with pytest.raises(Interrupted):
+            run(tiny_cfg, tmp_path, seed=3, progress=False)
+    assert not (tmp_path / checkpoint.CHECKPOINT).exists()
+    train.parse(["--preset", "tiny", "--out", str(tmp_path)])  # no "already holds a run"
+    cfg, args = train.parse(["--resume", str(tmp_path)])
+    assert args.seed == 3 and cfg == tiny_cfg
+    stale = tmp_path / f".{checkpoint.CHECKPOINT}.x1y2z3.tmp"
+    stale.write_bytes(b"half a checkpoint")
+    run(cfg, tmp_path, seed=3, resume=True, progress=False)
+    assert not stale.exists()
+    _same_run(tmp_path, uninterrupted)
+
+
+def test_the_last_line_says_what_was_kept(tmp_path):
+    """The line a stopped or failed run ends with promises a checkpoint only when there is one (a disk that filled
+    before the first checkpoint used to say 'the last complete checkpoint is kept')."""
+    assert "nothing was saved" in train.continue_hint(tmp_path)
+    (tmp_path / checkpoint.CONFIG).write_text("{}")
+    (tmp_path / checkpoint.RUN).write_text("{}")
+    assert "no checkpoint was written yet" in train.continue_hint(tmp_path)
+    (tmp_path / checkpoint.CHECKPOINT).write_bytes(b"x")
+    assert "last complete checkpoint is kept: continue with --resume" in train.continue_hint(tmp_path)
+
+
+def _edit_leaf(key_path, change):
+    def edit(d):
+        raw = checkpoint.read_state_dict(d / checkpoint.CHECKPOINT)
+        node = raw
+        for k in key_path[:-1]:
+            node = node[k]
+        node[key_path[-1]] = change(node[key_path[-1]])
+        _rewrite(d / checkpoint.CHECKPOINT, raw)
+    return edit
+
+
+def _change_first_matrix(tree, change):
+    """`tree` (a state dict) with its first 2-D leaf replaced by `change(leaf)`; True once done."""
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            if _change_first_matrix(v, change):
+                return True
+        elif np.ndim(v) == 2:
+            tree[k] = change(np.array(v))
+            return True
+    return False
+
+
+def _edit_first_matrix(tree_key, change):
+    def edit(d):
+        raw = checkpoint.read_state_dict(d / checkpoint.CHECKPOINT)
+        assert _change_first_matrix(raw["agent"][tree_key], change)
+        _rewrite(d / checkpoint.CHECKPOINT, raw)
+    return edit
+
+
+def _with_nan(kernel):
+    kernel[0, 0] = np.nan
+    return kernel
+
+
+def _other_widths(d):
+    cfg = json.loads((d / checkpoint.CONFIG).read_text())
+    cfg["td3"]["actor_hidden"] = [8, 8]
+    (d / checkpoint.CONFIG).write_text(json.dumps(cfg))
+
+
+@pytest.mark.parametrize("damage, words", [
+    (_edit_first_matrix("actor_params", _with_nan), ["actor_params", "non-finite"]),
+    (_edit_first_matrix("critic_params", _with_nan), ["critic_params", "non-finite"]),
+    (_edit_leaf(("step",), lambda v: np.int32(-5)), ["step is -5"]),
+    (_edit_leaf(("step",), lambda v: np.int32(10**6)), ["step is 1000000", "from 0 to 20"]),
+    (_edit_leaf(("step",), lambda v: np.int32(15)), ["step is 15", "multiple of 10"]),
+    (_edit_leaf(("agent", "step"), lambda v: np.int32(-1)), ["agent/step is -1"]),
+    (_edit_leaf(("buffer", "ptr"), lambda v: np.int32(-7)), ["buffer/ptr -7"]),
+    (_edit_leaf(("buffer", "size"), lambda v: np.int32(5000)), ["buffer/size 5000"]),
+    (_edit_first_matrix("actor_params", lambda k: k.astype(np.float64)), ["float64", "expected float32"]),
+    (_other_widths, ["does not match"]),
+])
+def test_evaluate_and_resume_refuse_the_same_checkpoints(uninterrupted, tmp_path, damage, words, capsys):
+    """Hand-edited checkpoints with a valid checksum: NaN weights, counters the config does not allow, a float64
+    leaf, another preset's shapes. `evaluate` and `--resume` refuse each in the same one line (exit 2); evaluate
+    used to load them (or traceback inside flax). Catches a check missing from either reader, and each range."""
+    from auvjax import evaluate
+
+    d = _copy_run(uninterrupted, tmp_path / "run")
+    damage(d)
+    lines = {}
+    for name, call in (("train", lambda: train.parse(["--resume", str(d)])),
+                       ("evaluate", lambda: evaluate.main([str(d)]))):
+        with pytest.raises(SystemExit) as stop:
+            call()
+        err = capsys.readouterr().err.strip().splitlines()
+        assert stop.value.code == 2 and len(err) == 1, (name, err)
+        lines[name] = err[0].split(": error: ", 1)[1].split(": ", 1)[1]  # after the program and the argument
+        for w in words:
+            assert w in lines[name], (name, lines[name])
+    assert lines["train"] == lines["evaluate"]
+
+
+def test_a_lock_that_is_a_folder_is_one_line(tmp_path, capsys):
+    """A `.lock` that is a folder: one line saying so, not IsADirectoryError (the sweep) and not an advice to
+    --resume that fails the same way (training)."""
+    (tmp_path / files.LOCK).mkdir()
+    with pytest.raises(files.OutputError, match="is a folder, not the lock file"):
+        with files.RunLock(tmp_path):
+            pass
+
+
+def _signal_run(tmp_path, signum):
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "auvjax.train", "--preset", "tiny", "--episodes", "4000",
+                             "--num-chunks", "400", "--out", str(out), "--no-progress"], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    while proc.poll() is None and not (out / checkpoint.CHECKPOINT).exists():
+        time.sleep(0.05)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=120)
+    return out, proc.returncode, err
+
+
+@pytest.mark.parametrize("name, code", [("SIGINT", 130), pytest.param("SIGTERM", 143, marks=pytest.mark.slow)])
+def test_a_signal_ends_in_one_line_with_the_checkpoint_complete(tmp_path, name, code):
+    """Ctrl-C (SIGINT) and SIGTERM end with exit 130 / 143 and one last line naming `--resume DIR`, no
+    KeyboardInterrupt traceback, and a checkpoint that passes the resume check. Catches the signals left to
+    Python's defaults (a 30-line traceback for SIGINT, a silent death for SIGTERM)."""
+    import signal
+
+    out, rc, err = _signal_run(tmp_path, getattr(signal, name))
+    assert rc == code and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].endswith(f"stopped by {name}; the last complete checkpoint is kept: "
+                                                 f"continue with --resume {out}"), err
+    assert checkpoint.check_run(out).raw["step"] > 0

@@ -1,0 +1,53 @@
+"""What every `python -m auvjax.<tool>` does before JAX is imported: check JAX's environment variables (one line
+naming the variable, exit 2) and turn SIGINT and SIGTERM into `Stopped` (exit 130 / 143, `finally` blocks run)."""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+
+# The values JAX's own parser takes (jax._src.config.bool_env), and the platform names JAX knows without plugins.
+TRUTH = ("y", "yes", "t", "true", "on", "1", "n", "no", "f", "false", "off", "0")
+PLATFORMS = ("cpu", "gpu", "cuda", "rocm", "tpu", "oneapi", "metal")
+
+
+class Stopped(SystemExit):
+    """SIGINT or SIGTERM arrived; raised in the main thread, so writes in progress finish or roll back. Its exit
+    code is the shell's 128 + the signal's number (130 for SIGINT, 143 for SIGTERM); uncaught, it prints nothing."""
+
+    def __init__(self, signum: int):
+        super().__init__(128 + signum)
+        self.signal = signal.Signals(signum).name
+
+
+def environment_error(environ=os.environ) -> str | None:
+    """The one-line complaint about JAX_ENABLE_X64 or JAX_PLATFORMS that JAX would raise as a traceback, or None."""
+    x64 = environ.get("JAX_ENABLE_X64")
+    if x64 is not None and x64.lower() not in TRUTH:
+        return f"environment variable JAX_ENABLE_X64: expected true or false (or 1/0, yes/no, on/off), got {x64!r}"
+    platforms = environ.get("JAX_PLATFORMS", "")
+    if platforms.strip() and any(p.strip().lower() not in PLATFORMS for p in platforms.split(",")):
+        return (f"environment variable JAX_PLATFORMS: expected a comma-separated list of {', '.join(PLATFORMS)} "
+                f"(or empty: JAX chooses), got {platforms!r}")
+    return None
+
+
+def _stop(signum, frame):
+    raise Stopped(signum)
+
+
+def catch_signals() -> None:
+    """From now on SIGINT and SIGTERM raise `Stopped` in the main thread."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, _stop)
+
+
+def prepare_cli() -> None:
+    """For a command line (`python -m auvjax.<tool>`): a bad JAX environment variable is one line and exit 2;
+    SIGINT and SIGTERM raise `Stopped`. Called by the package's `__init__` before any module imports JAX."""
+    tool = sys.orig_argv[sys.orig_argv.index("-m") + 1] if "-m" in sys.orig_argv[:-1] else "auvjax"
+    err = environment_error()
+    if err is not None:
+        print(f"python -m {tool}: error: {err}", file=sys.stderr)
+        raise SystemExit(2)
+    catch_signals()
