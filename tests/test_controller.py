@@ -136,3 +136,20 @@ def test_wrapped_heading_error():
     e = tracking_error(jnp.asarray([0.0, 0.0, 3.1]), jnp.asarray([0.0, 0.0, -3.1]))
     assert float(e[2]) == pytest.approx(float(ssa(jnp.float32(6.2))), abs=1e-6)
     assert abs(float(e[2])) < 0.1
+
+
+def test_the_oracle_feeds_the_disturbance_forward_at_mid_sample_and_cancels_a_current():
+    """The oracle is the floor: the true model, the true disturbance and the current-relative velocity. Held over a
+    sample, its feed-forward must be d at the sample's midpoint (the mean of a smooth d over the sample to second
+    order): with the exact model the steady x and y MSE is ~1.5e-7 at dt 0.1; d at the sample's start leaves ~3e-4.
+    In a steady 0.5 m/s current it cancels the drag on nu_r = nu - nu_current (~2e-5); drag on nu, or on
+    nu + nu_current, leaves 1e-2 and more. Catches the feed-forward a half sample late, the oracle's nu_r of the
+    wrong sign, and a backstepping law that ignores the nu_r it is given."""
+    base = cl.SimConfig(start="on-reference", horizon=40.0, steady_t0=20.0)
+    base = base.replace(controller=base.controller.replace(controller="oracle"))
+    current = base.replace(disturbance=base.disturbance.replace(disturbance="current", current_sigma=0.0,
+                                                                current_speed=0.5))
+    runs = [rollout.make_rollout(c, 4) for c in (base, current)]
+    (paper, _), (steady, _) = jax.device_get(jax.jit(lambda k: [r(k)[:2] for r in runs])(jax.random.key(7)))
+    assert np.max(paper["mse_steady"][:2]) < 2e-6, paper["mse_steady"]
+    assert np.max(steady["mse_steady"][:2]) < 1e-3, steady["mse_steady"]

@@ -146,3 +146,25 @@ def test_the_three_streams_never_share_a_key():
     assert per_rollout(stream_key(0, "validation")).isdisjoint(per_rollout(stream_key(0, "test")))
     with pytest.raises(ValueError, match="stream must be one of"):
         stream_key(0, "eval")
+
+
+def test_each_threshold_is_compared_with_its_own_quantity():
+    """Values between the thresholds (heading_slip_max pi, heading_rms_max 0.3; nu_max 20 m/s, r_max 2 rad/s,
+    err_max 500 m) tell each one from the others: a 1 rad slip is under pi (tracked) though over 0.3, an RMS of
+    0.5 rad over 0.3 (heading_lost) though under pi; the x axis' RMS does not count; 15 m/s surge is under nu_max
+    though over r_max; a 100 m error under err_max though over nu_max. Catches each comparison made with another
+    threshold or another quantity."""
+    cfg = cl.SimConfig()
+    per = {"heading_slip": jnp.asarray([1.0, 3.5, 0.1, 0.1, 0.1]),
+           "rmse_steady": jnp.asarray([[0.5, 0.5, 0.1, 0.5, 0.5], [0.0] * 5, [0.1, 0.1, 0.5, jnp.nan, 0.1]])}
+    code = outcomes.classify(per, jnp.asarray([False, False, False, False, True]), cfg)
+    assert [outcomes.OUTCOMES[c] for c in np.asarray(code)] == ["tracked", "heading_lost", "heading_lost",
+                                                               "tracked", "diverged"]
+    cases = {"surge 15 m/s": ([15.0, 0, 0], [0, 0], False), "sway 25 m/s": ([0, 25.0, 0], [0, 0], True),
+             "yaw rate 1.5 rad/s": ([0, 0, 1.5], [0, 0], False), "yaw rate 2.5 rad/s": ([0, 0, 2.5], [0, 0], True),
+             "error 100 m": ([0, 0, 0], [60.0, 80.0], False), "error 600 m": ([0, 0, 0], [0, 600.0], True)}
+    nu = jnp.asarray([c[0] for c in cases.values()], jnp.float32).T
+    e = jnp.asarray([c[1] + [0.0] for c in cases.values()], jnp.float32).T
+    plant = cl.PlantState(jnp.zeros_like(nu), nu, jnp.zeros_like(nu))
+    bad = dict(zip(cases, np.asarray(cl.is_bad(cfg, plant, e)).tolist()))
+    assert bad == {name: c[2] for name, c in cases.items()}

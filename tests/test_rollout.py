@@ -276,3 +276,15 @@ def test_cli_split_over_two_devices_gives_the_same_results(tmp_path):
     assert odd.returncode == 2 and len(err.strip().splitlines()) == 1, err
     assert "argument --devices: must divide --num-rollouts (7); allowed: 1, 7; got 2" in err, err
     assert not (tmp_path / "odd").exists()
+
+
+def test_the_steady_window_starts_at_steady_t0_in_seconds_for_any_dt():
+    """mse_steady is the mean squared error over the samples at t >= steady_t0 = 30 s of a 40 s rollout, whatever
+    the sample time: 100 samples at dt 0.1, 200 at dt 0.05. Catches a window counted in samples (k >= 30: from 3 s
+    at dt 0.1) or ending where it should start."""
+    for dt in (0.1, 0.05):
+        cfg = cl.SimConfig(start="on-reference", horizon=40.0, steady_t0=30.0, dt=dt)
+        per, _, trace = jax.device_get(rollout.make_rollout(cfg, 2, trajectory=True)(jax.random.key(3)))
+        window = trace.t[:, 0] >= 30.0 - 1e-4
+        assert abs(int(window.sum()) - round(10.0 / dt)) <= 1 and window[-1] and not window[0]
+        np.testing.assert_allclose(per["mse_steady"], np.mean(trace.e[window] ** 2, axis=0), rtol=1e-4)
