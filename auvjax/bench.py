@@ -69,14 +69,18 @@ class Command:
 
 # --- helpers shared by subcommands ------------------------------------------------------------------------------
 
+MAX_BATCH, MAX_STEPS = 1 << 22, 10**7  # the rollout CLI's --num-rollouts bound; 10^7 steps of the paper's loop
+
+
 def _int_list(name):
     def parse(text):
+        wanted = f"expected comma-separated integers from 1 to {MAX_BATCH}, got {text!r}"
         try:
             values = [int(p) for p in text.split(",") if p.strip()]
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text!r}") from None
-        if not values or min(values) < 1:
-            raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text!r}")
+            raise argparse.ArgumentTypeError(wanted) from None
+        if not values or min(values) < 1 or max(values) > MAX_BATCH:
+            raise argparse.ArgumentTypeError(wanted)
         return values
     return parse
 
@@ -234,13 +238,13 @@ def add_sim_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/bench/sim.json",
                    help="JSON report, checked writable before any work [default: runs/bench/sim.json]")
     p.add_argument("--jax-n", type=_int_list("jax-n"), default=None, metavar="N,N,...",
-                   help=f"JAX batch sizes [default: {','.join(map(str, SIM_FULL['jax_n']))}]")
+                   help=f"JAX batch sizes (1 to {MAX_BATCH}) [default: {','.join(map(str, SIM_FULL['jax_n']))}]")
     p.add_argument("--numpy-n", type=_int_list("numpy-n"), default=None, metavar="N,N,...",
-                   help=f"NumPy batch sizes [default: {','.join(map(str, SIM_FULL['numpy_n']))}]")
-    p.add_argument("--steps", type=cli.bounded(int, 1), default=None,
-                   help=f"JAX steps per rollout [default: {SIM_FULL['jax_steps']}]")
-    p.add_argument("--numpy-steps", type=cli.bounded(int, 1), default=None,
-                   help=f"NumPy steps per rollout [default: {SIM_FULL['numpy_steps']}]")
+                   help=f"NumPy batch sizes (1 to {MAX_BATCH}) [default: {','.join(map(str, SIM_FULL['numpy_n']))}]")
+    p.add_argument("--steps", type=cli.bounded(int, 1, MAX_STEPS), default=None,
+                   help=f"JAX steps per rollout (1 to {MAX_STEPS}) [default: {SIM_FULL['jax_steps']}]")
+    p.add_argument("--numpy-steps", type=cli.bounded(int, 1, MAX_STEPS), default=None,
+                   help=f"NumPy steps per rollout (1 to {MAX_STEPS}) [default: {SIM_FULL['numpy_steps']}]")
     p.add_argument("--repeats", type=cli.bounded(int, 1), default=None, help="timed runs, best kept [default: 3]")
     p.add_argument("--seed", type=cli.bounded(int, 0, 2**31 - 1), default=0)
     cli.add_devices_flag(p, what="every --jax-n above 1 (N = 1 runs on one device only)")
@@ -264,6 +268,10 @@ def run_sim(args: argparse.Namespace) -> int:
     npr = load_numpy_reference()
     key = jax.random.key(args.seed)
     cfg = sim_config(plan["jax_steps"])
+    try:  # the largest batch, before any allocation
+        rollout.check_memory(cfg, max(plan["jax_n"]), "--jax-n")
+    except cli.UsageError as err:
+        cli.fail(prog, str(err))
     print(f"sim benchmark on {jax.default_backend()} ({jax.devices()[0]}); paper case: disturbance "
           f"{cfg.disturbance.disturbance}, start {cfg.start}, dt {cfg.dt}, {cfg.dtype}, eps_mass "
           f"{cfg.plant.eps_mass}, eps_damp {cfg.plant.eps_damp}; best of {plan['repeats']}; "

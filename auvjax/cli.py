@@ -126,6 +126,15 @@ def config_from_args(cfg, args: argparse.Namespace):
     return apply_updates(cfg, updates)
 
 
+def refuse_ignored(prog: str, args: argparse.Namespace, ignored: dict[str, str]) -> None:
+    """Exit 2 with one line for the first config flag the user gave whose field is in `ignored` (field name ->
+    why it has no effect): a flag that would be silently ignored."""
+    for key, value in vars(args).items():
+        name = key.split("__")[-1]
+        if key.startswith("cfg__") and value is not None and name in ignored:
+            fail(prog, f"argument {flag_name(name)}: has no effect here ({ignored[name]})")
+
+
 def fail(prog: str, message: str) -> None:
     """Print one usage-error line and exit 2."""
     print(f"{prog}: error: {message}", file=sys.stderr)

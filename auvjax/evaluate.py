@@ -28,7 +28,12 @@ def parse(argv):
     p.add_argument("--json", default=None, metavar="PATH", help="also write the result as JSON to PATH")
     cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
-    run = Path(args.run)
+    # the output first: writable (its folder created), before any work
+    args.json = cli.output_file(PROG, "--json", args.json) if args.json is not None else None
+    try:
+        run = files.check_length(args.run)
+    except files.OutputError as err:
+        p.error(f"argument RUN: {err}")
     if not (run / checkpoint.CHECKPOINT).exists():
         p.error(f"argument RUN: no {checkpoint.CHECKPOINT} in {run}")
     return args
@@ -38,8 +43,9 @@ def main(argv=None) -> int:
     """CLI entry point."""
     args = parse(sys.argv[1:] if argv is None else argv)
     cli.use_compile_cache(args.compile_cache, PROG)
-    json_path = cli.output_file(PROG, "--json", args.json) if args.json else None  # writable, before any work
-    from auvjax.evaluation import compare
+    json_path = args.json
+    from auvjax.evaluation import compare, eval_sim
+    from auvjax.rollout import check_memory
     from auvjax.streams import stream_key
     from auvjax.train import format_report
 
@@ -50,6 +56,10 @@ def main(argv=None) -> int:
         cli.fail(PROG, f"argument RUN: {err}")
     cfg = policy.config
     n = args.eval_rollouts or cfg.eval_rollouts
+    try:  # L, LRL and the oracle: three batches of n rollouts
+        check_memory(eval_sim(cfg.env, cfg.eval_horizon), n, "--eval-rollouts", batches=3)
+    except cli.UsageError as err:
+        cli.fail(PROG, str(err))
     result = compare(cfg.env, cfg.td3, policy.actor_params, stream_key(seed, args.stream), n, cfg.eval_horizon,
                      oracle=True)
     result.update(seed=seed, stream=args.stream, run=str(args.run))

@@ -96,28 +96,60 @@ def _reject_constant(name: str):
     raise ValueError(f"non-finite number {name} is not strict JSON")
 
 
-def loads(text: str, what: str = "JSON") -> Any:
-    """Parse strict JSON (NaN and Infinity rejected); a bad document is one `FileFormatError` line."""
+def _unique_keys(pairs):
+    seen = {}
+    for k, v in pairs:
+        if k in seen:
+            raise ValueError(f"duplicate key {k!r}")
+        seen[k] = v
+    return seen
+
+
+def _depth(obj) -> int:
+    """How deeply lists and objects nest in `obj` (0 for a number or a string), without recursion."""
+    deepest, todo = 0, [(obj, 1)]
+    while todo:
+        node, level = todo.pop()
+        if isinstance(node, (dict, list)):
+            deepest = max(deepest, level)
+            todo.extend((v, level + 1) for v in (node.values() if isinstance(node, dict) else node))
+    return deepest
+
+
+def loads(text: str, what: str = "JSON", unique_keys: bool = False, max_depth: int | None = None) -> Any:
+    """Parse strict JSON (NaN and Infinity rejected; with `unique_keys` a key given twice in one object, which
+    JSON parsers silently resolve last-wins, too; with `max_depth` lists and objects nested deeper); a bad document
+    is one `FileFormatError` line."""
     try:
-        return json.loads(text, parse_constant=_reject_constant)
+        data = json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_unique_keys if unique_keys else None)
     except ValueError as err:  # JSONDecodeError is a ValueError
         raise FileFormatError(f"{what} is not valid strict JSON: {err}") from None
+    except RecursionError:
+        raise FileFormatError(f"{what} nests lists or objects too deeply") from None
+    if max_depth is not None and _depth(data) > max_depth:
+        raise FileFormatError(f"{what} nests lists or objects more than {max_depth} deep")
+    return data
 
 
-def read_json(path: Path | str) -> Any:
-    """Read a strict-JSON file; missing, unreadable, non-UTF-8 or malformed files are one `FileFormatError` line."""
+def read_json(path: Path | str, max_bytes: int | None = None, **checks) -> Any:
+    """Read a strict-JSON file (at most `max_bytes`, when given; `checks` as `loads`); missing, unreadable,
+    oversized, non-UTF-8 or malformed files are one `FileFormatError` line."""
     path = Path(path)
     try:
-        text = path.read_bytes().decode("utf-8")
+        with open(path, "rb") as f:
+            data = f.read() if max_bytes is None else f.read(max_bytes + 1)
+        text = data.decode("utf-8")
     except FileNotFoundError:
         raise FileFormatError(f"{path} does not exist") from None
     except UnicodeDecodeError:
         raise FileFormatError(f"{path} is not UTF-8 text") from None
     except OSError as err:
         raise FileFormatError(f"{path} cannot be read: {err.strerror}") from None
+    if max_bytes is not None and len(data) > max_bytes:
+        raise FileFormatError(f"{path} is larger than {max_bytes} bytes")
     if not text.strip():
         raise FileFormatError(f"{path} is empty")
-    return loads(text, str(path))
+    return loads(text, str(path), **checks)
 
 
 def append_jsonl(handle, obj: Any) -> None:
@@ -163,11 +195,28 @@ def _probe(directory: Path) -> None:
         os.unlink(tmp)
 
 
+NAME_MAX, PATH_MAX = 255, 4095  # bytes of one path component and of a whole path (Linux)
+
+
+def check_length(path: Path | str) -> Path:
+    """`path`, unless a component of it is longer than NAME_MAX bytes or the whole longer than PATH_MAX (the
+    system calls would fail with 'File name too long'): then `OutputError` naming the component."""
+    path = Path(path)
+    if len(os.fsencode(path)) > PATH_MAX:
+        raise OutputError(f"the path is {len(os.fsencode(path))} bytes long (at most {PATH_MAX})")
+    for part in path.parts:
+        if len(os.fsencode(part)) > NAME_MAX:
+            shown = part if len(part) <= 40 else part[:20] + "..." + part[-12:]
+            raise OutputError(f"the path component {shown!r} is {len(os.fsencode(part))} bytes long (at most "
+                              f"{NAME_MAX})")
+    return path
+
+
 def ensure_dir(path: Path | str) -> Path:
     """Create folder `path` (and parents) and prove it is writable; `OutputError` naming the reason otherwise."""
     if not str(path).strip():
         raise OutputError("empty path")
-    path = Path(path)
+    path = check_length(path)
     for parent in (path, *path.parents):
         if parent.exists() and not parent.is_dir():
             raise OutputError(f"{path}: {parent} is a file, not a folder")
@@ -183,7 +232,7 @@ def ensure_file_parent(path: Path | str) -> Path:
     """Check that file `path` can be written (its folder is created); `OutputError` naming the reason otherwise."""
     if not str(path).strip():
         raise OutputError("empty path")
-    path = Path(path)
+    path = check_length(path)
     if path.is_dir():
         raise OutputError(f"{path} is a folder, not a file")
     ensure_dir(path.parent)

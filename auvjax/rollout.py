@@ -120,6 +120,39 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
     return jax.jit(run)
 
 
+# XLA's temporaries within a sample (the RK4 stages, the law's and the metrics' intermediates) on top of the state
+# the batch carries from sample to sample: a margin, measured at about 3x on the CPU for the paper's loop.
+TEMPORARIES = 4
+
+
+def memory_need(cfg: cl.SimConfig, num_rollouts: int) -> int:
+    """Bytes a batch of `num_rollouts` rollouts needs: TEMPORARIES x what it carries from sample to sample (the
+    scenarios, loop states, keys and metric accumulators, from `jax.eval_shape`: nothing is allocated)."""
+    from auvjax.sweep.memory import nbytes  # the sweep's estimate of a pytree's bytes
+
+    carry = jax.eval_shape(lambda k: (draw_batch(k, cfg, num_rollouts),
+                                      batched(lambda _: accum_init(cfg.jdtype), -1)(jnp.zeros(num_rollouts))),
+                           jax.random.key(0))
+    return TEMPORARIES * nbytes(carry)
+
+
+def check_memory(cfg: cl.SimConfig, num_rollouts: int, flag: str, batches: int = 1) -> None:
+    """Raise UsageError naming `flag` when `batches` batches of `num_rollouts` rollouts (run one after the other,
+    each kept until the end) would not fit in the memory available (a device's, else the host's); before any
+    allocation, as the sweep refuses a population that will not fit."""
+    from auvjax.cli import UsageError
+    from auvjax.sharding import device_memory_bytes, host_memory_bytes
+    from auvjax.sweep.memory import gb
+
+    need = batches * memory_need(cfg, num_rollouts)
+    device = jax.devices()[0]
+    avail = (device_memory_bytes(device) if device.platform != "cpu" else None) or host_memory_bytes()
+    if need > avail:
+        fit = max(1, num_rollouts * avail // need)
+        raise UsageError(f"argument {flag}: {num_rollouts} rollouts need ~{gb(need)} but {gb(avail)} is available "
+                         f"on this {device.platform}; use {fit} or fewer")
+
+
 def evaluate(cfg: cl.SimConfig, key, num_rollouts: int, compensator: Compensator | None = None, *comp_args) -> dict:
     """Run N rollouts and return the aggregated metrics (`stats.summarize`) as plain Python."""
     per, diverged, _ = make_rollout(cfg, num_rollouts, compensator=compensator)(key, *comp_args)
@@ -158,9 +191,14 @@ def main(argv=None) -> int:
         validate(cfg)
     except cli.UsageError as err:
         cli.fail(parser.prog, str(err))
+    cli.refuse_ignored(parser.prog, args, ignored_fields(cfg))
     cli.use_compile_cache(args.compile_cache, parser.prog)
     mesh = cli.devices_mesh(parser.prog, args.devices, args.num_rollouts)  # before the first JAX operation
     out = cli.output_dir(parser.prog, "--out", args.out)
+    try:
+        check_memory(cfg, args.num_rollouts, "--num-rollouts")
+    except cli.UsageError as err:
+        cli.fail(parser.prog, str(err))
     run = make_rollout(cfg, args.num_rollouts, mesh=mesh)
 
     start = time.perf_counter()
@@ -181,6 +219,21 @@ def main(argv=None) -> int:
     print(f"{args.num_rollouts} rollouts on {devices_used} device(s) in {elapsed:.1f} s, compile included")
     print(f"wrote {out / 'metrics.json'} and {out / 'trajectory.png'}")
     return 0
+
+
+def ignored_fields(cfg: cl.SimConfig) -> dict[str, str]:
+    """The fields that have no effect in `cfg` (field name -> the setting that would give them one)."""
+    out = {}
+    if cfg.reference.reference != "mix":
+        out["families"] = "it needs --reference mix"
+    if not cfg.reference.random_path:
+        out.update(dict.fromkeys(("size_range", "speed_range"), "it needs --random-path true"))
+    if not cfg.sensors.sensor_noise:
+        out.update(dict.fromkeys(("eta_white", "eta_bias", "nu_white", "nu_bias"), "it needs --sensor-noise true"))
+    if "current" not in cfg.disturbance.components:
+        out.update(dict.fromkeys(("current_speed", "current_sigma", "current_tau"),
+                                 "it needs a current in --disturbance, e.g. paper+current"))
+    return out
 
 
 def validate(cfg: cl.SimConfig) -> None:

@@ -20,7 +20,7 @@ from auvjax.metrics import AXES
 from auvjax.rollout import format_control, format_table
 from auvjax.scenarios import SCENARIOS
 from auvjax.streams import stream_key
-from auvjax.rollout import validate as validate_sim
+from auvjax.rollout import ignored_fields, validate as validate_sim
 from auvjax.trainer import TrainConfig, compile_trainer, make_trainer
 from auvjax.trainer import validate as validate_train
 
@@ -117,7 +117,10 @@ def holds_run(out: Path) -> bool:
 def _directory(text: str, flag: str, prog: str) -> Path:
     if not text.strip():
         cli.fail(prog, f"argument {flag}: expected a folder, got an empty string")
-    return Path(text)
+    try:
+        return files.check_length(text)
+    except files.OutputError as err:
+        cli.fail(prog, f"argument {flag}: {err}")
 
 
 def parse(argv):
@@ -175,6 +178,7 @@ def parse(argv):
             validate_sim(cfg.env.sim)
         except (ValueError, cli.UsageError) as err:
             cli.fail(parser.prog, str(err))
+        cli.refuse_ignored(parser.prog, args, ignored_fields(cfg.env.sim))
     try:
         files.ensure_dir(out)
     except files.OutputError as err:
@@ -261,8 +265,10 @@ def write_figures(cfg: TrainConfig, actor_params, seed: int, out: Path) -> None:
     plot_forces(tr["LRL"], out / "forces.png", cfg.env.sim.plant.tau_max, "LRL forces")
 
 
-def continue_hint(out: Path) -> str:
-    """What a stopped run in `out` has kept and how to go on, for its last line."""
+def continue_hint(out: Path | None) -> str:
+    """What a stopped run in `out` (None: not chosen yet) has kept and how to go on, for its last line."""
+    if out is None:
+        return "nothing was saved"
     if (out / checkpoint.CHECKPOINT).exists():
         return f"the last complete checkpoint is kept: continue with --resume {out}"
     if (out / checkpoint.CONFIG).exists() and (out / checkpoint.RUN).exists():
@@ -280,8 +286,8 @@ def main(argv=None) -> int:
         result = run(cfg, out, seed, resume=args.resume is not None, save_buffer=not args.no_save_buffer,
                      progress=not args.no_progress)
     except entry.Stopped as stop:
-        hint = continue_hint(out) if out is not None else "nothing was saved"
-        print(f"{chr(10) if sys.stderr.isatty() else ''}{prog}: stopped by {stop.signal}; {hint}", file=sys.stderr)
+        print(f"{chr(10) if sys.stderr.isatty() else ''}{prog}: stopped by {stop.signal}; {continue_hint(out)}",
+              file=sys.stderr)
         return stop.code
     except files.FileFormatError as err:  # e.g. a checkpoint of another config
         cli.fail(prog, f"argument --resume: {err}")

@@ -393,3 +393,109 @@ def test_every_help_text_prints(module, capsys):
         importlib.import_module(module).main(["--help"])
     assert exit_info.value.code == 0
     assert capsys.readouterr().out.startswith("usage:")
+
+
+LONG = "a" * 300
+
+
+def _long_path_cases(tmp_path):
+    from auvjax import evaluate, train
+    from auvjax.sweep import cli as sweep_cli
+
+    run = tmp_path / "run"  # not a run: the path is refused before it is looked at
+    return {"train --out": (lambda: train.parse(["--preset", "tiny", "--out", str(tmp_path / LONG)]), "--out"),
+            "train --resume": (lambda: train.parse(["--resume", str(tmp_path / LONG)]), "--resume"),
+            "rollout --out": (lambda: rollout.main(["--num-rollouts", "2", "--devices", "1", "--out",
+                                                    str(tmp_path / LONG / "x")]), "--out"),
+            "sweep --out": (lambda: sweep_cli.main(["--preset", "tiny", "--devices", "1", "--out",
+                                                    str(tmp_path / LONG)]), "--out"),
+            "evaluate RUN": (lambda: evaluate.main([str(tmp_path / LONG)]), "RUN"),
+            "evaluate --json": (lambda: evaluate.main([str(run), "--json", str(tmp_path / (LONG + ".json"))]),
+                                "--json")}
+
+
+@pytest.mark.parametrize("case", ["train --out", "train --resume", "rollout --out", "sweep --out", "evaluate RUN",
+                                  "evaluate --json"])
+def test_an_over_long_path_is_one_line(case, tmp_path, capsys, monkeypatch):
+    """A path component over 255 bytes: one line naming the flag and the limit, exit 2 (was OSError: File name too
+    long). Mistake: a length check in one CLI's path but not another's (the check lives in files.check_length,
+    which every output check calls)."""
+    monkeypatch.setattr(rollout, "make_rollout", _no_work)
+    call, flag = _long_path_cases(tmp_path)[case]
+    with pytest.raises(SystemExit) as stop:
+        call()
+    assert stop.value.code == 2
+    line = _one_error_line(capsys, flag)
+    assert "bytes long (at most 255)" in line, line
+
+
+def test_evaluate_refuses_an_empty_json_path(tmp_path, capsys):
+    """Mistake: `--json ''` taken as 'no --json' (exit 0, nothing written)."""
+    from auvjax import evaluate
+
+    with pytest.raises(SystemExit) as stop:
+        evaluate.main([str(tmp_path), "--json", ""])
+    assert stop.value.code == 2 and "expected a path" in _one_error_line(capsys, "--json")
+
+
+@pytest.mark.parametrize("env, words", [({"JAX_ENABLE_X64": "maybe"}, ["JAX_ENABLE_X64", "'maybe'"]),
+                                        ({"JAX_PLATFORMS": "bogus"}, ["JAX_PLATFORMS", "'bogus'"]),
+                                        ({"JAX_PLATFORMS": "cpu,bogus"}, ["JAX_PLATFORMS"])])
+def test_bad_jax_environment_variables_are_one_line(env, words):
+    """Mistake: the variables left to JAX, whose import (or first device) raises a traceback. `entry` checks them
+    before JAX is imported; values JAX takes pass."""
+    from auvjax import entry
+
+    line = entry.environment_error(env)
+    assert all(w in line for w in words), line
+    for good in ({"JAX_ENABLE_X64": "True"}, {"JAX_ENABLE_X64": "0"}, {"JAX_PLATFORMS": "cpu"},
+                 {"JAX_PLATFORMS": "cuda,cpu"}, {"JAX_PLATFORMS": ""}):
+        assert entry.environment_error(good) is None, good
+
+
+def test_a_cli_checks_the_environment_before_importing_jax():
+    """The one subprocess check: `python -m auvjax.train` with JAX_ENABLE_X64=maybe exits 2 with one line naming the
+    variable, before JAX is imported (so no traceback from JAX's import)."""
+    env = {**os.environ, "JAX_ENABLE_X64": "maybe", "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, "-m", "auvjax.train", "--preset", "tiny"], env=env, cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "JAX_ENABLE_X64" in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize("argv, flag", [(["sim", "--jax-n", "1000000000"], "--jax-n"),
+                                        (["sim", "--steps", "1000000000000"], "--steps"),
+                                        (["sim", "--numpy-steps", "1000000000000"], "--numpy-steps")])
+def test_bench_sim_sizes_are_bounded(argv, flag, capsys):
+    """Mistake: unbounded sizes (--jax-n 10^9 allocated 12 GB and died; --steps 10^12 overflowed)."""
+    with pytest.raises(SystemExit) as stop:
+        bench.main(argv)
+    line = _one_error_line(capsys, flag)
+    assert stop.value.code == 2 and ("from 1 to 4194304" in line or "between 1 and 10000000" in line), line
+
+
+def test_rollouts_that_will_not_fit_are_refused_before_allocating(tmp_path, monkeypatch, capsys):
+    """On a host with 1 MB free, 4096 rollouts (~6.6 MB) are refused in one line naming --num-rollouts and what
+    fits, before anything is allocated; 256 (~0.4 MB) fit. Mistake: no estimate at all (rollout and evaluate ran
+    at 2 GB and more), or an estimate not compared with what is available."""
+    monkeypatch.setattr(sharding, "host_memory_bytes", lambda: 10**6)
+    monkeypatch.setattr(rollout, "make_rollout", _no_work)
+    with pytest.raises(SystemExit) as stop:
+        rollout.main(["--num-rollouts", "4096", "--devices", "1", "--out", str(tmp_path)])
+    line = _one_error_line(capsys, "--num-rollouts")
+    assert stop.value.code == 2 and "4096 rollouts need" in line and "or fewer" in line, line
+    rollout.check_memory(rollout.cl.SimConfig(), 256, "--num-rollouts")
+
+
+@pytest.mark.parametrize("argv, flag", [(["--families", "circle+line"], "--families"),
+                                        (["--size-range", "5,10"], "--size-range"),
+                                        (["--sensor-noise", "false", "--eta-white", "0.1"], "--eta-white"),
+                                        (["--current-speed", "0.3"], "--current-speed")])
+def test_a_flag_the_config_ignores_is_refused(argv, flag, capsys):
+    """Mistake: flags with no effect taken silently (--families without a mix reference, --size-range without a
+    drawn path, noise sizes without sensor noise, a current's settings without a current)."""
+    from auvjax import train
+
+    with pytest.raises(SystemExit) as stop:
+        train.parse(["--preset", "tiny", *argv])
+    assert stop.value.code == 2 and "has no effect here" in _one_error_line(capsys, flag)
+    train.parse(["--preset", "realistic", "--eta-white", "0.1", "--current-speed", "0.3", "--out", "unused"])

@@ -194,3 +194,29 @@ def test_spec_values_keep_their_precision(tmp_path):
     assert m.cfg.td3.actor_lr == 0.0012345678 and m.cfg.td3.critic_lr == 0.00023456789
     assert m.cfg.env.q_weight == (1.25, 2.5, 1.0)
     assert spec.to_dict()["random"]["critic_lr"] == "choice:0.00023456789"
+
+
+@pytest.mark.parametrize("text, words", [
+    ('{"preset": "tiny", "preset": "paper"}', ["duplicate key 'preset'"]),
+    ('{"preset": "tiny", "grid": {"gamma": [0.9], "gamma": [0.8]}}', ["duplicate key 'gamma'"]),
+    ('{"preset": "tiny", "random": {"gamma": {"dist": "uniform", "low": 0.9, "high": 0.95, "hgih": 1}}}',
+     ["random: gamma: unknown key 'hgih'"]),
+    ("[" * 100_000 + "]" * 100_000, ["nests lists or objects too deeply"]),
+    ('{"preset": "tiny", "grid": {"gamma": [[[[[[[[0.9]]]]]]]]}}', ["more than 8 deep"]),
+    ('{"preset": "tiny"}' + " " * (1 << 20), ["larger than 1048576 bytes"]),
+])
+def test_a_spec_is_bounded_and_unambiguous(text, words, tmp_path, capsys):
+    """Mistakes: a spec's duplicate keys resolved last-wins (at the top or inside a grid), an unknown key of a
+    random entry ignored (a typo'd bound silently defaulted), a deep spec ending in RecursionError, and a spec read
+    without bound (--spec /dev/zero until MemoryError)."""
+    path = tmp_path / "spec.json"
+    path.write_text(text)
+    err = _fails(["--spec", str(path), "--dry-run", "--devices", "1"], capsys)
+    assert "--spec" in err and all(w in err for w in words), err
+
+
+def test_a_coordinator_that_does_not_resolve_fails_at_once(capsys):
+    """Mistake: --coordinator-address nohost:1 accepted, then waited for until --coordinator-timeout (120 s)."""
+    err = _fails(["--preset", "tiny", "--distributed", "--coordinator-address", "nohost.invalid:1",
+                  "--num-processes", "2", "--process-id", "0"], capsys)
+    assert "--coordinator-address" in err and "does not resolve" in err, err

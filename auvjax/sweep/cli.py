@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import socket
 import sys
 import time
 from pathlib import Path
@@ -33,6 +34,11 @@ def _address(text: str) -> str:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT with a port between 1 and 65535, got {text!r}")
+    try:  # at once: an unknown host would otherwise be waited for until --coordinator-timeout
+        socket.getaddrinfo(host.strip("[]"), int(port))
+    except (socket.gaierror, UnicodeError) as err:
+        raise argparse.ArgumentTypeError(f"the host {host!r} does not resolve ({getattr(err, 'strerror', err)})") \
+            from None
     return text
 
 

@@ -13,7 +13,8 @@ from auvjax.sweep.members import Member, programs
 from auvjax.trainer import TrainConfig, make_trainer
 
 
-def _nbytes(shape) -> int:
+def nbytes(shape) -> int:
+    """Bytes of the arrays of a pytree (concrete or `jax.eval_shape`'s), PRNG keys as their 8 bytes of data."""
     total = 0
     for x in jax.tree.leaves(shape):
         size = int(np.prod(x.shape)) if x.shape else 1
@@ -24,8 +25,8 @@ def _nbytes(shape) -> int:
 def member_memory(cfg: TrainConfig) -> dict:
     """Bytes one member holds: its replay buffer's rows and the rest of the train state (both from eval_shape)."""
     state = jax.eval_shape(make_trainer(cfg).init, jax.random.key(0), cfg)
-    buffer = _nbytes(state.buffer.replace(ptr=None, size=None))  # the rows; the two counters count as state
-    rest = _nbytes(state.replace(buffer=None))
+    buffer = nbytes(state.buffer.replace(ptr=None, size=None))  # the rows; the two counters count as state
+    rest = nbytes(state.replace(buffer=None))
     return {"buffer": buffer, "state": rest, "total": buffer + rest}
 
 

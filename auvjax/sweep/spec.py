@@ -27,6 +27,8 @@ MAX_SEED = 2**31 - 1
 MAX_SAMPLE_SEED = 2**63 - 1
 MAX_MEMBERS = 10**6  # members of one sweep (settings x seeds), and so the largest seed count
 MAX_PER_PROGRAM = 10**7
+MAX_SPEC_BYTES = 1 << 20  # a spec file is read no further (--spec /dev/zero)
+MAX_SPEC_DEPTH = 8  # lists and objects nested deeper than any spec needs (a random choice of tuples is 5)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -273,9 +275,10 @@ def spec_choice(data: dict, key: str, choices, default: str) -> str:
 
 
 def read_spec(path: str) -> dict:
-    """A spec file: a strict-JSON object with only SPEC_KEYS; UsageError (one line) for anything else."""
+    """A spec file: a strict-JSON object of at most MAX_SPEC_BYTES, nested at most MAX_SPEC_DEPTH deep, with only
+    SPEC_KEYS and no key twice in any object; UsageError (one line) for anything else."""
     try:
-        data = files.read_json(path)
+        data = files.read_json(path, max_bytes=MAX_SPEC_BYTES, unique_keys=True, max_depth=MAX_SPEC_DEPTH)
     except files.FileFormatError as err:
         raise cli.UsageError(f"argument --spec: {err}") from None
     if not isinstance(data, dict):
@@ -309,6 +312,11 @@ def _random_table(data: dict, fields: Fields) -> dict:
     for raw, v in entry.items():
         name = fields.name(raw, "--spec random")
         if isinstance(v, dict):
+            allowed = ("dist", "values") if v.get("dist") == "choice" else ("dist", "low", "high")
+            bad = [k for k in v if k not in allowed]
+            if bad:
+                raise cli.UsageError(f"argument --spec: random: {name}: unknown key {shown(bad[0])} (allowed for "
+                                     f"dist {shown(v.get('dist'))}: {', '.join(allowed)})")
             parts = v.get("values", []) if v.get("dist") == "choice" else [v.get("low"), v.get("high")]
             v = ":".join([str(v.get("dist", "")), *(format_value(p, exact=True) for p in parts)])
         if not isinstance(v, str):
