@@ -2,6 +2,7 @@
 naming the variable, exit 2) and turn SIGINT and SIGTERM into `Stopped` (exit 130 / 143, `finally` blocks run)."""
 from __future__ import annotations
 
+import atexit
 import os
 import signal
 import sys
@@ -32,14 +33,45 @@ def environment_error(environ=os.environ) -> str | None:
     return None
 
 
+_stops: list[int] = []  # the signals received, first first
+_said: list[bool] = []  # whether the program has said how it stopped (else `_last_word` says it)
+
+
 def _stop(signum, frame):
+    _stops.append(signum)
     raise Stopped(signum)
 
 
-def catch_signals() -> None:
-    """From now on SIGINT and SIGTERM raise `Stopped` in the main thread."""
+def check_stop() -> None:
+    """Raise `Stopped` if a signal has arrived: its first raise may have been swallowed (Python ignores exceptions
+    raised in `__del__` methods and some callbacks), so call this at the safe points of a long loop."""
+    if _stops:
+        raise Stopped(_stops[0])
+
+
+def said_how_it_stopped() -> None:
+    """The program has printed its own last line about the stop (so the generic one is left out)."""
+    _said.append(True)
+
+
+def _quiet_unraisable(unraisable) -> None:
+    """A `Stopped` raised where Python cannot propagate it (a `__del__`, a callback) is left to `check_stop`."""
+    if not isinstance(unraisable.exc_value, Stopped):
+        sys.__unraisablehook__(unraisable)
+
+
+def _last_word(prog: str) -> None:
+    if _stops and not _said:
+        print(f"{prog}: stopped by {signal.Signals(_stops[0]).name}", file=sys.stderr)
+
+
+def catch_signals(prog: str) -> None:
+    """From now on SIGINT and SIGTERM raise `Stopped` in the main thread; a program stopped so that has not said
+    so itself ends with the line '<prog>: stopped by SIGINT' (or SIGTERM)."""
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, _stop)
+    sys.unraisablehook = _quiet_unraisable
+    atexit.register(_last_word, prog)
 
 
 def prepare_cli() -> None:
@@ -50,4 +82,4 @@ def prepare_cli() -> None:
     if err is not None:
         print(f"python -m {tool}: error: {err}", file=sys.stderr)
         raise SystemExit(2)
-    catch_signals()
+    catch_signals(f"python -m {tool}")

@@ -243,9 +243,11 @@ def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save
                               f"skipped_updates in {METRICS})", file=sys.stderr)
                         warned = True
                     bar.update(metrics)
+                    entry.check_stop()
         finally:  # a write in flight ends before the folder is unlocked, even when the loop was interrupted
             saver.join()
         saver.wait()
+        entry.check_stop()
         train_s = time.perf_counter() - t_start
         result = compare(cfg.env, cfg.td3, state.agent.actor_params, stream_key(seed, "test"), cfg.eval_rollouts,
                          cfg.eval_horizon, oracle=True)
@@ -285,7 +287,9 @@ def main(argv=None) -> int:
         out, seed = args.out, args.seed
         result = run(cfg, out, seed, resume=args.resume is not None, save_buffer=not args.no_save_buffer,
                      progress=not args.no_progress)
+        entry.check_stop()  # a stop whose first raise was swallowed
     except entry.Stopped as stop:
+        entry.said_how_it_stopped()
         print(f"{chr(10) if sys.stderr.isatty() else ''}{prog}: stopped by {stop.signal}; {continue_hint(out)}",
               file=sys.stderr)
         return stop.code
