@@ -6,14 +6,14 @@ without --no-save-buffer, continue it, and compare it with an uninterrupted run.
 Two uninterrupted runs of a small config (the `tiny` preset with 400 episodes in 20 chunks) are the references:
 one with the default flags (the replay buffer is checkpointed; a second such run must equal it) and one with
 --no-save-buffer. Each trial (every other one with --no-save-buffer) starts the same run in its own folder and
-stops it twice, each time with a signal drawn uniformly from SIGKILL, SIGTERM and SIGINT, at a random moment:
-once the log holds k lines (k drawn uniformly from those logged so far up to 19), after a further delay drawn
-uniformly from [0, 1.5 x the mean chunk time], so stops land before the first checkpoint, inside chunks, between a
-log line and its checkpoint, and during checkpoint writes; one first stop in three comes instead 1-5 s after the
-start (imports, compilation: before anything is saved, or before the first chunk). After each stop the run is continued the way its last
-line says: `--resume DIR` when the folder holds the run's config (a checkpoint, or a run stopped before its first
-one), else the same command again (never --overwrite). The second stop hits that continuation; a last one runs to
-the end.
+stops it twice, each time with a signal drawn uniformly from SIGKILL, SIGTERM and SIGINT, at a random moment: once
+the process holds the folder's lock and the log holds k lines (k drawn uniformly from those logged so far up to
+19), after a further delay drawn uniformly from [0, 1.5 x the mean chunk time], so stops land before the first
+checkpoint, inside chunks, between a log line and its checkpoint, during checkpoint writes and during the final
+evaluation; one first stop in three comes instead 1-5 s after the start (imports, compilation: before anything
+is saved, or before the first chunk). After each stop the run is continued the way its last line says:
+`--resume DIR` when the folder holds the run's config (a checkpoint, or a run stopped before its first one), else
+the same command again (never --overwrite). The second stop hits that continuation; a last one runs to the end.
 
 A SIGTERM or SIGINT stop is clean when the process exits 143 / 130 with no traceback and its last line names
 `--resume DIR` (or, stopped before any work, says only that it was stopped); after every stop the folder's checkpoint, if any, passes the
@@ -86,12 +86,13 @@ def _continue(out: Path, fresh: list[str]) -> list[str]:
 
 
 def _stop_in_training(lines: int | None, delay: float, signum: int, out: Path, *args) -> dict:
-    """Start a run, wait until its log exists and holds `lines` lines (None: not at all, a stop during start-up
-    and compilation), then `delay` s more, then send `signum` (if still running)."""
+    """Start a run, wait until it holds the folder's lock and its log holds `lines` lines (None: not at all, a stop
+    during start-up and compilation), then `delay` s more, then send `signum` (if still running)."""
     proc = _start(*args)
-    log = out / train.METRICS
-    while lines is not None and proc.poll() is None and (not log.exists() or len(files.read_jsonl(log)) < lines):
-        time.sleep(0.005)  # the log exists once training has started
+    log, lock = out / train.METRICS, out / files.LOCK
+    started = lambda: lock.exists() and lock.read_text().strip() == str(proc.pid)  # this process holds the folder
+    while lines is not None and proc.poll() is None and not (started() and len(files.read_jsonl(log)) >= lines):
+        time.sleep(0.005)
     try:
         proc.wait(timeout=delay)
         finished = True

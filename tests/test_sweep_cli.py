@@ -218,5 +218,5 @@ def test_a_spec_is_bounded_and_unambiguous(text, words, tmp_path, capsys):
 def test_a_coordinator_that_does_not_resolve_fails_at_once(capsys):
     """Mistake: --coordinator-address nohost:1 accepted, then waited for until --coordinator-timeout (120 s)."""
     err = _fails(["--preset", "tiny", "--distributed", "--coordinator-address", "nohost.invalid:1",
-                  "--num-processes", "2", "--process-id", "0"], capsys)
+                  "--num-processes", "2", "--process-id", "0", "--coordinator-timeout", "1"], capsys)
     assert "--coordinator-address" in err and "does not resolve" in err, err
