@@ -175,6 +175,11 @@ def _check_finite(raw, path: str, where=()) -> None:
 
 def _check_counters(raw: dict, cfg: TrainConfig, path: str) -> None:
     """Raise FileFormatError unless the step counters and the buffer's pointer lie where `cfg` lets them."""
+    buf = raw.get("buffer")
+    scalar = lambda v: isinstance(v, (int, np.integer, np.ndarray)) and np.ndim(v) == 0
+    if not scalar(raw.get("step")) or not (buf is None or isinstance(buf, dict) and scalar(buf.get("ptr"))
+                                           and scalar(buf.get("size"))):
+        raise files.FileFormatError(f"{path} does not match this config (at step or buffer)")
     step, total, per_chunk = int(raw["step"]), cfg.total_steps, cfg.chunk_steps
     if not (0 <= step <= total and step % per_chunk == 0):
         raise files.FileFormatError(f"{path}: step is {step}, expected a multiple of {per_chunk} (a chunk's vector "
@@ -183,7 +188,6 @@ def _check_counters(raw: dict, cfg: TrainConfig, path: str) -> None:
     if not 0 <= updates <= most:
         raise files.FileFormatError(f"{path}: agent/step is {updates}, expected 0 to {most} TD3 updates after "
                                     f"{step} vector steps")
-    buf = raw["buffer"]
     if buf is not None:
         ptr, size, cap = int(buf["ptr"]), int(buf["size"]), cfg.buffer_size
         if not (0 <= ptr < cap and 0 <= size <= cap):
@@ -191,23 +195,29 @@ def _check_counters(raw: dict, cfg: TrainConfig, path: str) -> None:
                                         f"and [0, {cap}] (--buffer-size {cap})")
 
 
-def _matched(directory: Path, template_state, cfg: TrainConfig | None = None) -> dict:
+def _matched(directory: Path, template_state, cfg: TrainConfig | None = None, whole: bool = True) -> dict:
     """The one check of a checkpoint, shared by `--resume`, `restore` and `load_policy` (evaluate): its checksum,
-    the keys, shapes and dtypes of `template_state` (concrete or abstract), finite agent parameters and counters
-    within `cfg` (else the folder's config.json). Returns the raw state dict; a saved state without its replay
-    buffer (--no-save-buffer, a sweep's best/) gets an empty one. Anything else is a one-line `FileFormatError`."""
+    the keys, shapes and dtypes of `template_state` (concrete or abstract; of its agent alone when not `whole`: a
+    policy is read from checkpoints whose environment state is of an older layout), finite agent parameters and
+    counters within `cfg` (else the folder's config.json). Returns the raw state dict; a saved state without its
+    replay buffer (--no-save-buffer, a sweep's best/) gets an empty one. Anything else is a one-line
+    `FileFormatError`."""
     directory = Path(directory)
     path = directory / CHECKPOINT
     raw = read_state_dict(path)
     cfg = load_config(directory, TrainConfig()) if cfg is None else cfg
     template = serialization.to_state_dict(threefry.keys_as_data(template_state))
-    saved_buffer, raw["buffer"] = raw.get("buffer"), None  # checked on its own below, or filled in empty
-    _check_like({**template, "buffer": None}, raw, str(path))
-    if saved_buffer is None:
-        raw["buffer"] = jax.tree.map(lambda s: np.zeros(np.shape(s), s.dtype), template["buffer"])
+    saved_buffer = raw.get("buffer")
+    if not whole:
+        _check_like(template["agent"], raw.get("agent"), str(path), ("agent",))
     else:
-        _check_like(template["buffer"], saved_buffer, str(path), ("buffer",))
-        raw["buffer"] = saved_buffer
+        raw["buffer"] = None  # checked on its own below, or filled in empty
+        _check_like({**template, "buffer": None}, raw, str(path))
+        if saved_buffer is None:
+            raw["buffer"] = jax.tree.map(lambda s: np.zeros(np.shape(s), s.dtype), template["buffer"])
+        else:
+            _check_like(template["buffer"], saved_buffer, str(path), ("buffer",))
+            raw["buffer"] = saved_buffer
     _check_finite(raw["agent"], str(path), ("agent",))
     _check_counters({**raw, "buffer": saved_buffer}, cfg, str(path))
     return raw
@@ -237,10 +247,11 @@ class Run(NamedTuple):
     raw: dict
 
 
-def check_run(directory: Path) -> Run:
+def check_run(directory: Path, whole: bool = True) -> Run:
     """Check a run folder the one way every reader does (train --resume, evaluate, load_policy): config.json
     passes the command line's checks, run.json holds a seed, and the checkpoint fits the config's state (shapes
-    only, through `jax.eval_shape`: nothing compiles) when there is one. Anything wrong is a one-line `FileFormatError`."""
+    only, through `jax.eval_shape`: nothing compiles) when there is one, whole or (not `whole`) its agent.
+    Anything wrong is a one-line `FileFormatError`."""
     from auvjax.streams import stream_key
     from auvjax.trainer import make_trainer
 
@@ -253,7 +264,7 @@ def check_run(directory: Path) -> Run:
     if not (directory / CHECKPOINT).exists():  # a run stopped before its first checkpoint
         return Run(cfg, meta["seed"], meta["save_buffer"], None)
     shapes = jax.eval_shape(make_trainer(cfg).init, stream_key(meta["seed"], "train"), cfg)
-    return Run(cfg, meta["seed"], meta["save_buffer"], _matched(directory, shapes, cfg))
+    return Run(cfg, meta["seed"], meta["save_buffer"], _matched(directory, shapes, cfg, whole))
 
 
 def check_restorable(directory: Path, template_state) -> None:
@@ -287,7 +298,7 @@ def load_policy(path) -> Policy:
     directory = Path(path)
     if directory.is_file():
         directory = directory.parent
-    run = check_run(directory)
+    run = check_run(directory, whole=False)  # the policy's part, as --resume checks it
     if run.raw is None:
         raise files.FileFormatError(f"no {CHECKPOINT} in {directory}")
     cfg, actor_params = run.config, jax.tree.map(jnp.asarray, run.raw["agent"]["actor_params"])

@@ -320,8 +320,8 @@ MUT = [
      'tests/test_bench_peers.py::test_vec_core_common_clock_truncates_every_environment_at_the_boundary'),
     # issue 36: faults
     ('auvjax/checkpoint.py',
-     '    if saved_buffer is None:\n',
-     '    if saved_buffer is None and False:\n',
+     '        if saved_buffer is None:\n',
+     '        if saved_buffer is None and False:\n',
      'a checkpoint saved without its replay buffer (--no-save-buffer, a sweep\'s best/) refused on resume',
      'tests/test_resume.py::test_a_run_without_its_buffer_resumes_with_a_warning'),
     ('auvjax/train.py',
@@ -360,7 +360,7 @@ MUT = [
      'a replay-buffer pointer outside the buffer accepted',
      'tests/test_resume.py::test_evaluate_and_resume_refuse_the_same_checkpoints'),
     ('auvjax/checkpoint.py',
-     'return Run(cfg, meta["seed"], meta["save_buffer"], _matched(directory, shapes, cfg))',
+     'return Run(cfg, meta["seed"], meta["save_buffer"], _matched(directory, shapes, cfg, whole))',
      'return Run(cfg, meta["seed"], meta["save_buffer"], read_state_dict(directory / CHECKPOINT))',
      'evaluate (load_policy) reading a checkpoint without the checks --resume makes',
      'tests/test_resume.py::test_evaluate_and_resume_refuse_the_same_checkpoints'),
@@ -506,6 +506,11 @@ MUT = [
      '',
      'flags the config ignores taken silently by train',
      'tests/test_cli_errors.py::test_a_flag_the_config_ignores_is_refused'),
+    ('auvjax/checkpoint.py',
+     '    run = check_run(directory, whole=False)',
+     '    run = check_run(directory)',
+     'load_policy checking the whole train state (policies of older checkpoints no longer load)',
+     'tests/test_resume.py::test_a_policy_loads_from_a_checkpoint_of_an_older_layout'),
 ]
 
 

@@ -463,3 +463,24 @@ def test_a_signal_ends_in_one_line_with_the_checkpoint_complete(tmp_path, name, 
     assert err.strip().splitlines()[-1].endswith(f"stopped by {name}; the last complete checkpoint is kept: "
                                                  f"continue with --resume {out}"), err
     assert checkpoint.check_run(out).raw["step"] > 0
+
+
+def test_a_policy_loads_from_a_checkpoint_of_an_older_layout(uninterrupted, tmp_path):
+    """A checkpoint whose environment state has another layout (here: a field removed, as in checkpoints written
+    before it existed) cannot be resumed, but its policy loads (evaluate, load_policy check the agent alone, the same
+    way). Catches load_policy checking the whole train state (committed runs of older code no longer load)."""
+    d = _copy_run(uninterrupted, tmp_path / "run")
+    raw = checkpoint.read_state_dict(d / checkpoint.CHECKPOINT)
+    del raw["env"]["meas"]["nu"]
+    _rewrite(d / checkpoint.CHECKPOINT, raw)
+    with pytest.raises(files.FileFormatError, match="does not match"):
+        checkpoint.check_run(d)
+    policy = checkpoint.load_policy(d)
+    np.testing.assert_array_equal(np.asarray(_first_leaf(policy.actor_params)),
+                                  np.asarray(_first_leaf(raw["agent"]["actor_params"])))
+
+
+def _first_leaf(tree):
+    import jax
+
+    return jax.tree.leaves(tree)[0]
