@@ -511,6 +511,11 @@ MUT = [
      '    run = check_run(directory)',
      'load_policy checking the whole train state (policies of older checkpoints no longer load)',
      'tests/test_resume.py::test_a_policy_loads_from_a_checkpoint_of_an_older_layout'),
+    ('auvjax/sweep/cli.py',
+     "{k: v for k, v in ignored[0].items() if all(k in i for i in ignored)}",
+     "{}",
+     'a sweep base flag that every member ignores taken silently',
+     'tests/test_sweep_cli.py::test_a_base_flag_every_member_ignores_is_refused'),
 ]
 
 

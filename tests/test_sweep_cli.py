@@ -220,3 +220,11 @@ def test_a_coordinator_that_does_not_resolve_fails_at_once(capsys):
     err = _fails(["--preset", "tiny", "--distributed", "--coordinator-address", "nohost.invalid:1",
                   "--num-processes", "2", "--process-id", "0", "--coordinator-timeout", "1"], capsys)
     assert "--coordinator-address" in err and "does not resolve" in err, err
+
+
+def test_a_base_flag_every_member_ignores_is_refused(capsys):
+    """Mistake: --families given to a sweep whose members all follow a fixed circle, taken silently; a member with
+    a mix reference (swept here) does use it, so that sweep is accepted."""
+    err = _fails(["--preset", "tiny", "--families", "circle+line", "--dry-run", "--devices", "1"], capsys)
+    assert "--families" in err and "has no effect here" in err, err
+    sweep.parse(["--preset", "tiny", "--families", "circle+line", "--static-grid", "reference=circle,mix"])

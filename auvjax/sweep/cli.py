@@ -17,6 +17,7 @@ import jax
 from auvjax import cli, files
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
+from auvjax.rollout import ignored_fields
 from auvjax.sweep import devices, outputs
 from auvjax.sweep.members import Member, expand
 from auvjax.sweep.memory import check_population, gb, mb
@@ -131,6 +132,8 @@ def parse(argv) -> tuple[SweepSpec, list[Member], object, argparse.Namespace]:
         members = expand(spec, base)
     except cli.UsageError as err:
         cli.fail(PROG, str(err))
+    ignored = [ignored_fields(m.cfg.env.sim) for m in members]  # a base flag that every member would ignore
+    cli.refuse_ignored(PROG, args, {k: v for k, v in ignored[0].items() if all(k in i for i in ignored)})
     return spec, members, base, args
 
 
