@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import socket
 import sys
 import time
 from pathlib import Path
@@ -16,6 +17,7 @@ import jax
 from auvjax import cli, files, tensorboard
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
+from auvjax.rollout import ignored_fields
 from auvjax.sweep import devices, outputs
 from auvjax.sweep.members import Member, expand
 from auvjax.sweep.memory import check_population, gb, mb
@@ -33,6 +35,11 @@ def _address(text: str) -> str:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT with a port between 1 and 65535, got {text!r}")
+    try:  # at once: an unknown host would otherwise be waited for until --coordinator-timeout
+        socket.getaddrinfo(host.strip("[]"), int(port))
+    except (socket.gaierror, UnicodeError) as err:
+        raise argparse.ArgumentTypeError(f"the host {host!r} does not resolve ({getattr(err, 'strerror', err)})") \
+            from None
     return text
 
 
@@ -128,6 +135,8 @@ def parse(argv) -> tuple[SweepSpec, list[Member], object, argparse.Namespace]:
         members = expand(spec, base)
     except cli.UsageError as err:
         cli.fail(PROG, str(err))
+    ignored = [ignored_fields(m.cfg.env.sim) for m in members]  # a base flag that every member would ignore
+    cli.refuse_ignored(PROG, args, {k: v for k, v in ignored[0].items() if all(k in i for i in ignored)})
     return spec, members, base, args
 
 
