@@ -45,6 +45,7 @@ nav:
   - Concepts: concepts.md
   - Design choices: design.md
   - Commands: cli.md
+  - Crash safety and resume: reliability.md
   - Sweeps and scaling out: sweeps.md
   - Performance: performance.md
   - Notebooks: notebooks.md

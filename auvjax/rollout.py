@@ -233,6 +233,12 @@ def ignored_fields(cfg: cl.SimConfig) -> dict[str, str]:
     if "current" not in cfg.disturbance.components:
         out.update(dict.fromkeys(("current_speed", "current_sigma", "current_tau"),
                                  "it needs a current in --disturbance, e.g. paper+current"))
+    if cfg.controller.actuator == "none":
+        out["lead_filter"] = "it needs --actuator lead"
+        if not cfg.estimate_actuator:
+            out["lag_hat"] = "it needs --actuator lead or --estimate-actuator true"
+    if cfg.nav.navigation == "none":
+        out["nav_accel_std"] = "it needs --navigation kalman"
     return out
 
 

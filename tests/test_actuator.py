@@ -111,3 +111,15 @@ def test_observer_sees_the_delivered_thrust():
     seen_by_command, seen_by_model = d_hat_peak("none"), d_hat_peak("lead")
     assert seen_by_command.min() > 100.0
     assert (seen_by_model < 0.01 * seen_by_command).all(), (seen_by_model, seen_by_command)
+
+
+def test_lag_and_filter_flags_without_their_switch_are_ignored_fields():
+    """--lead-filter needs the lead, --lag-hat the lead or the thrust estimate, --nav-accel-std the Kalman filter: each
+    is listed as having no effect without its switch (the CLIs refuse it in one line), and not with it."""
+    from auvjax.rollout import ignored_fields
+
+    plain = ignored_fields(sim_with())
+    assert {"lead_filter", "lag_hat", "nav_accel_std"} <= set(plain)
+    assert "lag_hat" not in ignored_fields(sim_with(estimate_actuator=True))
+    lead = ignored_fields(sim_with(actuator="lead", navigation="kalman"))
+    assert not {"lead_filter", "lag_hat", "nav_accel_std"} & set(lead)
