@@ -348,7 +348,7 @@ def pareto_plot(res: dict, path: Path) -> None:
     fig.suptitle("test streams: squares classical, triangle the lag-free reference, dots residual TD3 "
                  "(outlined: chosen on validation)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
