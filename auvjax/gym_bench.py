@@ -10,7 +10,6 @@ with same-step autoreset). Prints one line per way and, with --json, writes them
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 

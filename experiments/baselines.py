@@ -32,7 +32,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import command_line, grid_rollouts, pool, split_cells, stack_keys  # noqa: E402
+from common import command_line, grid_rollouts, pareto_figure, pool, split_cells, stack_keys  # noqa: E402
 from paper_table1 import experiment_config, parse_seeds, train_seeds  # noqa: E402
 
 from auvjax import cli, report, sharding  # noqa: E402
@@ -232,34 +232,14 @@ def scenario_study(name: str, args, devices: int) -> dict:
 
 
 def pareto_plot(res: dict, path: Path) -> None:
-    """Median MSE against control rate per axis (columns) and scenario (rows), log-log, every row a point."""
-    import matplotlib
+    """Median MSE against control rate per axis and scenario, every row a point (squares classical, dots LRL)."""
+    def style(row):
+        learned_row = row["base"] is not None
+        return {"marker": "o" if learned_row else "s", "color": "C1" if learned_row else "C0", "s": 28}, \
+            row["controller"]
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(res["scenarios"])
-    fig, axes = plt.subplots(len(names), 3, figsize=(14, 4.2 * len(names)), squeeze=False)
-    for r, scen in enumerate(names):
-        for c, a in enumerate(AXES):
-            ax = axes[r, c]
-            for row in res["scenarios"][scen]["rows"]:
-                x, y = row["control_rate"][a], row["mse_median"][a]
-                if x is None or y is None or x <= 0 or y <= 0:
-                    continue
-                learned_row = row["base"] is not None
-                ax.scatter(x, y, marker="o" if learned_row else "s", color="C1" if learned_row else "C0", s=28)
-                ax.annotate(row["controller"], (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.set_xlabel(f"control rate {a} [{'N m' if a == 'psi' else 'N'}/s]")
-            ax.set_ylabel(f"median MSE {a} [{'rad' if a == 'psi' else 'm'}²]")
-            ax.set_title(f"{scen}: {a}")
-            ax.grid(alpha=0.3, which="both")
-    fig.suptitle("tracking MSE against control rate on the test streams (squares: classical, dots: LRL on a base)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    pareto_figure(res, path, style, "tracking MSE against control rate on the test streams (squares: classical, "
+                  "dots: LRL on a base)")
 
 
 def _three(block: dict, spec: str) -> str:

@@ -117,3 +117,40 @@ def check_report_args(parser, runs, name: str) -> None:
 def command_line() -> str:
     """How this script was invoked (for the reports)."""
     return " ".join(["python", os.path.relpath(sys.argv[0])] + sys.argv[1:])
+
+
+def pareto_figure(res: dict, path: Path, style: Callable[[dict], tuple[dict, str]], title: str) -> None:
+    """Median MSE against control rate per axis (columns) and scenario (rows) of `res["scenarios"]`, log-log, one
+    point per row; `style(row) -> (scatter keywords, label)`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
+
+    names = list(res["scenarios"])
+    fig, axes = plt.subplots(len(names), 3, figsize=(15, 4.4 * len(names)), squeeze=False)
+    for r, scen in enumerate(names):
+        for c, a in enumerate(AXES):
+            ax = axes[r, c]
+            for row in res["scenarios"][scen]["rows"]:
+                x, y = row["control_rate"][a], row["mse_median"][a]
+                if x is None or y is None or x <= 0 or y <= 0:
+                    continue
+                keywords, label = style(row)
+                ax.scatter(x, y, **keywords)
+                ax.annotate(label, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.xaxis.set_minor_formatter(NullFormatter())  # a narrow decade's labels overlap
+            ax.set_xlabel(f"control rate {a} [{'N m' if a == 'psi' else 'N'}/s]")
+            ax.set_ylabel(f"median MSE {a} [{'rad' if a == 'psi' else 'm'}²]")
+            ax.set_title(f"{scen}: {a}")
+            ax.grid(alpha=0.3, which="both")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    from PIL import Image  # matplotlib's own dependency: 64 colours keep the plot and a fifth of the bytes
+
+    Image.open(path).convert("RGB").quantize(colors=64, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)

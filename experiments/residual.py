@@ -44,7 +44,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from baselines import FAMILIES, run_cells, score, uniform  # noqa: E402
-from common import command_line, pool  # noqa: E402
+from common import command_line, pareto_figure, pool  # noqa: E402
 from paper_table1 import parse_seeds, train_seeds  # noqa: E402
 
 from auvjax import cli, report, sharding  # noqa: E402
@@ -317,39 +317,17 @@ def goals(rows: list[dict], best: str) -> dict:
 
 
 def pareto_plot(res: dict, path: Path) -> None:
-    """Paired median MSE against control rate per axis (columns) and scenario (rows), every row a point."""
-    import matplotlib
+    """Median MSE against control rate per axis and scenario, every row a point (squares classical, the triangle
+    the lag-free reference, dots residuals, outlined where chosen on validation)."""
+    def style(row):
+        kind = "reference" if row["reference"] else "classical" if row["base"] is None else "learned"
+        keywords = {"marker": {"reference": "^", "classical": "s", "learned": "o"}[kind],
+                    "color": {"reference": "C2", "classical": "C0", "learned": "C1"}[kind],
+                    "s": 40 if row["chosen"] else 22, "edgecolors": "k" if row["chosen"] else "none"}
+        return keywords, row["controller"] if row["base"] is None else f"{row['base']}: {row['ablation']}"
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(res["scenarios"])
-    fig, axes = plt.subplots(len(names), 3, figsize=(15, 4.4 * len(names)), squeeze=False)
-    for r, scen in enumerate(names):
-        for c, a in enumerate(AXES):
-            ax = axes[r, c]
-            for entry in res["scenarios"][scen]["rows"]:
-                x, y = entry["control_rate"][a], entry["mse_median"][a]
-                if x is None or y is None or x <= 0 or y <= 0:
-                    continue
-                kind = "reference" if entry["reference"] else "classical" if entry["base"] is None else "learned"
-                ax.scatter(x, y, marker={"reference": "^", "classical": "s", "learned": "o"}[kind],
-                           color={"reference": "C2", "classical": "C0", "learned": "C1"}[kind],
-                           s=40 if entry["chosen"] else 22, edgecolors="k" if entry["chosen"] else "none")
-                label = entry["controller"] if entry["base"] is None else f"{entry['base']}: {entry['ablation']}"
-                ax.annotate(label, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # a narrow decade's labels overlap
-            ax.set_xlabel(f"control rate {a} [{'N m' if a == 'psi' else 'N'}/s]")
-            ax.set_ylabel(f"median MSE {a} [{'rad' if a == 'psi' else 'm'}²]")
-            ax.set_title(f"{scen}: {a}")
-            ax.grid(alpha=0.3, which="both")
-    fig.suptitle("test streams: squares classical, triangle the lag-free reference, dots residual TD3 "
-                 "(outlined: chosen on validation)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    pareto_figure(res, path, style, "test streams: squares classical, triangle the lag-free reference, dots residual "
+                  "TD3 (outlined: chosen on validation)")
 
 
 def _three(block, spec: str) -> str:

@@ -10,7 +10,6 @@ import pytest
 
 from auvjax.metrics import PER_AXIS, SCALARS
 from auvjax.outcomes import DIVERGED, TRACKED
-from auvjax.streams import stream_key
 from auvjax.train import PRESETS, preset_config
 
 ROOT = Path(__file__).resolve().parents[1]

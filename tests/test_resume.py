@@ -463,7 +463,6 @@ def test_a_lock_that_is_a_folder_is_one_line(tmp_path, capsys):
 
 
 def _signal_run(tmp_path, signum):
-    import signal
     import time
 
     out = tmp_path / "run"

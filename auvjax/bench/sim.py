@@ -14,7 +14,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from auvjax import cli, files
+from auvjax import cli
 from auvjax import closed_loop as cl
 from auvjax import rollout, sharding
 from auvjax.bench.report import environment, load_average, write_json
