@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import cli, files
+from auvjax import cli
 from auvjax import env as envlib
 
 
@@ -72,30 +72,42 @@ def measure(env_cfg: envlib.EnvConfig, num_envs: int, steps: int) -> dict:
             "gym": _rate(gym_loop, steps)}
 
 
-def main(argv=None) -> int:
-    """CLI entry point."""
-    from auvjax.train import PRESETS, preset_config
+def add_gym_arguments(p) -> None:
+    """The flags of `python -m auvjax.bench gym` (and of `python -m auvjax.gym_bench`)."""
+    from auvjax.presets import PRESETS
 
-    p = cli.ArgumentParser(prog="python -m auvjax.gym_bench", description=__doc__.splitlines()[0])
     p.add_argument("--num-envs", type=cli.bounded(int, 1, 1 << 16), default=64, help="environments [default: 64]")
     p.add_argument("--steps", type=cli.bounded(int, 1, 10**6), default=2000,
                    help="vector steps per timed run (the horizon's time limit resets them in gym) [default: 2000]")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="whose environment [default: paper]")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the figures to this JSON file")
-    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+
+
+def run_gym(args, prog: str = "python -m auvjax.bench gym") -> int:
+    """Measure and print the three rates (and write --json, with its provenance)."""
+    from auvjax.bench.report import environment, write_json
+    from auvjax.presets import preset_config
+
     try:
         import auvjax.gym  # noqa: F401
     except ImportError as err:
-        cli.fail(p.prog, f"needs the optional extra gym (pip install -e \".[gym]\"): {err}")
-    out = cli.output_file(p.prog, "--json", args.json) if args.json else None
+        cli.fail(prog, f"needs the optional extra gym (pip install -e \".[gym]\"): {err}")
+    out = cli.output_file(prog, "--json", args.json) if args.json else None
     rates = measure(preset_config(args.preset).env, args.num_envs, args.steps)
     for name, rate in rates.items():
         print(f"{name:5s} {rate:12.1f} vector steps/s  {rate * args.num_envs:12.0f} env steps/s  "
               f"({rates['jit'] / rate:.2f}x the jitted step's time)")
     if out is not None:
-        files.write_json(out, {"num_envs": args.num_envs, "steps": args.steps, "preset": args.preset,
-                               "vector_steps_per_s": rates, "backend": jax.default_backend()})
+        write_json(out, {"num_envs": args.num_envs, "steps": args.steps, "preset": args.preset,
+                         "vector_steps_per_s": rates, "environment": environment()})
     return 0
+
+
+def main(argv=None) -> int:
+    """CLI entry point (the same as `python -m auvjax.bench gym`)."""
+    p = cli.ArgumentParser(prog="python -m auvjax.gym_bench", description=__doc__.splitlines()[0])
+    add_gym_arguments(p)
+    return run_gym(p.parse_args(sys.argv[1:] if argv is None else argv), p.prog)
 
 
 if __name__ == "__main__":

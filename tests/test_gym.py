@@ -228,3 +228,6 @@ def test_gym_bench_writes_the_three_rates(tmp_path, capsys):
     assert set(data["vector_steps_per_s"]) == {"scan", "jit", "gym"} and data["num_envs"] == 2
     assert all(rate > 0 for rate in data["vector_steps_per_s"].values())
     assert capsys.readouterr().out.count("vector steps/s") == 3
+    from auvjax.bench.cli import COMMANDS
+
+    assert COMMANDS["gym"].run is gym_bench.run_gym  # `python -m auvjax.bench gym` is the same measurement

@@ -41,6 +41,7 @@ from typing import Callable
 from auvjax import cli
 from auvjax.bench.sim import add_sim_arguments, run_sim
 from auvjax.bench.train import add_train_arguments, add_ttq_arguments, bench_train, run_ttq
+from auvjax.gym_bench import add_gym_arguments, run_gym
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,8 @@ COMMANDS: dict[str, Command] = {
     "ttq": Command("the time to the paper's reductions alone, in this process, with the compilation cache of "
                    "--compile-cache (`train` runs it twice in fresh processes: cold and warm)", add_ttq_arguments,
                    run_ttq),
+    "gym": Command("the Gymnasium vector env's steps/s against the raw jitted env and a scanned loop (extra gym)",
+                   add_gym_arguments, run_gym),
 }
 
 
