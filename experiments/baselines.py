@@ -32,8 +32,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import command_line, grid_rollouts, pareto_figure, pool, split_cells, stack_keys  # noqa: E402
-from paper_table1 import experiment_config, parse_seeds, train_seeds  # noqa: E402
+from common import (command_line, grid_rollouts, pareto_figure, parse_seeds, pool, split_cells, stack_keys,  # noqa: E402
+                    train_seeds)
+from paper_table1 import experiment_config  # noqa: E402
 
 from auvjax import cli, report, sharding  # noqa: E402
 from auvjax.closed_loop import SimConfig  # noqa: E402

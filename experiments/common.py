@@ -8,6 +8,7 @@ between cells; static ones (controller kind, error mode, reference) need one gri
 """
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from pathlib import Path
@@ -17,10 +18,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from auvjax import sharding
 from auvjax.checkpoint import CHECKPOINT
 from auvjax.metrics import AXES
 from auvjax.rollout import make_rollout
 from auvjax.stats import mean_ci
+from auvjax.streams import stream_key
+from auvjax.trainer import TrainConfig, make_trainer
 
 # The paper's Table 1 (MSE per axis) and the reductions it implies.
 PAPER_TABLE1 = {"L": {"x": 0.0053, "y": 0.0049, "psi": 0.0006}, "LRL": {"x": 0.0024, "y": 0.0014, "psi": 0.0002}}
@@ -45,6 +49,38 @@ def grid_rollouts(sim_of: Callable, num_rollouts: int, comp_of: Callable | None 
 
     return jax.jit(jax.vmap(one))
 
+
+
+def parse_seeds(p: argparse.ArgumentParser, text: str) -> list[int]:
+    """'100-104' or '100,102' -> distinct non-negative seeds, or a one-line usage error."""
+    try:
+        if "-" in text:
+            low, high = (int(v) for v in text.split("-"))
+            seeds = list(range(low, high + 1))
+        else:
+            seeds = [int(v) for v in text.split(",")]
+    except ValueError:
+        p.error(f"argument --seeds: expected A-B or a comma list of integers, got {text!r}")
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) >= 2**31:
+        p.error(f"argument --seeds: need distinct seeds between 0 and 2147483647, got {text!r}")
+    return seeds
+
+
+def train_seeds(cfg: TrainConfig, seeds: list[int], devices: int = 1):
+    """(state, metrics) of `trainer.train` for every seed (on its train stream), in ONE program: vmapped over the
+    seeds and, on `devices` > 1, split over that many devices with `jax.shard_map` (the seeds padded to a multiple
+    of the devices with copies of the last one, dropped from the outputs). Leading axis: the seed."""
+    from jax.sharding import PartitionSpec
+
+    train = jax.vmap(make_trainer(cfg).train, in_axes=(0, None))
+    padded = list(seeds)
+    if devices > 1:
+        mesh = sharding.population_mesh(jax.devices()[:devices])
+        padded = sharding.pad_list(padded, sharding.padded_size(len(seeds), mesh))
+        train = jax.shard_map(train, mesh=mesh, in_specs=(sharding.spec(True), PartitionSpec()),
+                              out_specs=sharding.spec(True), check_vma=False)
+    state, metrics = jax.jit(train)(stack_keys(stream_key(s, "train") for s in padded), cfg)
+    return jax.tree.map(lambda x: x[:len(seeds)], (state, metrics))
 
 def split_cells(per, diverged) -> list[tuple[dict, np.ndarray]]:
     """Per-cell (per_rollout, diverged) as NumPy, from a grid result."""

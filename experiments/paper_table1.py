@@ -35,7 +35,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import (METRICS, PAPER_REDUCTION, PAPER_TABLE1, across_seeds, command_line, fmt,  # noqa: E402
-                    grid_rollouts, pct, pool, split_cells, stack_keys)
+                    grid_rollouts, parse_seeds, pct, pool, split_cells, stack_keys, train_seeds)
 
 from auvjax import checkpoint, cli, config, files, report, sharding  # noqa: E402
 from auvjax.env import obs_dim  # noqa: E402
@@ -77,21 +77,6 @@ def parse(argv) -> argparse.Namespace:
     args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
     args.tune_rollouts = args.tune_rollouts or (4 if args.tiny else 128)
     return args
-
-
-def parse_seeds(p: argparse.ArgumentParser, text: str) -> list[int]:
-    """'100-104' or '100,102' -> distinct non-negative seeds, or a one-line usage error."""
-    try:
-        if "-" in text:
-            low, high = (int(v) for v in text.split("-"))
-            seeds = list(range(low, high + 1))
-        else:
-            seeds = [int(v) for v in text.split(",")]
-    except ValueError:
-        p.error(f"argument --seeds: expected A-B or a comma list of integers, got {text!r}")
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) >= 2**31:
-        p.error(f"argument --seeds: need distinct seeds between 0 and 2147483647, got {text!r}")
-    return seeds
 
 
 def experiment_config(tiny: bool) -> TrainConfig:
@@ -142,23 +127,6 @@ def open_settings(cfg: TrainConfig) -> dict:
         "smoothing": {"caps_temporal": td3.caps_temporal, "caps_spatial": td3.caps_spatial,
                       "caps_sigma": td3.caps_sigma, "rate_weight": env.rate_weight, "comp_lowpass": sim.comp_lowpass},
     }
-
-
-def train_seeds(cfg: TrainConfig, seeds: list[int], devices: int = 1):
-    """(state, metrics) of `trainer.train` for every seed (on its train stream), in ONE program: vmapped over the
-    seeds and, on `devices` > 1, split over that many devices with `jax.shard_map` (the seeds padded to a multiple
-    of the devices with copies of the last one, dropped from the outputs). Leading axis: the seed."""
-    from jax.sharding import PartitionSpec
-
-    train = jax.vmap(make_trainer(cfg).train, in_axes=(0, None))
-    padded = list(seeds)
-    if devices > 1:
-        mesh = sharding.population_mesh(jax.devices()[:devices])
-        padded = sharding.pad_list(padded, sharding.padded_size(len(seeds), mesh))
-        train = jax.shard_map(train, mesh=mesh, in_specs=(sharding.spec(True), PartitionSpec()),
-                              out_specs=sharding.spec(True), check_vma=False)
-    state, metrics = jax.jit(train)(stack_keys(stream_key(s, "train") for s in padded), cfg)
-    return jax.tree.map(lambda x: x[:len(seeds)], (state, metrics))
 
 
 def evaluate_seeds(cfg: TrainConfig, actor: list, seeds: list[int], num_rollouts: int,

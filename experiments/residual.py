@@ -44,8 +44,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from baselines import FAMILIES, run_cells, score, uniform  # noqa: E402
-from common import command_line, pareto_figure, pool  # noqa: E402
-from paper_table1 import parse_seeds, train_seeds  # noqa: E402
+from common import command_line, pareto_figure, parse_seeds, pool, train_seeds  # noqa: E402
 
 from auvjax import cli, report, sharding  # noqa: E402
 from auvjax.closed_loop import SimConfig  # noqa: E402
