@@ -4,8 +4,9 @@
 
 Copies the repository (without .venv, runs, .git) to a temporary folder, applies one mutation at a time, runs
 the test that exists to catch it (with the copy first on PYTHONPATH) and prints CAUGHT or MISSED. Each named test
-is of the quick tier (-m "not slow"), so the quick tests catch every mutation here. Not collected by pytest (it runs
-one test per mutation); run it after changing a test or the code a mutation names.
+is of the quick tier (-m "not slow"), so the quick tests catch every mutation here, except those in SLOW_CATCHERS
+(end-to-end CLI runs the quick tier cannot afford; run in the whole suite). Not collected by pytest (it runs one test
+per mutation); run it after changing a test or the code a mutation names.
 """
 import os
 import shutil
@@ -799,6 +800,10 @@ MUT = [
      'tests/test_sweep_cli.py::test_a_base_flag_every_member_ignores_is_refused'),
 ]
 
+# named tests allowed outside the quick tier: each trains a tiny run end to end (about 4-5 s)
+SLOW_CATCHERS = {'tests/test_tensorboard.py::test_train_writes_metrics_jsonl_scalars_to_tensorboard',
+                 'tests/test_tensorboard.py::test_sweep_writes_one_run_per_member'}
+
 
 def main(only: list[str]) -> int:
     """Apply the mutations (all, or those whose index is in `only`); 1 if any was missed."""
@@ -813,8 +818,9 @@ def main(only: list[str]) -> int:
             raise SystemExit(f"mutation {i} ({name}): {old!r} is no longer in {path}; update MUT")
         (dst / path).write_text(text.replace(old, new))
         env = {**os.environ, "PYTHONPATH": str(dst)}
-        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-m", "not slow",
-                            test], cwd=dst, env=env, capture_output=True, text=True)
+        tier = [] if test in SLOW_CATCHERS else ["-m", "not slow"]
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tier, test],
+                           cwd=dst, env=env, capture_output=True, text=True)
         shutil.rmtree(dst.parent, ignore_errors=True)
         if r.returncode == 5:  # pytest collected nothing: the test is gone or marked slow
             raise SystemExit(f"mutation {i} ({name}): {test} is not a test of the quick tier (-m 'not slow'); "

@@ -71,7 +71,6 @@ def exported(request, tmp_path_factory):
     return run, cfg, model, *_observations(cfg)
 
 
-@pytest.mark.slow
 def test_onnxruntime_equals_the_jax_policy_on_rollout_observations(exported):
     # catches a layer's kernel transposed or its bias dropped, relu and tanh swapped, the action scale left out of
     # tau_extra or applied per axis in another order, and hidden layers taken in another order
@@ -86,7 +85,6 @@ def test_onnxruntime_equals_the_jax_policy_on_rollout_observations(exported):
                                atol=1e-3)
 
 
-@pytest.mark.slow
 def test_metadata_names_the_preset_seed_and_layout(exported):
     # catches the preset or the seed written from the wrong place (another preset's name, the export's own seed),
     # and a layout of another length than the observation
@@ -100,7 +98,6 @@ def test_metadata_names_the_preset_seed_and_layout(exported):
     assert json.loads(props["action_scale"]) == list(cfg.env.action_scale) and "commit" in props
 
 
-@pytest.mark.slow
 def test_observation_layout_names_each_entry(exported):
     # obs[i] x scale_i is the named quantity, computed here from the measurement without auvjax.env. Catches two
     # parts of the layout in another order than observe's, a scale of the wrong axis (psi's err_scale / 5), and
