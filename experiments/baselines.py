@@ -32,8 +32,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import (command_line, grid_rollouts, pareto_figure, parse_seeds, pool, split_cells, stack_keys,  # noqa: E402
-                    train_seeds)
+from common import (add_scenario_study_flags, command_line, grid_rollouts, pareto_figure, pool,  # noqa: E402
+                    resolve_scenario_study_flags, split_cells, stack_keys, train_seeds)
 from paper_table1 import experiment_config  # noqa: E402
 
 from auvjax import cli, report, sharding  # noqa: E402
@@ -64,14 +64,7 @@ BASES = ("nominal", "tuned", "dob", "smc")  # what TD3 is trained on top of
 def parse(argv) -> argparse.Namespace:
     """Command-line options."""
     p = cli.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", default=None, help="fresh seeds, never used while developing: a range A-B or a comma "
-                   "list [300-302; --tiny: 300]")
-    p.add_argument("--eval-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None,
-                   help="test-stream rollouts per seed and row (1 to 1048576) [256; --tiny: 4]")
-    p.add_argument("--tune-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None,
-                   help="validation rollouts per grid cell (1 to 1048576) [256; --tiny: 4]")
-    p.add_argument("--scenarios", default="paper,realistic",
-                   help=f"comma list of scenarios out of {', '.join(SCENARIOS)} [paper,realistic]")
+    add_scenario_study_flags(p, "300-302", "300", "test-stream")
     p.add_argument("--bases", default=",".join(BASES),
                    help=f"comma list of the bases TD3 is trained on, out of {', '.join(BASES)} or best (the strongest "
                    f"classical baseline chosen on validation) [{','.join(BASES)}]")
@@ -81,14 +74,7 @@ def parse(argv) -> argparse.Namespace:
     cli.add_devices_flag(p, what="--eval-rollouts and --tune-rollouts (the seeds are padded)")
     cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
-    args.seeds = parse_seeds(p, args.seeds or ("300" if args.tiny else "300-302"))
-    args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
-    args.tune_rollouts = args.tune_rollouts or (4 if args.tiny else 256)
-    names = args.scenarios.split(",")
-    if not names or any(n not in SCENARIOS for n in names) or len(set(names)) != len(names):
-        p.error(f"argument --scenarios: expected distinct names out of {', '.join(SCENARIOS)}, got "
-                f"{args.scenarios!r}")
-    args.scenarios = names
+    resolve_scenario_study_flags(p, args, "300-302", "300")
     bases = args.bases.split(",")
     if not bases or any(b not in BASES + ("best",) for b in bases) or len(set(bases)) != len(bases):
         p.error(f"argument --bases: expected distinct names out of {', '.join(BASES)}, best, got {args.bases!r}")

@@ -18,10 +18,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import sharding
+from auvjax import cli, sharding
 from auvjax.checkpoint import CHECKPOINT
 from auvjax.metrics import AXES
 from auvjax.rollout import make_rollout
+from auvjax.scenarios import SCENARIOS
 from auvjax.stats import mean_ci
 from auvjax.streams import stream_key
 from auvjax.trainer import TrainConfig, make_trainer
@@ -64,6 +65,32 @@ def parse_seeds(p: argparse.ArgumentParser, text: str) -> list[int]:
     if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) >= 2**31:
         p.error(f"argument --seeds: need distinct seeds between 0 and 2147483647, got {text!r}")
     return seeds
+
+
+def add_scenario_study_flags(p: argparse.ArgumentParser, seeds: str, tiny_seeds: str, eval_what: str) -> None:
+    """--seeds, --eval-rollouts, --tune-rollouts and --scenarios of a study over the scenario presets (baselines.py,
+    residual.py); `resolve_scenario_study_flags` fills their defaults and checks them after parsing."""
+    p.add_argument("--seeds", default=None, help="fresh seeds, never used while developing: a range A-B or a comma "
+                   f"list [{seeds}; --tiny: {tiny_seeds}]")
+    p.add_argument("--eval-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None,
+                   help=f"{eval_what} rollouts per seed and row (1 to 1048576) [256; --tiny: 4]")
+    p.add_argument("--tune-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None,
+                   help="validation rollouts per grid cell (1 to 1048576) [256; --tiny: 4]")
+    p.add_argument("--scenarios", default="paper,realistic",
+                   help=f"comma list of scenarios out of {', '.join(SCENARIOS)} [paper,realistic]")
+
+
+def resolve_scenario_study_flags(p: argparse.ArgumentParser, args: argparse.Namespace, seeds: str,
+                                 tiny_seeds: str) -> None:
+    """The seeds parsed, the rollout counts defaulted (by --tiny) and the scenarios checked (one line and exit 2)."""
+    args.seeds = parse_seeds(p, args.seeds or (tiny_seeds if args.tiny else seeds))
+    args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
+    args.tune_rollouts = args.tune_rollouts or (4 if args.tiny else 256)
+    names = args.scenarios.split(",")
+    if not names or any(n not in SCENARIOS for n in names) or len(set(names)) != len(names):
+        p.error(f"argument --scenarios: expected distinct names out of {', '.join(SCENARIOS)}, got "
+                f"{args.scenarios!r}")
+    args.scenarios = names
 
 
 def train_seeds(cfg: TrainConfig, seeds: list[int], devices: int = 1):

@@ -44,7 +44,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from baselines import FAMILIES, run_cells, score, uniform  # noqa: E402
-from common import command_line, pareto_figure, parse_seeds, pool, train_seeds  # noqa: E402
+from common import (add_scenario_study_flags, command_line, pareto_figure, pool,  # noqa: E402
+                    resolve_scenario_study_flags, train_seeds)
 
 from auvjax import cli, report, sharding  # noqa: E402
 from auvjax.closed_loop import SimConfig  # noqa: E402
@@ -76,14 +77,7 @@ RATE_BOUND = 1.2  # the goal's bound on the control rate, over the base's
 def parse(argv) -> argparse.Namespace:
     """Command-line options."""
     p = cli.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", default=None, help="fresh seeds, never used while developing: a range A-B or a comma "
-                   "list [940-942; --tiny: 940]")
-    p.add_argument("--eval-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None,
-                   help="test- and validation-stream rollouts per seed and row (1 to 1048576) [256; --tiny: 4]")
-    p.add_argument("--tune-rollouts", type=cli.bounded(int, 1, 1 << 20), default=None,
-                   help="validation rollouts per grid cell (1 to 1048576) [256; --tiny: 4]")
-    p.add_argument("--scenarios", default="paper,realistic",
-                   help=f"comma list of scenarios out of {', '.join(SCENARIOS)} [paper,realistic]")
+    add_scenario_study_flags(p, "940-942", "940", "test- and validation-stream")
     p.add_argument("--budgets", default="2", help="comma list of budget multiples (integers 2 to 16) for the "
                    "chosen setup on dob, or 'none' [2]")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -94,14 +88,7 @@ def parse(argv) -> argparse.Namespace:
                    help="output folder, checked writable before any work [experiments/results]")
     cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
-    args.seeds = parse_seeds(p, args.seeds or ("940" if args.tiny else "940-942"))
-    args.eval_rollouts = args.eval_rollouts or (4 if args.tiny else 256)
-    args.tune_rollouts = args.tune_rollouts or (4 if args.tiny else 256)
-    names = args.scenarios.split(",")
-    if not names or any(n not in SCENARIOS for n in names) or len(set(names)) != len(names):
-        p.error(f"argument --scenarios: expected distinct names out of {', '.join(SCENARIOS)}, got "
-                f"{args.scenarios!r}")
-    args.scenarios = names
+    resolve_scenario_study_flags(p, args, "940-942", "940")
     try:
         budgets = [] if args.budgets == "none" else [int(b) for b in args.budgets.split(",")]
     except ValueError:
