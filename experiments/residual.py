@@ -171,9 +171,9 @@ def design_sim(sim: SimConfig, name: str, cell: dict) -> SimConfig:
     return dsim.replace(controller=dsim.controller.replace(**uniform(cell)))
 
 
-def classical_runs(sim: SimConfig, cell: dict, keys: list, n: int, mesh) -> list[tuple]:
-    """(per_rollout, diverged) of one design for each key."""
-    return run_cells(sim, sim.controller.controller, [cell] * len(keys), keys, n, mesh)
+def classical_runs(sim: SimConfig, keys: list, n: int, mesh) -> list[tuple]:
+    """(per_rollout, diverged) of one design (its cell already in `sim`) for each key."""
+    return run_cells(sim, sim.controller.controller, [{}] * len(keys), keys, n, mesh)
 
 
 def train_setup(cfg: TrainConfig, seeds: list[int]) -> tuple[list, dict]:
@@ -186,10 +186,11 @@ def train_setup(cfg: TrainConfig, seeds: list[int]) -> tuple[list, dict]:
     return actors, {"config": cfg, "sizing": sizing, "train_s": time.perf_counter() - t, "skipped_updates": skipped}
 
 
-def learned_runs(cfg: TrainConfig, actors: list, keys: list, n: int, mesh) -> list[tuple]:
-    """(per_rollout, diverged) of the residual `cfg` with each seed's actor on that seed's key."""
+def learned_runs(cfg: TrainConfig, actors: list, streams: list[list], n: int, mesh) -> list[list[tuple]]:
+    """Per list of keys in `streams` (one key per seed), the (per_rollout, diverged) of the residual `cfg` with each
+    seed's actor on that seed's key: one compiled rollout for all of them."""
     run = jax.jit(learned_rollout(cfg.env, cfg.td3, eval_sim(cfg.env, cfg.eval_horizon), n, mesh=mesh))
-    return [jax.device_get(run(k, a)[:2]) for k, a in zip(keys, actors)]
+    return [[jax.device_get(run(k, a)[:2]) for k, a in zip(keys, actors)] for keys in streams]
 
 
 def vs_base(base_runs: list, runs: list) -> dict:
@@ -248,22 +249,23 @@ def scenario_study(name: str, args) -> dict:
     val = [stream_key(s, "validation") for s in args.seeds]
     bases = list(dict.fromkeys(["dob", tuning["best"]]))
     base_sims = {b: design_sim(sim, b, tuning["designs"][b]["chosen"]) for b in tuning["designs"]}
-    runs = {b: classical_runs(base_sims[b], {}, test, args.eval_rollouts, mesh) for b in base_sims}
+    runs = {b: classical_runs(base_sims[b], test, args.eval_rollouts, mesh) for b in base_sims}
     rows = [row(b, None, None, summarize(*pool(runs[b]))) for b in base_sims]
     if sim.plant.thrust_lag > 0:
         free = base_sims["dob"].replace(plant=base_sims["dob"].plant.replace(thrust_lag=0.0))
-        rows.append(row("dob (lag-free)", None, None, summarize(*pool(classical_runs(free, {}, test,
-                                                                                     args.eval_rollouts, mesh))),
+        rows.append(row("dob (lag-free)", None, None, summarize(*pool(classical_runs(free, test, args.eval_rollouts,
+                                                                                     mesh))),
                         reference=True))
     training = {}
     for b in bases:
         base_cfg = cfg.replace(env=cfg.env.replace(sim=cfg.env.sim.replace(controller=base_sims[b].controller)))
-        base_val = classical_runs(base_sims[b], {}, val, args.eval_rollouts, mesh)
+        base_val = classical_runs(base_sims[b], val, args.eval_rollouts, mesh)
         trained, validation = {}, {}
         for ab, fields in ABLATIONS.items():
             actors, info = train_setup(with_fields(base_cfg, fields), args.seeds)
-            trained[ab] = (actors, info)
-            validation[ab] = vs_base(base_val, learned_runs(info["config"], actors, val, args.eval_rollouts, mesh))
+            val_runs, test_runs = learned_runs(info["config"], actors, [val, test], args.eval_rollouts, mesh)
+            trained[ab] = (info, test_runs)  # the test runs are only reported, never read by the choice
+            validation[ab] = vs_base(base_val, val_runs)
             say(f"{b} + {ab}: trained in {info['train_s']:.0f} s; validation ratio "
                 f"{per_axis_text(validation[ab]['ratio'], '.3g')}")
         chosen, bounded = choose(validation)
@@ -271,10 +273,12 @@ def scenario_study(name: str, args) -> dict:
         if b == "dob":
             for m in args.budgets:
                 c = with_fields(base_cfg, {**ABLATIONS[chosen], "episodes": base_cfg.episodes * m})
-                budget[f"{chosen} x{m} budget"] = train_setup(c, args.seeds)
-                say(f"{b} + {chosen} x{m}: trained in {budget[f'{chosen} x{m} budget'][1]['train_s']:.0f} s")
-        for ab, (actors, info) in {**trained, **budget}.items():
-            cmp = vs_base(runs[b], learned_runs(info["config"], actors, test, args.eval_rollouts, mesh))
+                actors, info = train_setup(c, args.seeds)
+                budget[f"{chosen} x{m} budget"] = info, learned_runs(info["config"], actors, [test],
+                                                                     args.eval_rollouts, mesh)[0]
+                say(f"{b} + {chosen} x{m}: trained in {info['train_s']:.0f} s")
+        for ab, (info, test_runs) in {**trained, **budget}.items():
+            cmp = vs_base(runs[b], test_runs)
             rows.append(row(f"{b} + residual", b, ab, cmp["row_all"], ratio=cmp["ratio"], chosen=ab == chosen,
                             validation_ratio=validation[ab]["ratio"] if ab in validation else None,
                             paired_n=cmp["n"]))
