@@ -6,18 +6,31 @@ report's provenance line is made from. Git is asked with a short timeout; withou
 and dirty fields are null and nothing fails. "Dirty" counts changes to tracked files outside `experiments/results/`: a
 run's own new outputs are untracked, and a study that rewrites its committed results (one after another) would
 otherwise call the code dirty.
+
+`backfill(path)` gives a results JSON written before `record()` existed a block marked `"backfilled"`: the last
+commit that changed the file, dirty unknown, the machine and versions only as far as the file itself records them
+(its `environment`, `versions` or `cpu` fields); every other byte of the file stays as it was.
 """
 from __future__ import annotations
 
+import json
 import os
 import platform
+import re
 import subprocess
 from importlib import metadata
 from pathlib import Path
 
+from auvjax import files
+
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "numpy")
 GIT_TIMEOUT_S = 5.0
 RESULTS = "experiments/results"  # committed outputs: changes there do not make the code dirty
+KEY = "provenance"  # the results files' top-level key
+BACKFILLED = ("added after the fact from git history: commit is the last one that changed this file (it may only have "
+              "compacted or trimmed it); the run's own commit, whether its tree was dirty and its platform were not "
+              "recorded")
+STYLES = ({"separators": (",", ":")}, {}, {"indent": 2})  # the layouts a results JSON is found in (compact first)
 
 
 def cpu_model() -> str | None:
@@ -58,3 +71,33 @@ def record(root: Path | str | None = None) -> dict:
             "machine": {"cpu": cpu_model(), "cores": os.cpu_count(), "platform": platform.platform()},
             "versions": {"python": platform.python_version(), **{p: _version(p) for p in PACKAGES}}}
 
+
+
+def backfilled(result: dict, commit: str | None) -> dict:
+    """A record-shaped block for `result` written before `record()`: `commit` given, dirty and platform unknown, the
+    machine and versions only where `result` records them (None elsewhere), marked `"backfilled"`."""
+    env, versions = result.get("environment") or {}, result.get("versions") or {}
+    cpu, cores = env.get("cpu_model"), env.get("cpu_count")
+    stated = re.fullmatch(r"(.+), (\d+) cores", str(result.get("cpu", "")))  # "AMD EPYC, 2 cores"
+    if cpu is None and stated:
+        cpu, cores = stated[1], int(stated[2])
+    return {"commit": commit, "dirty": None, "machine": {"cpu": cpu, "cores": cores, "platform": None},
+            "versions": {"python": env.get("python"), **{p: versions.get(p, env.get(p)) for p in PACKAGES}},
+            "backfilled": BACKFILLED}
+
+
+def backfill(path: Path | str) -> dict | None:
+    """Append a `backfilled` block to the results JSON at `path` (atomically, in the file's own layout, every other byte
+    kept); None, and nothing written, when it already has a provenance block."""
+    path = Path(path).resolve()
+    text = path.read_text()
+    result = files.read_json(path)
+    if KEY in result:
+        return None
+    style = next((s for s in STYLES if json.dumps(result, allow_nan=False, **s) + "\n" == text), None)
+    if style is None:
+        raise ValueError(f"{path}: not in a layout this writer reproduces byte for byte ({len(STYLES)} tried)")
+    commit = _git(path.parent, "log", "-1", "--format=%H", "--", path.name)
+    block = backfilled(result, (commit or "").strip() or None)
+    files.write_text(path, json.dumps({**result, KEY: block}, allow_nan=False, **style) + "\n")
+    return block

@@ -16,7 +16,7 @@ import numpy as np
 
 from auvjax import files, provenance
 
-KEY = "provenance"
+KEY = provenance.KEY
 
 
 def _lists(obj: Any) -> Any:
@@ -30,11 +30,13 @@ def _lists(obj: Any) -> Any:
     return obj
 
 
-def write(path: Path | str, result: dict, markdown: Callable[[dict], str] | None = None) -> dict:
-    """Write `result` with its provenance as strict JSON to `path` (and `markdown` of it to the .md beside it);
-    returns the stamped result."""
+def write(path: Path | str, result: dict, markdown: Callable[[dict], str] | None = None,
+          prov: dict | None = None) -> dict:
+    """Write `result` with its provenance (`prov`, default this run's `record()`: a report rebuilt from an earlier
+    result passes that result's) as strict JSON to `path` (and `markdown` of it to the .md beside it); returns the
+    stamped result."""
     path = Path(path)
-    stamped = {**_lists(result), KEY: provenance.record()}
+    stamped = {**_lists(result), KEY: provenance.record() if prov is None else prov}
     files.write_json(path, stamped)
     if markdown is not None:
         files.write_text(path.with_suffix(".md"), markdown(stamped))
@@ -47,14 +49,19 @@ def unstamped(result: dict) -> dict:
 
 
 def provenance_line(prov: dict | None) -> str | None:
-    """'Commit `sha` (+ uncommitted changes); machine: CPU, N cores (platform).', None without a record."""
+    """'Commit `sha` (+ uncommitted changes); machine: CPU, N cores (platform).', None without a record; a
+    backfilled record says so and leaves out the core count and platform it does not know."""
     if not prov:
         return None
     commit = "unknown" if prov.get("commit") is None else f"`{prov['commit'][:10]}`"
     if prov.get("dirty"):
         commit += " + uncommitted changes"
+    if prov.get("backfilled"):
+        commit += " (backfilled: the last commit that changed the file)"
     m = prov["machine"]
-    return f"Commit {commit}; machine: {m['cpu'] or 'unknown CPU'}, {m['cores']} cores ({m['platform']})."
+    cores = "" if m["cores"] is None else f", {m['cores']} cores"
+    where = "" if m["platform"] is None else f" ({m['platform']})"
+    return f"Commit {commit}; machine: {m['cpu'] or 'unknown CPU'}{cores}{where}."
 
 
 def header(title: str, command: str | None, *details: str, prov: dict | None = None) -> list[str]:

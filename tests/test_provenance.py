@@ -1,8 +1,10 @@
 """`auvjax.provenance.record` (commit, dirty tree, machine, versions) and `auvjax.report` (the one results writer and
 the Markdown pieces), on throwaway git repositories in tmp_path."""
 import json
+import re
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -88,3 +90,54 @@ def test_markdown_pieces():
         "# T", "", "Command: `c`  ", "Commit `0123456789` + uncommitted changes; machine: C, 2 cores (P).  ", "d", ""]
     assert report.header("T", None) == ["# T", ""]
     assert report.document(["a", "", ""]) == "a\n"
+
+
+@needs_git
+def test_backfill_appends_a_marked_block_in_the_files_layout(repo):
+    """A compact results JSON committed before another commit gains, at the end, a block with the commit that changed
+    it (not HEAD), dirty unknown, the machine from its `environment`; every earlier byte stays; a second call (or a
+    file with a real record) writes nothing. Catches HEAD taken for the file's commit, dirty claimed False, the
+    layout changed, an existing block overwritten."""
+    path = repo / "experiments" / "results" / "old.json"
+    text = '{"x":[1.2345678901,2],"environment":{"cpu_model":"C","cpu_count":2,"python":"3.11","jax":"0.1"}}\n'
+    path.write_text(text)
+    _git(repo, "add", str(path))
+    _git(repo, "commit", "-q", "-m", "data")
+    data_commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
+                                 text=True).stdout.strip()
+    (repo / "a.txt").write_text("later\n")
+    _git(repo, "commit", "-q", "-am", "later")
+    block = provenance.backfill(path)
+    assert (block["commit"], block["dirty"], block["machine"]) == (data_commit, None,
+                                                                    {"cpu": "C", "cores": 2, "platform": None})
+    assert block["versions"]["jax"] == "0.1" and block["versions"]["flax"] is None and block["backfilled"]
+    new = path.read_text()
+    assert new.startswith(text[:-2] + ',"provenance":{"commit":') and json.loads(new)["provenance"] == block
+    assert provenance.backfill(path) is None and path.read_text() == new
+    line = report.provenance_line(block)
+    assert line == f"Commit `{data_commit[:10]}` (backfilled: the last commit that changed the file); machine: C, 2 cores."
+
+
+def test_backfilled_reads_the_machine_a_result_states():
+    """A result with only `"cpu": "NAME, N cores"` (kill_resume's) gives that CPU and count; a `versions` block
+    (bench_peers') wins over `environment` for a package; nothing recorded gives nulls. Catches the stated CPU
+    ignored, the core count left a string."""
+    assert provenance.backfilled({"cpu": "AMD EPYC, 2 cores"}, "c")["machine"] == {
+        "cpu": "AMD EPYC", "cores": 2, "platform": None}
+    both = provenance.backfilled({"environment": {"jax": "1"}, "versions": {"jax": "2", "optax": "3"}}, None)
+    assert (both["versions"]["jax"], both["versions"]["optax"], both["commit"]) == ("2", "3", None)
+    bare = provenance.backfilled({}, "c")
+    assert bare["machine"] == {"cpu": None, "cores": None, "platform": None} and set(bare["versions"].values()) == {None}
+
+
+def test_every_committed_results_json_has_provenance_with_a_commit():
+    """Every results JSON in experiments/results/ (the committed ones where git lists them) has a provenance block
+    naming a 40-hex commit. Catches a study that writes its JSON with plain json.dump instead of `report.write`."""
+    root = Path(provenance.__file__).resolve().parents[1]
+    listed = subprocess.run(["git", "-C", str(root), "ls-files", "--", f"{provenance.RESULTS}/*.json"],
+                            capture_output=True, text=True).stdout.split() if shutil.which("git") else []
+    paths = [root / p for p in listed] or sorted((root / provenance.RESULTS).rglob("*.json"))
+    assert paths
+    lacking = [str(p.relative_to(root)) for p in paths
+               if not re.fullmatch(r"[0-9a-f]{40}", str((json.loads(p.read_text()).get(report.KEY) or {}).get("commit")))]
+    assert not lacking, f"results without a provenance commit (write them with auvjax.report.write): {lacking}"
