@@ -113,7 +113,7 @@ def run_folder_cases() -> list[tuple]:
     ck, cfg, run = checkpoint.CHECKPOINT, checkpoint.CONFIG, checkpoint.RUN
     damage = {
         "no such folder": lambda d: shutil.rmtree(d),
-        "no checkpoint": lambda d: (d / ck).unlink(),
+        "no checkpoint or config": lambda d: ((d / ck).unlink(), (d / cfg).unlink()),  # config alone: resumable
         "checkpoint bit flip": lambda d: _flip(d / ck, -50),
         "checkpoint header bit flip": lambda d: _flip(d / ck, 3),
         "checkpoint truncated": lambda d: (d / ck).write_bytes((d / ck).read_bytes()[:4000]),
