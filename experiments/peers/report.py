@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from auvjax import report as reports
 from auvjax.metrics import AXES
 from auvjax.outcomes import OUTCOMES
 from auvjax.sweep.spec import format_value
@@ -15,6 +16,7 @@ from auvjax.train import percent
 VARIANT = "auvjax-set"  # auvjax with --auvjax-set's fields changed, trained beside the others when asked for
 PEERS = ("sbx",)  # the libraries that go into the time-to-quality JSON's `peers` object
 PEER_PACKAGES = ("sbx-rl", "stable-baselines3", "gymnasium", "torch", "jax", "jaxlib", "flax", "optax", "numpy")
+
 
 def rate_over_oracle(control: dict) -> dict:
     """LRL's control rate over the oracle's per axis (None where the oracle's is 0), from a `_compact` result's
@@ -101,94 +103,76 @@ def _quart(ratio: dict, a: str) -> str:
 
 def markdown(report: dict) -> str:
     """The .md report: per library and seed, the paired auvjax-vs-sbx table, hyperparameters and differences."""
-    b, ev = report["budget"], report["eval_rollouts"]
-    lines = ["# Peer benchmark: auvjax TD3 against sbx TD3", "",
-             f"`{report['command']}` on {report['environment']['cpu_model']} ({report['environment']['cpu_count']} "
-             f"CPUs, {report['environment']['backend']}), versions: "
-             + ", ".join(f"{k} {v}" for k, v in report["versions"].items() if v) + ".", "",
-             f"Preset `{report['preset']}`: {b['num_envs']} environments, {b['total_vector_steps']} vector steps "
-             f"({b['episodes']} episodes x {b['episode_steps']} steps), {b['checkpoints']} checkpoints of "
-             f"{b['chunk_vector_steps']} vector steps; validation {ev['validation']} and test {ev['test']} "
-             f"rollouts of {report['eval_horizon_s']:g} s per seed (steady window from {report['steady_t0_s']:g} s).",
-             "", f"Stop rule: {report['criterion']}.", "", f"Clock: {report['clock']}", "",
-             "## Per library and seed", "",
-             "| library | seed | reached_s | vector steps to reach | test reduction at reach x / y / psi | "
-             "train_s (full budget) | final steady reduction of means x / y / psi | final steady median reduction "
-             "x / y / psi | final paired median steady MSE x / y / psi, LRL (L) | final outcomes L; LRL "
-             "(tracked/heading_lost/diverged) | training divergences |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for lib, block in report["libraries"].items():
-        for r in block["per_seed"]:
-            f = r["final"]
-            reached = "not reached" if r["reached_s"] is None else f"{r['reached_s']:.1f}"
-            steps = "-" if r["reached_vector_steps"] is None else str(r["reached_vector_steps"])
-            at = _axes(r["test_reduction"]) if r["reached_s"] is not None else "-"
-            lines.append(f"| {lib} | {r['seed']} | {reached} | {steps} | {at} | {r['train_s']:.1f} | "
-                         f"{_axes(f['reduction_of_means'])} | {_axes(f['reduction_median'])} | "
-                         f"{_axes(f['paired_median_mse']['LRL']['mse_steady'], _sci)} "
-                         f"({_axes(f['paired_median_mse']['L']['mse_steady'], _sci)}) | "
-                         f"{_lost(f['outcomes']['L'])}; {_lost(f['outcomes']['LRL'])} | "
-                         f"{r['training']['diverged_episodes']} |")
-    lines += ["", "| library | median reached_s | seeds reached | median test reduction x / y / psi | "
-              "median final test reduction x / y / psi | median train_s |", "|---|---|---|---|---|---|"]
-    for lib, block in report["libraries"].items():
-        s = block["summary"]
+    b, ev, env = report["budget"], report["eval_rollouts"], report["environment"]
+    lines = reports.header(
+        "Peer benchmark: auvjax TD3 against sbx TD3", report["command"],
+        f"Backend `{env['backend']}`; versions: "
+        + ", ".join(f"{k} {v}" for k, v in report["versions"].items() if v) + ".", prov=report.get(reports.KEY))
+    lines += reports.paragraph(
+        f"Preset `{report['preset']}`: {b['num_envs']} environments, {b['total_vector_steps']} vector steps "
+        f"({b['episodes']} episodes x {b['episode_steps']} steps), {b['checkpoints']} checkpoints of "
+        f"{b['chunk_vector_steps']} vector steps; validation {ev['validation']} and test {ev['test']} rollouts of "
+        f"{report['eval_horizon_s']:g} s per seed (steady window from {report['steady_t0_s']:g} s).")
+    lines += reports.paragraph(f"Stop rule: {report['criterion']}.") + reports.paragraph(f"Clock: {report['clock']}")
+
+    def seed_row(lib, r):
+        f, reached = r["final"], r["reached_s"] is not None
+        return [lib, r["seed"], f"{r['reached_s']:.1f}" if reached else "not reached",
+                "-" if r["reached_vector_steps"] is None else r["reached_vector_steps"],
+                _axes(r["test_reduction"]) if reached else "-", f"{r['train_s']:.1f}",
+                _axes(f["reduction_of_means"]), _axes(f["reduction_median"]),
+                f"{_axes(f['paired_median_mse']['LRL']['mse_steady'], _sci)} "
+                f"({_axes(f['paired_median_mse']['L']['mse_steady'], _sci)})",
+                f"{_lost(f['outcomes']['L'])}; {_lost(f['outcomes']['LRL'])}", r["training"]["diverged_episodes"]]
+
+    def summary_row(lib, s):
         med = "not reached" if s["median_reached_s"] is None else f"{s['median_reached_s']:.1f}"
-        lines.append(f"| {lib} | {med} | {s['seeds_reached']} of {s['seeds']} | {_axes(s['median_test_reduction'])} | "
-                     f"{_axes(s['median_final_test_reduction'])} | {s['median_train_s']:.1f} |")
-    lines += ["", "## Control effort of the final policies (test)", "",
-              "What a thruster is asked for (issue 12's measures): the LRL control rate mean |tau_k - tau_k-1| / T "
-              "and its ratio to the oracle's on the same scenarios (the oracle: the true model with the disturbance "
-              "fed forward, exactly the work the task needs; issue 12 asks for at most 2x), the compensator's "
-              "saturation fraction (|a| > 0.99; at most 0.05) and peak |tau|; means over each controller's "
-              "non-diverged rollouts, per axis x / y / psi.", "",
-              "| library | seed | LRL control rate [N/s, N/s, N m/s] | rate / oracle | saturation | peak abs(tau) "
-              "[N, N, N m] | L's rate | oracle's rate |", "|---|---|---|---|---|---|---|---|"]
-    for lib, block in report["libraries"].items():
-        for r in block["per_seed"]:
-            c = r["final"]["control"]
-            lines.append(f"| {lib} | {r['seed']} | {_axes(c['LRL']['control_rate'], _num)} | "
-                         f"{_axes(rate_over_oracle(c), _num)} | {_axes(c['LRL']['saturation_fraction'], _num)} | "
-                         f"{_axes(c['LRL']['peak_tau'], _num)} | {_axes(c['L']['control_rate'], _num)} | "
-                         f"{_axes(c['oracle']['control_rate'], _num)} |")
+        return [lib, med, f"{s['seeds_reached']} of {s['seeds']}", _axes(s["median_test_reduction"]),
+                _axes(s["median_final_test_reduction"]), f"{s['median_train_s']:.1f}"]
+
+    def control_row(lib, r):
+        c = r["final"]["control"]
+        return [lib, r["seed"], _axes(c["LRL"]["control_rate"], _num), _axes(rate_over_oracle(c), _num),
+                _axes(c["LRL"]["saturation_fraction"], _num), _axes(c["LRL"]["peak_tau"], _num),
+                _axes(c["L"]["control_rate"], _num), _axes(c["oracle"]["control_rate"], _num)]
+
+    libs = report["libraries"]
+    per_seed = [(lib, r) for lib, block in libs.items() for r in block["per_seed"]]
+    lines += ["## Per library and seed", ""] + reports.table(
+        ["library", "seed", "reached_s", "vector steps to reach", "test reduction at reach x / y / psi",
+         "train_s (full budget)", "final steady reduction of means x / y / psi",
+         "final steady median reduction x / y / psi", "final paired median steady MSE x / y / psi, LRL (L)",
+         "final outcomes L; LRL (tracked/heading_lost/diverged)", "training divergences"],
+        [seed_row(lib, r) for lib, r in per_seed])
+    lines += [""] + reports.table(
+        ["library", "median reached_s", "seeds reached", "median test reduction x / y / psi",
+         "median final test reduction x / y / psi", "median train_s"],
+        [summary_row(lib, block["summary"]) for lib, block in libs.items()])
+    lines += ["", "## Control effort of the final policies (test)", ""] + reports.paragraph(
+        "What a thruster is asked for (issue 12's measures): the LRL control rate mean |tau_k - tau_k-1| / T and its "
+        "ratio to the oracle's on the same scenarios (the oracle: the true model with the disturbance fed forward, "
+        "exactly the work the task needs; issue 12 asks for at most 2x), the compensator's saturation fraction "
+        "(|a| > 0.99; at most 0.05) and peak |tau|; means over each controller's non-diverged rollouts, per axis "
+        "x / y / psi.")
+    lines += reports.table(["library", "seed", "LRL control rate [N/s, N/s, N m/s]", "rate / oracle", "saturation",
+                            "peak abs(tau) [N, N, N m]", "L's rate", "oracle's rate"],
+                           [control_row(lib, r) for lib, r in per_seed])
     for lib in ("auvjax", VARIANT):
         pair = report.get(pair_key(lib))
         if not pair:
             continue
-        lines += ["", f"## {lib} against sbx, paired on the same test scenarios", "",
-                  f"Final policies; per-rollout MSE ratio {lib} / sbx (below 1: {lib} tracks better), median "
-                  "[q25, q75]; a scenario that diverged under either is left out.", "",
-                  f"| seed | kept | left out ({lib} only / sbx only / both) | ratio x | y | psi | steady ratio x | y | "
-                  "psi |", "|---|---|---|---|---|---|---|---|---|"]
-        for label, p in [(str(r["seed"]), r) for r in pair["per_seed"]] + [("pooled", pair["pooled"])]:
-            e = p["excluded_by"]
-            lines.append(f"| {label} | {p['n']} | {p['excluded']} ({e['auvjax_only']} / {e['sbx_only']} / "
-                         f"{e['both']}) | " + " | ".join(_quart(p["ratio"], a) for a in AXES) + " | "
-                         + " | ".join(_quart(p["steady_ratio"], a) for a in AXES) + " |")
-    lines += ["", "## Hyperparameters", "", "| setting | auvjax | sbx |", "|---|---|---|"]
-    hp = report["hyperparameters"]
-    if "sbx" in hp and "auvjax" in hp:
-        a, s = hp["auvjax"]["td3"], hp["sbx"]
-        k = s["td3_kwargs"]
-        for name, left, right in (
-                ("actor / critic widths", f"{a['actor_hidden']} / {a['critic_hidden']}",
-                 f"{s['policy_kwargs']['net_arch']['pi']} / {s['policy_kwargs']['net_arch']['qf']}"),
-                ("batch size", a["batch_size"], k["batch_size"]), ("gamma", a["gamma"], k["gamma"]),
-                ("tau (xi)", a["xi"], k["tau"]), ("policy delay", a["policy_delay"], k["policy_delay"]),
-                ("target noise / clip", f"{a['policy_noise']} / {a['noise_clip']}",
-                 f"{k['target_policy_noise']} / {k['target_noise_clip']}"),
-                ("exploration noise sigma", a["expl_noise"], s["action_noise"]["sigma"][0]),
-                ("actor / critic learning rate", f"{a['actor_lr']} / {a['critic_lr']}",
-                 f"{k['learning_rate']} / {k['qf_learning_rate']}"),
-                ("buffer size", hp["auvjax"]["buffer_size"], k["buffer_size"]),
-                ("warm-up", f"{hp['auvjax']['warmup_steps']} vector steps",
-                 f"learning_starts {k['learning_starts']} transitions"),
-                ("updates per vector step", hp["auvjax"]["updates_per_step"],
-                 f"gradient_steps {k['gradient_steps']}, train_freq {k['train_freq']}"),
-                ("gradient clip (global norm)", a["max_grad_norm"], s["grad_clip_global_norm"]),
-                ("CAPS temporal / spatial / sigma", f"{a['caps_temporal']} / {a['caps_spatial']} / {a['caps_sigma']}",
-                 "not available")):
-            lines.append(f"| {name} | {left} | {right} |")
+        lines += ["", f"## {lib} against sbx, paired on the same test scenarios", ""] + reports.paragraph(
+            f"Final policies; per-rollout MSE ratio {lib} / sbx (below 1: {lib} tracks better), median [q25, q75]; a "
+            "scenario that diverged under either is left out.")
+        rows = [(str(r["seed"]), r) for r in pair["per_seed"]] + [("pooled", pair["pooled"])]
+        lines += reports.table(
+            ["seed", "kept", f"left out ({lib} only / sbx only / both)", "ratio x", "y", "psi", "steady ratio x", "y",
+             "psi"],
+            [[label, p["n"], f"{p['excluded']} ({p['excluded_by']['auvjax_only']} / {p['excluded_by']['sbx_only']} / "
+              f"{p['excluded_by']['both']})", *(_quart(p["ratio"], a) for a in AXES),
+              *(_quart(p["steady_ratio"], a) for a in AXES)] for label, p in rows])
+    lines += ["", "## Hyperparameters", ""] + reports.table(["setting", "auvjax", "sbx"], _hyperparameter_rows(
+        report["hyperparameters"]))
     tables = [("Differences between the two setups", "auvjax", report["differences"])]
     variant = report.get("auvjax_set")
     if variant:
@@ -196,6 +180,31 @@ def markdown(report: dict) -> str:
                                                              for k, x in variant["fields"].items()),
                        VARIANT, variant["differences"]))
     for heading, column, rows in tables:
-        lines += ["", f"## {heading}", "", f"| topic | {column} | sbx |", "|---|---|---|"]
-        lines += [f"| {d['topic']} | {d['auvjax']} | {d['sbx']} |" for d in rows]
-    return "\n".join(lines) + "\n"
+        lines += ["", f"## {heading}", ""] + reports.table(["topic", column, "sbx"],
+                                                            [[d["topic"], d["auvjax"], d["sbx"]] for d in rows])
+    return reports.document(lines)
+
+
+def _hyperparameter_rows(hp: dict) -> list:
+    """The hyperparameters table's rows (setting, auvjax, sbx); none unless both libraries ran."""
+    if "sbx" not in hp or "auvjax" not in hp:
+        return []
+    a, s = hp["auvjax"]["td3"], hp["sbx"]
+    k = s["td3_kwargs"]
+    return [("actor / critic widths", f"{a['actor_hidden']} / {a['critic_hidden']}",
+             f"{s['policy_kwargs']['net_arch']['pi']} / {s['policy_kwargs']['net_arch']['qf']}"),
+            ("batch size", a["batch_size"], k["batch_size"]), ("gamma", a["gamma"], k["gamma"]),
+            ("tau (xi)", a["xi"], k["tau"]), ("policy delay", a["policy_delay"], k["policy_delay"]),
+            ("target noise / clip", f"{a['policy_noise']} / {a['noise_clip']}",
+             f"{k['target_policy_noise']} / {k['target_noise_clip']}"),
+            ("exploration noise sigma", a["expl_noise"], s["action_noise"]["sigma"][0]),
+            ("actor / critic learning rate", f"{a['actor_lr']} / {a['critic_lr']}",
+             f"{k['learning_rate']} / {k['qf_learning_rate']}"),
+            ("buffer size", hp["auvjax"]["buffer_size"], k["buffer_size"]),
+            ("warm-up", f"{hp['auvjax']['warmup_steps']} vector steps",
+             f"learning_starts {k['learning_starts']} transitions"),
+            ("updates per vector step", hp["auvjax"]["updates_per_step"],
+             f"gradient_steps {k['gradient_steps']}, train_freq {k['train_freq']}"),
+            ("gradient clip (global norm)", a["max_grad_norm"], s["grad_clip_global_norm"]),
+            ("CAPS temporal / spatial / sigma", f"{a['caps_temporal']} / {a['caps_spatial']} / {a['caps_sigma']}",
+             "not available")]
