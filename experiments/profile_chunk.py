@@ -39,14 +39,14 @@ methods:
 
 The prototypes of cheaper variants that earlier runs timed beside these (the actor loss before td3.py's
 `caps_actions` and `q1_apply`, both adopted; fewer random draws and packed replay rows, not adopted) are in git
-history (commit 622c1dc); experiments/results/profile_chunk.md reports them.
+history (commit 622c1dc); docs/decisions.md reports them (and the committed profile_chunk.json still holds their rows).
 
 Pin it to one core (other jobs share the machine): `taskset -c 1`. The report names the CPU
 (`auvjax.bench.environment`) and the cores the process could run on. The persistent compilation cache is off
 (compile times are measured). About 2 to 5 minutes on a 2-core AMD EPYC. Writes profile_chunk.md and profile_chunk.json
 to --out (checked writable before any work; of the trace's per-op rows the JSON keeps the largest, `trim_ops`).
 --tiny: the `tiny` preset, a smoke test (its numbers mean nothing). --rebuild: measure nothing, rewrite both files
-from the JSON already in --out.
+from the JSON already in --out, keeping its provenance.
 """
 from __future__ import annotations
 
@@ -312,121 +312,122 @@ def markdown(rep: dict) -> str:
     """The report as Markdown."""
     res, env, cfgd = rep["results"], rep["environment"], rep["config"]
     pr, whole = res["programs"], res["whole_ms_per_step"]
-    lines = [
-        "# Where the time of one training chunk goes", "",
-        f"`{rep['command']}` ({rep['wall_s']:.0f} s wall). {rep['preset_note']} td3.py's actor loss: "
-        f"{rep['td3_actor_loss']}.", "",
+    lines = report.header(
+        "Where the time of one training chunk goes", rep["command"],
+        f"{rep['wall_s']:.0f} s wall. {rep['preset_note']} td3.py's actor loss: {rep['td3_actor_loss']}.",
+        prov=rep.get(report.KEY))
+    lines += report.paragraph(
         f"Machine: {env['cpu_model']} ({env['cpu_count']} CPUs); the process ran on core(s) {rep['affinity']} "
         f"(`taskset`); JAX {env['jax']} on {env['backend']}; load average {_num(env['load_avg_1min_start'])} at the "
-        f"start, {_num(env['load_avg_1min_end'])} at the end (the machine is shared). Every time is the best of {rep['repeats']} "
-        "runs, after a warm-up run, of the process's CPU time (what other jobs on the core do not count in); the "
-        "best wall times are beside them. Ratios matter, absolute times do not.", "",
+        f"start, {_num(env['load_avg_1min_end'])} at the end (the machine is shared). Every time is the best of "
+        f"{rep['repeats']} runs, after a warm-up run, of the process's CPU time (what other jobs on the core do not "
+        "count in); the best wall times are beside them. Ratios matter, absolute times do not.")
+    lines += report.paragraph(
         f"Config: {cfgd['num_envs']} environments, {cfgd['updates_per_step']} TD3 updates per vector step, actor "
         f"{cfgd['actor_hidden']} / critic {cfgd['critic_hidden']}, batch {cfgd['batch_size']}, policy delay "
         f"{cfgd['policy_delay']}, CAPS temporal {cfgd['caps_temporal']} / spatial {cfgd['caps_spatial']}, "
         + ("" if "actor_q" not in cfgd else f"actor_q {cfgd['actor_q']}, target_update {cfgd['target_update']}, "
            f"critic LayerNorm {cfgd['critic_layer_norm']}, ")
-        + f"obs_dim "
-        f"{cfgd['obs_dim']}, buffer {cfgd['buffer_size']:,}, {cfgd['dtype']}. A chunk is {cfgd['chunk_steps']} "
-        f"vector steps ({cfgd['chunk_steps'] * cfgd['num_envs']:,} env steps, "
+        + f"obs_dim {cfgd['obs_dim']}, buffer {cfgd['buffer_size']:,}, {cfgd['dtype']}. A chunk is "
+        f"{cfgd['chunk_steps']} vector steps ({cfgd['chunk_steps'] * cfgd['num_envs']:,} env steps, "
         f"{cfgd['chunk_steps'] * cfgd['updates_per_step']:,} critic and {res['actor_updates_per_chunk']:,} actor "
-        "updates), timed past the warm-up (from the state after the first chunk).", "",
-        f"## 1. Component timing: each part alone, a jitted scan of {cfgd['chunk_steps']} vector steps", "",
-        "| part | ms per vector step (CPU) | share of the chunk | wall ms per vector step | compile s |",
-        "|---|---|---|---|---|"]
+        "updates), timed past the warm-up (from the state after the first chunk).")
     prog_of = {"env (step + reset)": "env", "exploration": "exploration", "buffer_add": "buffer_add",
                "buffer_sample": "buffer_sample", "critic_update": "critic_only"}
     wall_of = {"actor_targets (excl. CAPS)": pr["update_no_caps"]["wall_ms_per_step"]
                - pr["critic_only"]["wall_ms_per_step"],
                "caps": pr["update_full"]["wall_ms_per_step"] - pr["update_no_caps"]["wall_ms_per_step"]}
+    rows = []
     for part, ms in res["components_ms_per_step"].items():
         if part.startswith("glue"):
             continue
         p = pr.get(prog_of.get(part, ""), {})
-        wall = p.get("wall_ms_per_step", wall_of.get(part))
         comp = "" if p.get("compile_s") is None else f"{p['compile_s']:.1f}"
-        lines.append(f"| {part} | {ms:.3f} | {_pct(ms / whole)} | {wall:.3f} | {comp} |")
-    glue = res["components_ms_per_step"]["glue (chunk - parts)"]
-    lines += [f"| **sum of the parts** | {res['parts_sum_ms_per_step']:.3f} | "
-              f"{_pct(res['parts_sum_ms_per_step'] / whole)} | | |",
-              f"| glue (whole - parts: trainer.py's key splits, selects, finite checks, statistics, loop) | "
-              f"{glue:.3f} | {_pct(glue / whole)} | | |",
-              f"| **whole chunk** | {whole:.3f} | 100% | {pr['chunk']['wall_ms_per_step']:.3f} | "
-              f"{pr['chunk']['compile_s']:.1f} |"]
-    r = pr["rng_calls"]
-    lines += [f"| *cross-cut, inside the parts above: the step's random draws alone* | {r['ms_per_step']:.3f} | "
-              f"{_pct(r['ms_per_step'] / whole)} | {r['wall_ms_per_step']:.3f} | {r['compile_s']:.1f} |", "",
-              f"The whole chunk: {pr['chunk']['best_cpu_s']:.2f} s CPU (best of "
-              f"{', '.join(f'{t:.2f}' for t in pr['chunk']['cpu_s'])}), {pr['chunk']['best_wall_s']:.2f} s wall; "
-              f"the first chunk from `init` (its {cfgd['warmup_steps']} warm-up steps without updates) "
-              f"{res['first_chunk']['cpu_s']:.2f} s CPU. The TD3 rows come from three runs of the real "
-              f"`td3_update`, {cfgd['updates_per_step']} per vector step: critic only (policy_delay 10^6) "
-              f"{pr['critic_only']['ms_per_step']:.3f}, as in training (policy_delay {cfgd['policy_delay']}) "
-              f"{pr['update_full']['ms_per_step']:.3f}, the same compiled program with the CAPS weights at 0 "
-              f"{pr['update_no_caps']['ms_per_step']:.3f} ms per vector step; actor+targets = second - first, CAPS "
-              f"= second - third. Per update: critic {res['per_update_ms']['critic_update']:.3f} ms; per actor "
-              f"update the actor+targets branch {res['per_update_ms']['actor_targets_incl_caps']:.3f} ms, of which "
-              f"CAPS {res['per_update_ms']['caps']:.3f} ms.", ""]
-    tr = res.get("trace")
-    if tr is not None:
-        cc, fixed, cal = rep["cross_check"], corrected(tr), tr["calibration"]
-        total, steps = fixed["total_s"], cfgd["chunk_steps"]
-        lines += [
-            "## 2. The XLA profile of one chunk", "",
-            f"One chunk from the same state under `jax.profiler.trace` ({tr['source']}): "
-            f"{tr['traced_cpu_s']:.2f} s CPU traced against {pr['chunk']['best_cpu_s']:.2f} s untraced; same bits "
-            f"as untraced: {tr['same_bits_as_untraced']}. {tr['events']:,} XLA:CPU thunks ran "
-            f"({tr['events'] / steps:.0f} per vector step), each one event named after its HLO instruction, "
-            f"matched to the compiled chunk's HLO ({tr['hlo_instructions']:,} instructions; the "
-            f"{tr['unmatched_events']:,} other events, the Python and PjRt spans around the run, dropped). Times are "
-            "exclusive (a while's or cond's own time is its loop overhead). The profiler's cost is taken out: its "
-            f"`end:` marker events ({tr['markers_s']:.2f} s), then {1e6 * tr['overhead_per_event_s']:.2f} us per "
-            f"recorded event (calibrated on a probe of {cal['events']:,} tiny thunks, "
-            f"{cal['untraced_us_per_thunk']:.2f} us each untraced: {cal['traced_cpu_s']:.3f} s traced against "
-            f"{cal['untraced_cpu_s']:.3f} s), then one factor x{fixed['scale']:.2f} that brings the total to the "
-            "untraced chunk's (the traced run is slower across the board). Shares depend on the per-event cost "
-            "only; categories of many tiny thunks (RNG, copies, loop overhead) are the uncertain ones: raw they are "
-            "overstated, corrected perhaps understated (method 1 measures the RNG directly). Export of the trace "
-            f"{tr['export_s']:.0f} s, parsing {tr['parse_s']:.0f} s.", "",
-            "| op category | s (raw, traced) | s (less profiler cost) | share | share, raw | events per vector step |",
-            "|---|---|---|---|---|---|"]
-        raw_total = tr["total_s"] - tr["markers_s"]
-        for cat in CATEGORIES:
-            if cat == "profiler markers":
-                continue
-            lines.append(f"| {cat} | {tr['by_category'][cat]:.3f} | {fixed['by_category'][cat]:.3f} | "
-                         f"{_pct(fixed['by_category'][cat] / total)} | {_pct(tr['by_category'][cat] / raw_total)} | "
-                         f"{tr['events_by_category'][cat] / steps:.0f} |")
-        lines += ["", "By component: the innermost auvjax function in the op's stack frames (the HLO's StackFrames "
-                  "table); `no_source_info`: ops XLA made without metadata (loop-carry copies, a few small dots and "
-                  "reductions of the update loop); `unattributed`: the top-level executor. Since td3.py's "
-                  "`caps_actions` (suggestion 1), the Q term's actor forward is part of the one batched CAPS pass, so "
-                  "there `caps` holds it too, while method 1's CAPS is only that pass's cost beyond the plain forward.",
-                  "",
-                  "| component | s (less profiler cost) | share | its largest categories |", "|---|---|---|---|"]
-        for c in COMPONENTS:
-            t = fixed["by_component"][c]
-            cats = sorted(((v, k) for k, v in fixed["component_x_category"][c].items()), reverse=True)[:3]
-            lines.append(f"| {c} | {t:.3f} | {_pct(t / total)} | "
-                         + ", ".join(f"{k} {_pct(v / total)}" for v, k in cats if v > 0) + " |")
-        lines += ["", "### The two methods side by side", "",
-                  "| part | method 1 ms per step | method 1 share | trace share | trace share, raw | gap (points) |",
-                  "|---|---|---|---|---|---|"]
-        for part, r in cc["rows"].items():
-            lines.append(f"| {part} | {r['method1_ms']:.3f} | {_pct(r['method1_share'])} | "
-                         f"{_pct(r['trace_share'])} | {_pct(r['trace_share_raw'])} | {r['gap_points']:+.1f} |")
-        lines += ["", f"Largest gap: {cc['max_abs_gap_points']:.1f} percentage points; the trace's corrected total "
-                  f"{cc['corrected_total_s']:.2f} s against the untraced chunk's {cc['untraced_cpu_s']:.2f} s CPU.",
-                  "", "### Top ops (less the profiler cost)", "",
-                  "| op | category | component | calls | us per call | share | shape | source |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for o in fixed["ops"][:25]:
-            lines.append(f"| `{o['name']}` | {o['category']} | {o['component']} | {o['count']} | "
-                         f"{1e6 * o['exclusive_s'] / o['count']:.1f} | {_pct(o['exclusive_s'] / total)} | "
-                         f"`{o['shape']}` | {o['source']} |")
-        lines.append("")
-    lines += ["## What it says", ""] + [f"- {t}" for t in rep["findings"]] + [""]
-    return "\n".join(lines)
+        rows.append([part, f"{ms:.3f}", _pct(ms / whole), f"{p.get('wall_ms_per_step', wall_of.get(part)):.3f}", comp])
+    glue, r = res["components_ms_per_step"]["glue (chunk - parts)"], pr["rng_calls"]
+    rows += [["**sum of the parts**", f"{res['parts_sum_ms_per_step']:.3f}",
+              _pct(res["parts_sum_ms_per_step"] / whole), "", ""],
+             ["glue (whole - parts: trainer.py's key splits, selects, finite checks, statistics, loop)", f"{glue:.3f}",
+              _pct(glue / whole), "", ""],
+             ["**whole chunk**", f"{whole:.3f}", "100%", f"{pr['chunk']['wall_ms_per_step']:.3f}",
+              f"{pr['chunk']['compile_s']:.1f}"],
+             ["*cross-cut, inside the parts above: the step's random draws alone*", f"{r['ms_per_step']:.3f}",
+              _pct(r["ms_per_step"] / whole), f"{r['wall_ms_per_step']:.3f}", f"{r['compile_s']:.1f}"]]
+    lines += [f"## 1. Component timing: each part alone, a jitted scan of {cfgd['chunk_steps']} vector steps", ""]
+    lines += report.table(["part", "ms per vector step (CPU)", "share of the chunk", "wall ms per vector step",
+                           "compile s"], rows) + [""]
+    lines += report.paragraph(
+        f"The whole chunk: {pr['chunk']['best_cpu_s']:.2f} s CPU (best of "
+        f"{', '.join(f'{t:.2f}' for t in pr['chunk']['cpu_s'])}), {pr['chunk']['best_wall_s']:.2f} s wall; "
+        f"the first chunk from `init` (its {cfgd['warmup_steps']} warm-up steps without updates) "
+        f"{res['first_chunk']['cpu_s']:.2f} s CPU. The TD3 rows come from three runs of the real "
+        f"`td3_update`, {cfgd['updates_per_step']} per vector step: critic only (policy_delay 10^6) "
+        f"{pr['critic_only']['ms_per_step']:.3f}, as in training (policy_delay {cfgd['policy_delay']}) "
+        f"{pr['update_full']['ms_per_step']:.3f}, the same compiled program with the CAPS weights at 0 "
+        f"{pr['update_no_caps']['ms_per_step']:.3f} ms per vector step; actor+targets = second - first, CAPS "
+        f"= second - third. Per update: critic {res['per_update_ms']['critic_update']:.3f} ms; per actor "
+        f"update the actor+targets branch {res['per_update_ms']['actor_targets_incl_caps']:.3f} ms, of which "
+        f"CAPS {res['per_update_ms']['caps']:.3f} ms.")
+    if res.get("trace") is not None:
+        lines += _trace_section(rep)
+    lines += ["## What it says", ""] + [f"- {t}" for t in rep["findings"]]
+    return report.document(lines)
+
+
+def _trace_section(rep: dict) -> list[str]:
+    """Section 2 of the report: the XLA profile's categories, components, the two methods side by side, top ops."""
+    res, cfgd = rep["results"], rep["config"]
+    tr, pr = res["trace"], res["programs"]
+    cc, fixed, cal = rep["cross_check"], corrected(tr), tr["calibration"]
+    total, steps = fixed["total_s"], cfgd["chunk_steps"]
+    lines = ["## 2. The XLA profile of one chunk", ""] + report.paragraph(
+        f"One chunk from the same state under `jax.profiler.trace` ({tr['source']}): "
+        f"{tr['traced_cpu_s']:.2f} s CPU traced against {pr['chunk']['best_cpu_s']:.2f} s untraced; same bits "
+        f"as untraced: {tr['same_bits_as_untraced']}. {tr['events']:,} XLA:CPU thunks ran "
+        f"({tr['events'] / steps:.0f} per vector step), each one event named after its HLO instruction, "
+        f"matched to the compiled chunk's HLO ({tr['hlo_instructions']:,} instructions; the "
+        f"{tr['unmatched_events']:,} other events, the Python and PjRt spans around the run, dropped). Times are "
+        "exclusive (a while's or cond's own time is its loop overhead). The profiler's cost is taken out: its "
+        f"`end:` marker events ({tr['markers_s']:.2f} s), then {1e6 * tr['overhead_per_event_s']:.2f} us per "
+        f"recorded event (calibrated on a probe of {cal['events']:,} tiny thunks, "
+        f"{cal['untraced_us_per_thunk']:.2f} us each untraced: {cal['traced_cpu_s']:.3f} s traced against "
+        f"{cal['untraced_cpu_s']:.3f} s), then one factor x{fixed['scale']:.2f} that brings the total to the "
+        "untraced chunk's (the traced run is slower across the board). Shares depend on the per-event cost "
+        "only; categories of many tiny thunks (RNG, copies, loop overhead) are the uncertain ones: raw they are "
+        "overstated, corrected perhaps understated (method 1 measures the RNG directly). Export of the trace "
+        f"{tr['export_s']:.0f} s, parsing {tr['parse_s']:.0f} s.")
+    raw_total = tr["total_s"] - tr["markers_s"]
+    lines += report.table(
+        ["op category", "s (raw, traced)", "s (less profiler cost)", "share", "share, raw", "events per vector step"],
+        [[cat, f"{tr['by_category'][cat]:.3f}", f"{fixed['by_category'][cat]:.3f}",
+          _pct(fixed["by_category"][cat] / total), _pct(tr["by_category"][cat] / raw_total),
+          f"{tr['events_by_category'][cat] / steps:.0f}"] for cat in CATEGORIES if cat != "profiler markers"])
+    lines += [""] + report.paragraph(
+        "By component: the innermost auvjax function in the op's stack frames (the HLO's StackFrames table); "
+        "`no_source_info`: ops XLA made without metadata (loop-carry copies, a few small dots and reductions of the "
+        "update loop); `unattributed`: the top-level executor. Since td3.py's `caps_actions` (suggestion 1), the Q "
+        "term's actor forward is part of the one batched CAPS pass, so there `caps` holds it too, while method 1's "
+        "CAPS is only that pass's cost beyond the plain forward.")
+
+    def component_row(c):
+        t = fixed["by_component"][c]
+        cats = sorted(((v, k) for k, v in fixed["component_x_category"][c].items()), reverse=True)[:3]
+        return [c, f"{t:.3f}", _pct(t / total), ", ".join(f"{k} {_pct(v / total)}" for v, k in cats if v > 0)]
+
+    lines += report.table(["component", "s (less profiler cost)", "share", "its largest categories"],
+                          map(component_row, COMPONENTS))
+    lines += ["", "### The two methods side by side", ""] + report.table(
+        ["part", "method 1 ms per step", "method 1 share", "trace share", "trace share, raw", "gap (points)"],
+        [[part, f"{r['method1_ms']:.3f}", _pct(r["method1_share"]), _pct(r["trace_share"]),
+          _pct(r["trace_share_raw"]), f"{r['gap_points']:+.1f}"] for part, r in cc["rows"].items()])
+    lines += [""] + report.paragraph(
+        f"Largest gap: {cc['max_abs_gap_points']:.1f} percentage points; the trace's corrected total "
+        f"{cc['corrected_total_s']:.2f} s against the untraced chunk's {cc['untraced_cpu_s']:.2f} s CPU.")
+    lines += ["### Top ops (less the profiler cost)", ""] + report.table(
+        ["op", "category", "component", "calls", "us per call", "share", "shape", "source"],
+        [[f"`{o['name']}`", o["category"], o["component"], o["count"], f"{1e6 * o['exclusive_s'] / o['count']:.1f}",
+          _pct(o["exclusive_s"] / total), f"`{o['shape']}`", o["source"]] for o in fixed["ops"][:25]])
+    return lines + [""]
 
 
 def findings(rep: dict) -> list:
@@ -494,8 +495,8 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--tiny", action="store_true", help="the tiny preset: a smoke test, its numbers mean nothing")
     p.add_argument("--no-trace", action="store_true", help="skip method 2 (the profiler trace)")
     p.add_argument("--rebuild", action="store_true",
-                   help="measure nothing: rebuild profile_chunk.md and the JSON's derived parts (cross-check, findings, "
-                        "derived parts (cross-check, findings) from the profile_chunk.json already in --out")
+                   help="measure nothing: rebuild profile_chunk.md and the JSON's derived parts (cross-check, findings) "
+                        "from the profile_chunk.json already in --out, keeping its provenance")
     p.add_argument("--keep-trace", default=None, metavar="DIR",
                    help="also keep the profiler's output (xplane.pb, trace.json.gz) and the chunk's HLO in DIR")
     return p.parse_args(argv)
@@ -556,7 +557,7 @@ def write_report(rep: dict, out: Path, log) -> int:
     rep.pop("opportunities", None)  # the prototypes' rows of an older JSON (the prototypes are in git history)
     rep["findings"] = findings(rep)
     with cli.writing(PROG, "--out", out):
-        report.write(out / "profile_chunk.json", rep, markdown)
+        report.write(out / "profile_chunk.json", rep, markdown, prov=rep.get(report.KEY))  # a rebuild keeps its own
     log("\n".join(rep["findings"]))
     log(f"wrote {out / 'profile_chunk.md'} and {out / 'profile_chunk.json'} (measured in {rep['wall_s']:.0f} s)")
     return 0

@@ -224,3 +224,12 @@ def test_component_programs_have_the_trainers_shapes(pc, tiny_cfg):
     assert _shapes(agent) == _shapes(after.agent)
     assert jax.eval_shape(cp.sample_program(cfg), state.buffer, key(n, u)).shape == ()
     assert b <= 64
+
+
+def test_the_committed_report_is_the_markdown_of_the_committed_json(pc):
+    """experiments/results/profile_chunk.md is `markdown` of the profile_chunk.json beside it, line for line (the
+    shared header with the JSON's provenance, every table). Catches two columns of the component table swapped, a
+    section or the provenance line lost."""
+    path = PATH.parents[1] / "experiments" / "results" / "profile_chunk.json"
+    text = pc.markdown(json.loads(path.read_text()))
+    assert text == path.with_suffix(".md").read_text() and "\nCommit `" in text
