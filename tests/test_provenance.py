@@ -71,7 +71,8 @@ def test_no_git_or_no_repository_gives_nulls_and_never_fails(tmp_path, monkeypat
 
 def test_write_stamps_provenance_and_the_markdown_sees_it(tmp_path):
     """`report.write`: the JSON gains the provenance block (arrays as lists), the .md beside it is made from the stamped
-    result. Catches the markdown given the unstamped result, the block left out of the JSON."""
+    result; a rebuild that passes an earlier result's block keeps it. Catches the markdown given the unstamped result,
+    the block left out of the JSON, a rebuild stamped with the rebuilding commit."""
     md = lambda res: report.document(report.header("T", "cmd", prov=res["provenance"]))
     stamped = report.write(tmp_path / "r.json", {"x": np.arange(3)}, md)
     saved = json.loads((tmp_path / "r.json").read_text())
@@ -79,6 +80,8 @@ def test_write_stamps_provenance_and_the_markdown_sees_it(tmp_path):
     text = (tmp_path / "r.md").read_text()
     assert text.startswith("# T\n\nCommand: `cmd`  \nCommit ") and saved["provenance"]["machine"]["platform"] in text
     assert report.unstamped(saved) == {"x": [0, 1, 2]}
+    earlier = provenance.backfilled({}, "0" * 40)
+    assert report.write(tmp_path / "again.json", saved, prov=earlier)[report.KEY] == earlier
 
 
 def test_markdown_pieces():
