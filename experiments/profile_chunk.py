@@ -495,8 +495,8 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--tiny", action="store_true", help="the tiny preset: a smoke test, its numbers mean nothing")
     p.add_argument("--no-trace", action="store_true", help="skip method 2 (the profiler trace)")
     p.add_argument("--rebuild", action="store_true",
-                   help="measure nothing: rebuild profile_chunk.md and the JSON's derived parts (cross-check, findings) "
-                        "from the profile_chunk.json already in --out, keeping its provenance")
+                   help="measure nothing: rebuild profile_chunk.md and the JSON's derived parts (cross-check, "
+                        "findings) from the profile_chunk.json already in --out, keeping its provenance")
     p.add_argument("--keep-trace", default=None, metavar="DIR",
                    help="also keep the profiler's output (xplane.pb, trace.json.gz) and the chunk's HLO in DIR")
     return p.parse_args(argv)

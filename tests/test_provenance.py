@@ -118,7 +118,8 @@ def test_backfill_appends_a_marked_block_in_the_files_layout(repo):
     assert new.startswith(text[:-2] + ',"provenance":{"commit":') and json.loads(new)["provenance"] == block
     assert provenance.backfill(path) is None and path.read_text() == new
     line = report.provenance_line(block)
-    assert line == f"Commit `{data_commit[:10]}` (backfilled: the last commit that changed the file); machine: C, 2 cores."
+    assert line == (f"Commit `{data_commit[:10]}` (backfilled: the last commit that changed the file); "
+                    "machine: C, 2 cores.")
 
 
 def test_backfilled_reads_the_machine_a_result_states():
@@ -130,7 +131,8 @@ def test_backfilled_reads_the_machine_a_result_states():
     both = provenance.backfilled({"environment": {"jax": "1"}, "versions": {"jax": "2", "optax": "3"}}, None)
     assert (both["versions"]["jax"], both["versions"]["optax"], both["commit"]) == ("2", "3", None)
     bare = provenance.backfilled({}, "c")
-    assert bare["machine"] == {"cpu": None, "cores": None, "platform": None} and set(bare["versions"].values()) == {None}
+    assert bare["machine"] == {"cpu": None, "cores": None, "platform": None}
+    assert set(bare["versions"].values()) == {None}
 
 
 def test_every_committed_results_json_has_provenance_with_a_commit():
@@ -141,6 +143,6 @@ def test_every_committed_results_json_has_provenance_with_a_commit():
                             capture_output=True, text=True).stdout.split() if shutil.which("git") else []
     paths = [root / p for p in listed] or sorted((root / provenance.RESULTS).rglob("*.json"))
     assert paths
-    lacking = [str(p.relative_to(root)) for p in paths
-               if not re.fullmatch(r"[0-9a-f]{40}", str((json.loads(p.read_text()).get(report.KEY) or {}).get("commit")))]
+    commit = lambda p: str((json.loads(p.read_text()).get(report.KEY) or {}).get("commit"))
+    lacking = [str(p.relative_to(root)) for p in paths if not re.fullmatch(r"[0-9a-f]{40}", commit(p))]
     assert not lacking, f"results without a provenance commit (write them with auvjax.report.write): {lacking}"
