@@ -146,15 +146,20 @@ def _truncate_log(path: Path, chunks_done: int) -> None:
 
 
 def run(cfg: TrainConfig, out: Path | str, seed: int, resume: bool = False, save_buffer: bool = True,
-        progress: bool = True, tb_dir: str | None = None) -> dict:
+        progress: bool = True, tb_dir: str | None = None, sizing: dict | None = None) -> dict:
     """Train (or continue) in `out`, evaluate L against LRL, write all outputs (each chunk's metrics also to
     TensorBoard logs in `tb_dir`, when given); returns the evaluation.
 
-    The folder is locked while the run uses it. Each chunk appends its metrics line, then writes the checkpoint
-    (atomically); a resume drops log lines past the checkpoint, so the log always matches the state.
+    The folder is locked while the run uses it. A fresh run writes `sizing` (how `residual.size_to_base` sized
+    `cfg`) to sizing.json, or removes an overwritten run's. Each chunk appends its metrics line, then writes the
+    checkpoint (atomically); a resume drops log lines past the checkpoint, so the log always matches the state.
     """
     out = files.ensure_dir(out)
     with files.RunLock(out):
+        if not resume and sizing is not None:
+            files.write_json(out / SIZING, sizing)
+        elif not resume:
+            (out / SIZING).unlink(missing_ok=True)
         print(f"training {cfg.total_steps} vector steps x {cfg.num_envs} envs, {cfg.num_chunks} chunks -> {out}",
               file=sys.stderr)
         trainer = make_trainer(cfg)
@@ -240,19 +245,16 @@ def main(argv=None) -> int:
     try:
         cfg, args = parse(sys.argv[1:] if argv is None else argv)
         cli.use_compile_cache(args.compile_cache, prog)
-        out, seed = args.out, args.seed
+        out, seed, sizing = args.out, args.seed, None
         if args.resume is None and residual.sizes_to_base(cfg):  # resolved once: config.json holds the sized values
             try:
                 cfg, sizing = residual.size_to_base(cfg, seed, cfg.eval_rollouts)
             except ValueError as err:
                 cli.fail(prog, f"argument --scale-from-base: {err}")
-            files.write_json(out / SIZING, sizing)
             print(f"sized to the base law on the validation stream: action scale {cfg.env.action_scale}, q_weight "
                   f"{cfg.env.q_weight} ({out / SIZING})", file=sys.stderr)
-        elif args.resume is None:
-            (out / SIZING).unlink(missing_ok=True)  # an overwritten run's record
         result = run(cfg, out, seed, resume=args.resume is not None, save_buffer=not args.no_save_buffer,
-                     progress=not args.no_progress, tb_dir=args.tensorboard)
+                     progress=not args.no_progress, tb_dir=args.tensorboard, sizing=sizing)
         entry.check_stop()  # a stop whose first raise was swallowed
     except entry.Stopped as stop:
         entry.said_how_it_stopped()

@@ -798,6 +798,11 @@ MUT = [
      "{}",
      'a sweep base flag that every member ignores taken silently',
      'tests/test_sweep_cli.py::test_a_base_flag_every_member_ignores_is_refused'),
+    ('auvjax/train.py',
+     "    with files.RunLock(out):\n        if not resume and sizing is not None:\n            files.write_json(out / SIZING, sizing)\n",
+     "    if not resume and sizing is not None:\n        files.write_json(out / SIZING, sizing)\n    with files.RunLock(out):\n        if not resume and sizing is not None:\n            pass\n",
+     'sizing.json written before the run lock is taken (a refused run overwrites the running one\'s)',
+     'tests/test_resume.py::test_sizing_json_is_written_only_under_the_lock'),
 ]
 
 # named tests allowed outside the quick tier: each trains a tiny run end to end (about 4-5 s)

@@ -176,6 +176,18 @@ def test_an_existing_run_is_refused_and_a_locked_folder_too(uninterrupted, tmp_p
                   "--out", "in use")
 
 
+def test_sizing_json_is_written_only_under_the_lock(tmp_path):
+    """A run refused because its folder is in use leaves that run's sizing.json alone, and a fresh run writes its
+    own (or removes an overwritten one's). Catches sizing.json written before the run lock is taken."""
+    from auvjax.presets import preset_config
+
+    (tmp_path / train.SIZING).write_text('{"owner": "the running one"}')
+    with files.RunLock(tmp_path):
+        with pytest.raises(files.OutputError, match="in use"):
+            run(preset_config("tiny"), tmp_path, 0, progress=False, sizing={"owner": "the refused one"})
+    assert json.loads((tmp_path / train.SIZING).read_text()) == {"owner": "the running one"}
+
+
 @pytest.mark.parametrize("args, words", [
     (["--preset", "tiny", "--out", ""], ["--out", "empty"]),
     (["--resume", ""], ["--resume", "empty"]),
