@@ -291,8 +291,10 @@ class Policy(NamedTuple):
     compensator: Callable
 
 
-def load_policy(path) -> Policy:
-    """Load a trained compensator from a run folder (or its checkpoint file); `act` and `compensator` are jit-able."""
+def load_policy(path, memoryless: bool = False) -> Policy:
+    """Load a trained compensator from a run folder (or its checkpoint file); `act` and `compensator` are jit-able.
+    `memoryless`: a run whose actor sees a history of observations (obs_history > 1) is a one-line
+    `FileFormatError`, for a tool that calls the compensator on one measurement at a time."""
     from auvjax.evaluation import compensator  # lazily: `python -m auvjax.rollout` imports this package first
 
     directory = Path(path)
@@ -302,5 +304,16 @@ def load_policy(path) -> Policy:
     if run.raw is None:
         raise files.FileFormatError(f"no {CHECKPOINT} in {directory}")
     cfg, actor_params = run.config, jax.tree.map(jnp.asarray, run.raw["agent"]["actor_params"])
+    if memoryless:
+        refuse_history(cfg.env, "this tool")
     return Policy(cfg, actor_params, lambda obs: policy_apply(cfg.td3, actor_params, obs),
                   compensator(cfg.env, cfg.td3, actor_params))
+
+
+def refuse_history(env_cfg, tool: str) -> None:
+    """Raise a one-line `FileFormatError` when the run's actor sees a history of observations (obs_history > 1),
+    which `tool` cannot carry: it evaluates the actor on one sample's observation at a time."""
+    if env_cfg.obs_history > 1:
+        raise files.FileFormatError(f"the run's actor sees the last {env_cfg.obs_history} observations "
+                                    f"(obs_history {env_cfg.obs_history}), a window {tool} cannot carry; use a run "
+                                    "with obs_history 1")

@@ -1,7 +1,8 @@
 """The compensator's environment, gymnax-style and functional: `reset(key, cfg)` and `step(key, state, a, cfg)`.
 
 The action a in [-1, 1]^3 adds `delta_tau = a * action_scale` to the nominal backstepping tau (through the optional
-low-pass `closed_loop.compensation`, as in evaluation). Episodes are
+low-pass `closed_loop.compensation`, as in evaluation). With `obs_history` k > 1 the observation is the last k
+samples' observations stacked, newest first, the window kept in the state. Episodes are
 time-limited: `step` reports `truncated` at the limit and never auto-resets, so the trainer stores the true
 final observation and bootstraps through it. A rollout that diverges is `terminated` once, with a penalty,
 then stays frozen (its later transitions are invalid) until the next reset.
@@ -47,6 +48,11 @@ class EnvConfig:
     reward_from_base: bool = field(False, "normalise the reward's error weights to the base law: Q_i = q_weight_i / "
                                    "the base's median MSE_i on the seed's validation stream, resolved before "
                                    "training (auvjax/residual.py)", static=True)
+    rate_from_base: bool = field(False, "size rate_weight to the base law: the weight at which a compensation "
+                                 "changing as fast as the base's own command (RMS change per sample of its tau) "
+                                 "costs as much per step as the reward's error term at the base's median MSE, on "
+                                 "the seed's validation stream, resolved before training (auvjax/residual.py)",
+                                 static=True)
     q_weight: tuple = field((1.0, 1.0, 1.0), "Q: reward weight on the squared errors (x, y, psi)", low=0.0)
     r_weight: tuple = field((0.01, 0.01, 0.01), "R: reward weight on the squared normalised action", low=0.0)
     rate_weight: float = field(0.0, "reward weight on the squared change of the applied compensation per step, "
@@ -71,6 +77,10 @@ class EnvConfig:
                              low=1e-6)
     acc_scale: float = field(0.5, "relative observation: scale of the reference's acceleration [m/s^2, m/s^2, "
                              "rad/s^2 x 10]", low=1e-6)
+    obs_history: int = field(1, "samples of observation history the actor and critics see: the last k observations "
+                             "stacked, newest first (kept in the environment state, started by repeating the first "
+                             "one; the evaluation rollout carries the same window); 1: the current one only",
+                             static=True, low=1, high=16)
 
     @property
     def episode_steps(self) -> int:
@@ -80,19 +90,42 @@ class EnvConfig:
 
 @struct.dataclass
 class EnvState:
-    """One environment: its scenario, loop state, current measurement and step counter."""
+    """One environment: its scenario, loop state, current measurement, step counter and, with obs_history k > 1,
+    the window of its last k observations (k, one sample's length), newest first (else None)."""
 
     scen: cl.Scenario
     loop: cl.LoopState
     meas: cl.Measurement
     k: jax.Array
+    window: jax.Array | None = None
 
 
 def obs_dim(cfg: EnvConfig) -> int:
-    """Length of the observation vector (3 more with the disturbance estimate, 3 more with the thrust estimate)."""
+    """Length of the observation vector: obs_history times one sample's (`sample_dim`)."""
+    return cfg.obs_history * sample_dim(cfg)
+
+
+def sample_dim(cfg: EnvConfig) -> int:
+    """Length of one sample's observation (3 more with the disturbance estimate, 3 more with the thrust
+    estimate)."""
     prev = 3 if drops_previous_action(cfg) else 0
     extra = 3 * (with_estimate(cfg) + with_actuator(cfg))
     return {"paper": 11, "extended": 23, "relative": 24}[cfg.observation] - prev + extra
+
+
+def window_start(cfg: EnvConfig, obs: jax.Array) -> jax.Array | None:
+    """The history window at an episode's first sample: its observation repeated obs_history times (None at 1)."""
+    return None if cfg.obs_history == 1 else jnp.broadcast_to(obs, (cfg.obs_history,) + obs.shape)
+
+
+def window_push(window: jax.Array | None, obs: jax.Array) -> jax.Array | None:
+    """The window one sample on: `obs` first, the oldest sample dropped (None stays None)."""
+    return None if window is None else jnp.concatenate([obs[None], window[:-1]])
+
+
+def stacked(obs: jax.Array, window: jax.Array | None) -> jax.Array:
+    """What the actor sees: the window flattened, newest sample first, or `obs` alone without one."""
+    return obs if window is None else window.reshape(-1)
 
 
 def drops_previous_action(cfg: EnvConfig) -> bool:
@@ -168,7 +201,9 @@ def reset(key, cfg: EnvConfig):
     offset = jnp.asarray(cfg.offset_std, dtype) * jax.random.normal(k_off, (3,), dtype)
     loop = cl.initial_state(sim, scen, dstate, offset)
     meas = cl.measure(sim, scen, loop, jnp.zeros((), dtype))
-    return observe(cfg, meas), EnvState(scen, loop, meas, jnp.zeros((), jnp.int32))
+    obs = observe(cfg, meas)
+    window = window_start(cfg, obs)
+    return stacked(obs, window), EnvState(scen, loop, meas, jnp.zeros((), jnp.int32), window)
 
 
 def step(key, state: EnvState, action, cfg: EnvConfig):
@@ -200,6 +235,7 @@ def step(key, state: EnvState, action, cfg: EnvConfig):
     cost = jnp.minimum(cost, cfg.diverge_penalty) + jnp.where(terminated, cfg.diverge_penalty, 0.0)
     truncated = k >= cfg.episode_steps
     obs = observe(cfg, meas)
+    window = window_push(state.window, obs)
     info = {"valid": ~was_diverged, "sq_err": e * e, "diverged": terminated}
-    return obs, EnvState(state.scen, loop, meas, k), -cost, terminated, truncated, info
+    return stacked(obs, window), EnvState(state.scen, loop, meas, k, window), -cost, terminated, truncated, info
 

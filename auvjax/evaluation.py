@@ -5,9 +5,9 @@ import jax
 import jax.numpy as jnp
 
 from auvjax import closed_loop as cl
-from auvjax.env import EnvConfig, observe
+from auvjax.env import EnvConfig, observe, stacked, window_push, window_start
 from auvjax.metrics import AXES
-from auvjax.rollout import make_rollout
+from auvjax.rollout import Stateful, make_rollout
 from auvjax.stats import paired, summarize
 from auvjax.td3 import TD3Config, policy_apply
 
@@ -15,7 +15,9 @@ from auvjax.td3 import TD3Config, policy_apply
 def compensator(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params=None, policy=None):
     """measurement -> tau_extra = scale * actor(observe(measurement)); without `actor_params` the returned function
     takes them as a second argument, `(measurement, actor_params)`, so one compiled rollout serves any parameters.
-    `policy(params, obs) -> action in [-1, 1]^3` replaces this project's actor (e.g. a peer library's)."""
+    `policy(params, obs) -> action in [-1, 1]^3` replaces this project's actor (e.g. a peer library's). With
+    `obs_history` > 1 it is a `rollout.Stateful` that carries the environment's window of observations (started and
+    pushed as `env.reset` and `env.step` do), so the actor sees what it saw in training."""
     scale = jnp.asarray(env_cfg.action_scale)
     if policy is None:
         policy = lambda params, obs: policy_apply(td3_cfg, params, obs)
@@ -23,6 +25,15 @@ def compensator(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params=None, polic
     def apply(meas: cl.Measurement, params):
         return scale.astype(meas.nu.dtype) * policy(params, observe(env_cfg, meas))
 
+    if env_cfg.obs_history > 1:
+        def apply_window(meas: cl.Measurement, window, params):
+            obs = observe(env_cfg, meas)
+            window = window_push(window, obs)
+            return scale.astype(meas.nu.dtype) * policy(params, stacked(obs, window)), window
+
+        start = lambda meas: window_start(env_cfg, observe(env_cfg, meas))
+        return Stateful(start, apply_window if actor_params is None
+                        else (lambda meas, window: apply_window(meas, window, actor_params)))
     return apply if actor_params is None else (lambda meas: apply(meas, actor_params))
 
 

@@ -194,6 +194,7 @@ def main(argv=None) -> int:
         cli.fail(PROG, "argument --out: expected a file name, got an empty string")
     try:
         cfg, layers, run = load_run(Path(args.run))
+        checkpoint.refuse_history(cfg.env, "an ONNX model (one observation in)")
     except files.FileFormatError as err:
         cli.fail(PROG, f"argument RUN: {err}")
     out = cli.output_file(PROG, "--out", args.out)

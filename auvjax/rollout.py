@@ -8,7 +8,7 @@ before any work; `--compile-cache` (or AUVJAX_COMPILE_CACHE) moves or disables t
 from __future__ import annotations
 
 import time
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +23,15 @@ from auvjax.sharding import constrain_batch
 from auvjax.stats import summarize
 
 Compensator = Callable[[cl.Measurement], jax.Array]
+
+
+class Stateful(NamedTuple):
+    """A compensator with a memory from sample to sample (e.g. a window of past observations): `start(measurement)
+    -> memory` at the first sample, then `apply(measurement, memory, *comp_args) -> (tau_extra, memory)` at every
+    sample, the first included; both for one rollout."""
+
+    start: Callable
+    apply: Callable
 
 
 @struct.dataclass
@@ -68,7 +77,8 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
 
     Draws are vmapped per rollout; the closed-loop step then runs natively on the batch-last arrays (3, N), so
     each sample is a few fused elementwise loops. `compensator(measurement) -> tau_extra` (one rollout's
-    measurement in, its correction out) adds a learned or any other correction to the law's tau; it is vmapped.
+    measurement in, its correction out) adds a learned or any other correction to the law's tau; it is vmapped. A
+    `Stateful` compensator has its memory started on each rollout's first measurement and carried along.
     Extra arguments of `run` are passed on as `compensator(measurement, *comp_args)`: pass the policy parameters
     that way to compile once and evaluate many parameter sets. The correction reaches the thrusters through
     `closed_loop.compensation` (the optional low-pass); `action_scale` (force per unit action) turns it back into the
@@ -84,13 +94,17 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
 
     hp = highpass(cfg.hf_cutoff, dt)
 
-    def step_all(scen, state: cl.LoopState, acc: Accum, key, t, in_steady, comp_args):
+    stateful = isinstance(compensator, Stateful)
+    axes_of = lambda meas: jax.tree.map(lambda x: -1 if x.ndim else None, meas)  # the shared time stays unbatched
+
+    def step_all(scen, state: cl.LoopState, memory, acc: Accum, key, t, in_steady, comp_args):
         meas = cl.measure(cfg, scen, state, t)
         if compensator is None:
             raw = jnp.zeros_like(meas.nu)
+        elif stateful:
+            raw, memory = batched(lambda m, w: compensator.apply(m, w, *comp_args), (axes_of(meas), -1))(meas, memory)
         else:
-            axes = jax.tree.map(lambda x: -1 if x.ndim else None, meas)  # the shared time stays unbatched
-            raw = batched(lambda m: compensator(m, *comp_args), (axes,))(meas)
+            raw = batched(lambda m: compensator(m, *comp_args), (axes_of(meas),))(meas)
         tau_extra = cl.compensation(cfg, state, raw)
         nxt = cl.advance(cfg, scen, state, meas, tau_extra, key)
         tau, sat = cl.applied_tau(cfg, meas, tau_extra)
@@ -98,21 +112,25 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
         acc = accumulate(acc, meas.e_true, tau, sat, action, in_steady, dt, hp)
         rec = Trace(jnp.broadcast_to(meas.t, nxt.diverged.shape), state.plant.eta, state.plant.nu, meas.eta_d,
                     meas.e_true, meas.tau_nominal, tau_extra, tau, nxt.diverged) if trajectory else None
-        return nxt, acc, rec
+        return nxt, memory, acc, rec
 
     def run(key, *comp_args):
         scen, state, step_keys = draw_batch(key, cfg, num_rollouts)
         acc = batched(lambda _: accum_init(cfg.jdtype), -1)(jnp.zeros(num_rollouts))
-        scen, state, step_keys, acc = constrain_batch((scen, state, step_keys, acc), mesh)
+        memory = None
+        if stateful:
+            first = cl.measure(cfg, scen, state, jnp.zeros((), cfg.jdtype))
+            memory = batched(compensator.start, (axes_of(first),))(first)
+        scen, state, step_keys, acc, memory = constrain_batch((scen, state, step_keys, acc, memory), mesh)
 
         def body(carry, k):
-            state, acc = carry
+            state, memory, acc = carry
             t = k.astype(cfg.jdtype) * dt
             keys = jax.vmap(jax.random.fold_in, (0, None))(step_keys, k) if stochastic else step_keys
-            state, acc, rec = step_all(scen, state, acc, keys, t, t >= cfg.steady_t0, comp_args)
-            return constrain_batch((state, acc), mesh), rec
+            state, memory, acc, rec = step_all(scen, state, memory, acc, keys, t, t >= cfg.steady_t0, comp_args)
+            return constrain_batch((state, memory, acc), mesh), rec
 
-        (state, acc), trace = jax.lax.scan(body, (state, acc), jnp.arange(steps))
+        (state, _, acc), trace = jax.lax.scan(body, (state, memory, acc), jnp.arange(steps))
         per = finalize(acc, dt)
         per["outcome"] = classify(per, state.diverged, cfg)
         return per, state.diverged, trace

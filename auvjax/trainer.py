@@ -139,8 +139,8 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.env.sim.estimate_actuator and cfg.env.observation == "paper":
         raise ValueError("argument --estimate-actuator: needs --observation extended or relative (the paper's "
                          "state has no room for the estimate)")
-    if cfg.env.rate_weight > 0 and envlib.drops_previous_action(cfg.env):
-        raise ValueError("argument --rate-weight: needs --prev-action-obs true (the penalty on the action's change "
+    if (cfg.env.rate_weight > 0 or cfg.env.rate_from_base) and envlib.drops_previous_action(cfg.env):
+        raise ValueError("argument --rate-weight / --rate-from-base: needs --prev-action-obs true (the penalty on the action's change "
                          "depends on the previous action, which the observation would then not carry)")
     for flag, widths in (("--actor-hidden", cfg.td3.actor_hidden), ("--critic-hidden", cfg.td3.critic_hidden)):
         if not widths:

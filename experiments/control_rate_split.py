@@ -335,7 +335,7 @@ def main(argv=None) -> int:
     cli.use_compile_cache(args.compile_cache, PROG)
     out = cli.output_dir(PROG, "--out", args.out)
     try:  # every run loads before any work: a corrupt one is one line, not a traceback after the others
-        loaded = {run: (load_policy(run), load_run(Path(run))["seed"]) for run in args.run}
+        loaded = {run: (load_policy(run, memoryless=True), load_run(Path(run))["seed"]) for run in args.run}
     except files.FileFormatError as err:
         cli.fail(PROG, f"argument --run: {err}")
     res = {"command": command_line(), "stream": args.stream,

@@ -2,8 +2,8 @@
 scenario and the realistic one.
 
     python experiments/residual.py [--seeds 940-942] [--eval-rollouts 256] [--tune-rollouts 256]
-                                   [--scenarios paper,realistic] [--budgets 2] [--tiny] [--out experiments/results]
-                                   [--compile-cache DIR|off]
+                                   [--scenarios paper,realistic] [--budgets 2] [--ablations NAME,...] [--tiny]
+                                   [--out experiments/results] [--compile-cache DIR|off]
 
 Per scenario (`auvjax.scenarios`), on top of the default `paper` preset:
 1. The classical designs, each tuned on the VALIDATION stream of the first seed over a grid (the fewest non-tracked
@@ -18,8 +18,12 @@ Per scenario (`auvjax.scenarios`), on top of the default `paper` preset:
    strongest classical design, with each ablation step, cumulative: `default` (today's residual: action scale
    300 / 800 / 40 N, the reward as is), `scale` (the action scale twice the base's 99th-percentile error force,
    `--scale-from-base 2`), `scale+reward` (the reward normalised to the base's error, `--reward-from-base`),
-   `scale+reward+actuator` (the law's thrust estimate tau_hat and the observer's d_hat in the observation). The
-   sizes are read off the base on the first seed's validation stream (`auvjax.residual`).
+   `scale+reward+actuator` (the law's thrust estimate tau_hat and the observer's d_hat in the observation),
+   `scale+reward+actuator+history` (the last 4 observations stacked, `--obs-history 4`: 0.4 s, twice the thrust
+   lag), `scale+reward+actuator+history+rate` (the reward's rate penalty sized to the base, `--rate-from-base`:
+   a compensation changing as fast as the base's command costs as much as the base's error). The sizes are read
+   off the base on the first seed's validation stream (`auvjax.residual`). `--ablations` runs a subset of the
+   steps (in this order, whatever order it names them in).
 4. The chosen setup per base, on VALIDATION only (each seed's actor on its own validation stream, paired with the
    base): among the setups whose control rate is at most 1.2x the base's on every axis and that lose no more
    rollouts (heading_lost + diverged) than the base, the lowest geometric mean over x, y, psi of the paired median
@@ -70,6 +74,10 @@ ABLATIONS = {  # cumulative steps: name -> field overrides of the training confi
     "scale+reward+actuator": {"scale_from_base": SCALE, "reward_from_base": True, "estimate_actuator": True,
                               "estimate_disturbance": True},
 }
+HISTORY = 4  # samples of observation history: 0.4 s, twice the realistic thrust lag (0.2 s), four noisy fixes
+ABLATIONS["scale+reward+actuator+history"] = {**ABLATIONS["scale+reward+actuator"], "obs_history": HISTORY}
+ABLATIONS["scale+reward+actuator+history+rate"] = {**ABLATIONS["scale+reward+actuator+history"],
+                                                   "rate_from_base": True}
 LEAD_FILTERS = (0.0, 0.05, 0.1, 0.2)  # the lead's rate filter [s]: none to a cut-off near the lag's
 RATE_BOUND = 1.2  # the goal's bound on the control rate, over the base's
 
@@ -83,6 +91,8 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="change a config field of every scenario (repeatable; a diagnostic, e.g. sensor_noise=false: "
                    "the scenario without its sensor noise), parsed as its flag is")
+    p.add_argument("--ablations", default=",".join(ABLATIONS), metavar="NAME,...",
+                   help=f"comma list of the ablation steps to run, of {', '.join(ABLATIONS)} [all]")
     p.add_argument("--tiny", action="store_true", help="smoke-test size: the `tiny` preset, short horizons")
     p.add_argument("--out", default="experiments/results",
                    help="output folder, checked writable before any work [experiments/results]")
@@ -96,6 +106,10 @@ def parse(argv) -> argparse.Namespace:
     if any(not 2 <= b <= 16 for b in budgets) or len(set(budgets)) != len(budgets):
         p.error(f"argument --budgets: expected distinct integers 2 to 16 or 'none', got {args.budgets!r}")
     args.budgets = budgets
+    names = args.ablations.split(",")
+    if any(n not in ABLATIONS for n in names) or len(set(names)) != len(names):
+        p.error(f"argument --ablations: expected distinct names of {', '.join(ABLATIONS)}, got {args.ablations!r}")
+    args.ablations = [n for n in ABLATIONS if n in names]
     args.set = parse_sets(p, args.set)
     return args
 
@@ -261,8 +275,8 @@ def scenario_study(name: str, args) -> dict:
         base_cfg = cfg.replace(env=cfg.env.replace(sim=cfg.env.sim.replace(controller=base_sims[b].controller)))
         base_val = classical_runs(base_sims[b], val, args.eval_rollouts, mesh)
         trained, validation = {}, {}
-        for ab, fields in ABLATIONS.items():
-            actors, info = train_setup(with_fields(base_cfg, fields), args.seeds)
+        for ab in args.ablations:
+            actors, info = train_setup(with_fields(base_cfg, ABLATIONS[ab]), args.seeds)
             val_runs, test_runs = learned_runs(info["config"], actors, [val, test], args.eval_rollouts, mesh)
             trained[ab] = (info, test_runs)  # the test runs are only reported, never read by the choice
             validation[ab] = vs_base(base_val, val_runs)
@@ -285,6 +299,8 @@ def scenario_study(name: str, args) -> dict:
             training[f"{b} + {ab}"] = {"train_s": info["train_s"], "skipped_updates": info["skipped_updates"],
                                        "sizing": info["sizing"], "action_scale": list(info["config"].env.action_scale),
                                        "q_weight": list(info["config"].env.q_weight),
+                                       "rate_weight": info["config"].env.rate_weight,
+                                       "obs_history": info["config"].env.obs_history,
                                        "episodes": info["config"].episodes}
         training[f"{b} chosen"] = {"ablation": chosen, "within_bounds": bounded}
     return {"rows": rows, "tuning": tuning, "training": training, "overrides": {**SCENARIOS[name], **args.set},

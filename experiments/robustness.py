@@ -286,7 +286,10 @@ def load_or_train(args) -> tuple[Path, object, int]:
                 seed = load_run(run_dir)["seed"]
             except files.FileFormatError as err:
                 cli.fail(PROG, f"argument --run: {err}; pass --seed")
-        return run_dir, load_policy(run_dir), 0 if seed is None else seed
+        try:
+            return run_dir, load_policy(run_dir, memoryless=True), 0 if seed is None else seed
+        except files.FileFormatError as err:
+            cli.fail(PROG, f"argument --run: {err}")
     from auvjax.train import preset_config, run
 
     cfg = preset_config("tiny" if args.tiny else "paper-td3")

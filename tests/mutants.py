@@ -416,7 +416,7 @@ MUT = [
      "the error force's kv s term with its sign flipped",
      'tests/test_residual.py::test_error_force_of_the_nominal_law_on_the_exact_model_is_the_disturbance'),
     ('auvjax/residual.py',
-     "    new = {\"scale_from_base\": 0.0, \"reward_from_base\": False}",
+     "    new = {\"scale_from_base\": 0.0, \"reward_from_base\": False, \"rate_from_base\": False}",
      "    new = {}",
      'the sized config keeping its sizing switches on (a saved config would size again)',
      'tests/test_residual.py::test_size_to_base_sets_the_scale_and_weights_and_turns_the_switches_off'),

@@ -117,3 +117,27 @@ def test_study_choice_is_the_best_ratio_within_the_bounds():
     val = {"a": _cmp(0.5), "b": _cmp(0.2, rate=1.3), "c": _cmp(0.1, lost=1), "d": _cmp(0.6, rate=1.2)}
     assert study.choose(val) == ("a", True)
     assert study.choose({"b": val["b"], "c": val["c"]}) == ("c", False)
+
+
+def test_rate_weight_is_sized_to_the_base_command_change():
+    """rate_weight = sum_i Q_i MSE_i / sum_i (d_i / s_i)^2 with the SIZED Q and action scale s, and d_i the RMS
+    change per sample of the base's applied tau, which equals the RMS of the sample-to-sample difference of the
+    applied tau in `make_rollout`'s trace of the same rollouts. Catches the rate sized with the former scale or
+    the unnormalised Q, and a difference taken across axes or rollouts instead of samples."""
+    from auvjax.rollout import make_rollout
+
+    cfg = with_fields(preset_config("tiny"), scale_from_base=2.0, reward_from_base=True, rate_from_base=True,
+                      controller="dob")
+    sized, record = size_to_base(cfg, seed=5, num_rollouts=4)
+    axes = ("x", "y", "psi")
+    error = sum(q * record["mse_median"][a] for q, a in zip(sized.env.q_weight, axes))
+    rate = sum((record["tau_change_rms"][a] / s) ** 2 for s, a in zip(sized.env.action_scale, axes))
+    assert not sized.env.rate_from_base
+    assert sized.env.rate_weight == pytest.approx(error / rate, rel=1e-9) == pytest.approx(record["rate_weight"])
+    sim = cfg.env.sim.replace(horizon=cfg.eval_horizon)
+    key = jax.random.key(7)
+    levels = base_levels(sim, key, 4)
+    tau = np.asarray(make_rollout(sim, 4, trajectory=True)(key)[2].tau, np.float64)
+    rms = np.sqrt((np.diff(tau, axis=0) ** 2).mean(axis=(0, 2)))
+    assert levels["diverged"] == 0
+    np.testing.assert_allclose([levels["tau_change_rms"][a] for a in axes], rms, rtol=1e-4)

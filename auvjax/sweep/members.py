@@ -86,9 +86,9 @@ def expand(spec: SweepSpec, base: TrainConfig) -> list[Member]:
                 validate_train(cfg)
                 validate_sim(cfg.env.sim)
                 if sizes_to_base(cfg):
-                    raise cli.UsageError("argument --scale-from-base / --reward-from-base: the sweep does not size "
-                                         "members to their base law (size one run with python -m auvjax.train and "
-                                         "sweep its config.json values)")
+                    raise cli.UsageError("argument --scale-from-base / --reward-from-base / --rate-from-base: the "
+                                         "sweep does not size members to their base law (size one run with python "
+                                         "-m auvjax.train and sweep its config.json values)")
             except (ValueError, cli.UsageError) as err:
                 where = ", ".join(f"{k}={format_value(v)}" for k, v in values.items())
                 raise cli.UsageError(f"{err} (member {where})" if where else str(err)) from None
