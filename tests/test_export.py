@@ -17,6 +17,7 @@ onnxruntime = pytest.importorskip("onnxruntime")
 from auvjax import checkpoint, load_policy  # noqa: E402
 from auvjax import env as envlib  # noqa: E402
 from auvjax import export  # noqa: E402
+from auvjax.files import FileFormatError  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
 from auvjax.trainer import make_trainer  # noqa: E402
@@ -154,3 +155,23 @@ def test_broken_run_folders_are_one_line_and_exit_2(tmp_path_factory, tmp_path, 
     diverged, _ = _run(tmp_path_factory, "tiny", gain=float("nan"))  # a run whose training went non-finite
     assert "non-finite" in _fails([str(diverged), "--out", out], capsys)
     assert not (tmp_path / "p.onnx").exists()
+
+
+def test_a_run_with_an_observation_history_is_refused_in_one_line(tmp_path, capsys):
+    """An ONNX model takes one observation: a run whose actor sees a window (obs_history 2) is refused in one line
+    with exit 2, as load_policy(memoryless=True) refuses it for the tools that call the compensator one measurement
+    at a time; plain load_policy gives the window-carrying compensator. Catches a model of the window's width
+    exported (its consumer would feed one sample's observation)."""
+    from auvjax.rollout import Stateful
+
+    cfg = preset_config("tiny")
+    cfg = cfg.replace(env=cfg.env.replace(observation="extended", obs_history=2))
+    state = make_trainer(cfg).init(stream_key(SEED, "train"), cfg)
+    run = tmp_path / "history"
+    run.mkdir()
+    checkpoint.save(run, state, cfg, include_buffer=False, seed=SEED)
+    assert "obs_history 2" in _fails([str(run), "--out", str(tmp_path / "p.onnx")], capsys)
+    assert not (tmp_path / "p.onnx").exists()
+    with pytest.raises(FileFormatError, match="obs_history 2"):
+        load_policy(run, memoryless=True)
+    assert isinstance(load_policy(run).compensator, Stateful)
