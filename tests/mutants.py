@@ -859,6 +859,11 @@ MUT = [
      "    change = np.diff(tau[:, :, kept], axis=2)",
      "the base's command change taken across rollouts instead of samples",
      'tests/test_residual.py::test_rate_weight_is_sized_to_the_base_command_change'),
+    ('experiments/residual.py',
+     "    args.ablations = [n for n in ABLATIONS if n in names]",
+     "    args.ablations = names",
+     "the study's ablation steps run in the order typed instead of the cumulative order",
+     'tests/test_residual.py::test_study_ablations_flag_takes_a_subset_in_the_study_order'),
 ]
 
 # named tests allowed outside the quick tier: each trains a tiny run end to end (about 4-5 s)

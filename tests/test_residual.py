@@ -141,3 +141,19 @@ def test_rate_weight_is_sized_to_the_base_command_change():
     rms = np.sqrt((np.diff(tau, axis=0) ** 2).mean(axis=(0, 2)))
     assert levels["diverged"] == 0
     np.testing.assert_allclose([levels["tau_change_rms"][a] for a in axes], rms, rtol=1e-4)
+
+
+def test_study_ablations_flag_takes_a_subset_in_the_study_order(capsys):
+    """--ablations runs the named steps in the study's (cumulative) order whatever order they are named in; an
+    unknown or repeated name is one line and exit 2. Catches the steps run in the order typed (a later step's
+    row before the one it adds to) and a typo taken silently."""
+    study = _study()
+    args = study.parse(["--ablations", "scale+reward+actuator+history,scale"])
+    assert args.ablations == ["scale", "scale+reward+actuator+history"]
+    assert study.parse([]).ablations == list(study.ABLATIONS)
+    assert study.ABLATIONS["scale+reward+actuator+history"]["obs_history"] == study.HISTORY == 4
+    for bad in ("scale,bogus", "scale,scale"):
+        with pytest.raises(SystemExit) as exc:
+            study.parse(["--ablations", bad])
+        err = capsys.readouterr().err.strip()
+        assert exc.value.code == 2 and len(err.splitlines()) == 1 and "argument --ablations" in err
