@@ -4,7 +4,7 @@
                                       [--eval-rollouts 64,256] [--out experiments/results/bench_peers]
                                       [--ttq-json experiments/results/time_to_quality.json | --no-ttq-json]
                                       [--sbx-no-grad-clip] [--sbx-common-clock] [--compile-cache DIR|off]
-                                      [--auvjax-set NAME=VALUE ...]
+                                      [--auvjax-set NAME=VALUE ...] [--many N,...]
 
 sbx needs the optional extra `peers`, best in a venv of its own (the CPU torch wheel first, so pip does not pull
 a CUDA build):
@@ -40,6 +40,9 @@ steps, so a diverged environment, still reset at once, lives only to the common 
 `reset_diverged` (the JSON's sbx hyperparameters then hold `episode_clock: common`); it too leaves the
 time-to-quality JSON alone.
 
+`--many 8,32` is the many-runs mode (experiments/peers/many.py's docstring): N fresh seeds per library, auvjax's
+sweep in one program against sbx processes side by side, the trained policies at the paper's quality per hour.
+
 The clock. Before every (library, seed) training JAX's in-memory caches are cleared (`jax.clear_caches`) and by
 default the persistent compilation cache is off (`--compile-cache off`), so each seed compiles everything it runs,
 as bench ttq's cold run does: auvjax's init and chunk programs (compiled ahead of time, timed, counted once per
@@ -68,6 +71,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from common import pool  # noqa: E402
 from peers.report import VARIANT, _axes, _lost, _quart, markdown, merge_peers, pair_key, peers_block  # noqa: E402
+from peers.many import many_counts  # noqa: E402
 from peers.report import summary, versions  # noqa: E402
 from peers.setups import auvjax_hyperparameters, clipped_adam, difference_rows, differences  # noqa: E402
 from peers.setups import sbx_hyperparameters  # noqa: E402
@@ -428,6 +432,9 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--compile-cache", default="off", metavar="DIR|off",
                    help="persistent XLA compilation cache for both libraries; 'off' makes every seed compile "
                         "everything it runs, as bench ttq's cold run [default: off]")
+    p.add_argument("--many", type=many_counts, default=None, metavar="N,...",
+                   help="many-runs mode (experiments/peers/many.py): N fresh seeds per library, the sweep against "
+                        "sbx processes side by side; policies per hour")
     p.add_argument("--auvjax-set", action="append", default=[], metavar="NAME=VALUE",
                    help=f"(repeatable) also train `{VARIANT}`: auvjax with this agent or loop field changed (the "
                         f"sweep's names; tuples as a/b/c), paired against sbx as auvjax is; leaves the "
@@ -440,6 +447,8 @@ def parse(argv) -> argparse.Namespace:
     try:
         args.overrides = auvjax_overrides(args.auvjax_set, args.cfg)
         args.cfgs = library_configs(args.cfg, args.overrides)
+        if args.many and (args.overrides or args.sbx_common_clock):
+            raise cli.UsageError("argument --many: not with --auvjax-set or --sbx-common-clock")
     except ValueError as err:  # cli.UsageError among them, and a config that does not validate
         p.error(str(err))
     return args
@@ -483,6 +492,10 @@ def main(argv=None) -> int:
         if ttq is not None:
             cli.output_file(PROG, "--ttq-json", ttq_path)
     check_sbx(args.libraries)
+    if args.many:
+        from peers import many
+
+        return many.run(sys.modules[__name__], args, ttq_path, shlex.join(["python", PROG.split()[1], *argv]))
     cache = cli.use_compile_cache(args.compile_cache, PROG)
     cfg, cfgs, seeds = args.cfg, args.cfgs, args.seeds
     libs = list(args.libraries)

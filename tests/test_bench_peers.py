@@ -171,6 +171,8 @@ def no_work(monkeypatch):
     (["--eval-rollouts", "64"], "--eval-rollouts"),
     (["--seeds", "1,1"], "--seeds"),
     (["--episodes", "0"], "--episodes"),
+    (["--many", "0"], "--many"),
+    (["--many", "8", "--sbx-common-clock"], "--many"),
 ])
 def test_bad_flags_exit_2_with_one_line(argv, flag, capsys, no_work):
     # catches a flag parsed without its check (a bad value would start a run) and a traceback instead of one line
