@@ -81,6 +81,18 @@ def test_the_sweep_runs_cold_on_the_seeds():
     assert cmd[cmd.index("--seeds") + 1] == "1000,1001" and "--episodes" not in cmd
 
 
+def test_a_front_setting_reaches_the_sweep_and_the_sbx_reward():
+    # catches peer_front's auvjax setting dropped from the sweep command (every point the default) and sbx's
+    # rate weight left out of the worker's environment (every sbx point the default)
+    cmd = many.sweep_command([1000], Path("/tmp/x"), None, ["--grid=caps_temporal=1"])
+    assert "--grid=caps_temporal=1" in cmd
+    from bench_peers import bench_config
+
+    cfg = bench_config(1)
+    assert many.worker_config(cfg, 0.1).env.rate_weight == 0.1 and cfg.env.rate_weight == 0.0
+    assert many.worker_config(cfg, 0.1).td3 == cfg.td3
+
+
 @pytest.mark.parametrize("text", ["0", "8,8", "x", "5000"])
 def test_bad_many_is_one_line(text):
     # catches a count of 0 or a repeated N accepted (an empty or doubled run)

@@ -149,20 +149,21 @@ def markdown_lines(many: list[dict]) -> list[str]:
 
 # --- the two ways of training N seeds ------------------------------------------------------------------------------
 
-def sweep_command(seeds: list[int], out: Path, episodes: int | None) -> list[str]:
-    """`python -m auvjax.sweep` training `seeds` of the paper preset in one program into `out`, cold."""
+def sweep_command(seeds: list[int], out: Path, episodes: int | None, extra=()) -> list[str]:
+    """`python -m auvjax.sweep` training `seeds` of the paper preset in one program into `out`, cold (`extra`: more
+    sweep flags, for example one `--grid=NAME=V` per setting)."""
     cmd = [sys.executable, "-m", "auvjax.sweep", "--preset", "paper", "--seeds", ",".join(map(str, seeds)),
-           "--out", str(out), "--compile-cache", "off", "--no-progress", "--no-plot"]
+           "--out", str(out), "--compile-cache", "off", "--no-progress", "--no-plot", *extra]
     return cmd + (["--episodes", str(episodes), "--num-chunks", "1"] if episodes is not None else [])
 
 
-def train_auvjax(seeds: list[int], work: Path, episodes: int | None, example) -> tuple[float, dict, dict]:
-    """Run the sweep; (wall_s, {seed: actor params}, how it ran)."""
+def train_auvjax(seeds: list[int], work: Path, episodes: int | None, example, extra=()) -> tuple[float, dict, dict]:
+    """Run the sweep (`extra`: more sweep flags); (wall_s, {seed: actor params}, how it ran)."""
     from flax import serialization
 
     from auvjax import files
 
-    cmd = sweep_command(seeds, work / "sweep", episodes)
+    cmd = sweep_command(seeds, work / "sweep", episodes, extra)
     t = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     wall = time.perf_counter() - t
@@ -174,8 +175,10 @@ def train_auvjax(seeds: list[int], work: Path, episodes: int | None, example) ->
     return wall, params, how
 
 
-def train_sbx(seeds: list[int], work: Path, episodes: int | None, example) -> tuple[float, dict, dict]:
-    """Run the sbx workers side by side; (wall_s, {seed: actor params}, how it ran)."""
+def train_sbx(seeds: list[int], work: Path, episodes: int | None, example,
+              rate_weight: float = 0.0) -> tuple[float, dict, dict]:
+    """Run the sbx workers side by side (`rate_weight`: the environment's action-rate penalty in the reward); (wall_s,
+    {seed: actor params}, how it ran)."""
     from flax import serialization
 
     cores = sorted(os.sched_getaffinity(0))
@@ -185,7 +188,7 @@ def train_sbx(seeds: list[int], work: Path, episodes: int | None, example) -> tu
     procs = []
     for job, share in zip(jobs, shares):
         cmd = ["taskset", "--cpu-list", ",".join(map(str, share)), sys.executable, __file__, "worker",
-               ",".join(map(str, job)), str(work), str(episodes or 0)]
+               ",".join(map(str, job)), str(work), str(episodes or 0), repr(float(rate_weight))]
         procs.append(subprocess.Popen(cmd, env=worker_env(len(share))))
     codes = [p.wait() for p in procs]
     wall = time.perf_counter() - t
@@ -200,15 +203,21 @@ def train_sbx(seeds: list[int], work: Path, episodes: int | None, example) -> tu
     return wall, params, how
 
 
-def worker(seeds: list[int], work: Path, episodes: int) -> None:
-    """An sbx worker: train each seed for the preset's budget, one after the other, and save its actor."""
+def worker_config(cfg, rate_weight: float):
+    """`cfg` with the environment's action-rate penalty in the reward at `rate_weight` (sbx's smoothing knob)."""
+    return cfg.replace(env=cfg.env.replace(rate_weight=rate_weight))
+
+
+def worker(seeds: list[int], work: Path, episodes: int, rate_weight: float) -> None:
+    """An sbx worker: train each seed for the preset's budget (the reward's `rate_weight` set), one after the other,
+    and save its actor."""
     from bench_peers import SbxRun, bench_config
     from flax import serialization
 
     from auvjax import cli, files
 
     cli.use_compile_cache("off")
-    cfg = bench_config(episodes or None)
+    cfg = worker_config(bench_config(episodes or None), rate_weight)
     for seed in seeds:
         t = time.perf_counter()
         run = SbxRun(cfg, seed)
@@ -305,5 +314,5 @@ def run(bp, args, ttq_path: Path | None, command: str) -> int:
     return 0
 
 
-if __name__ == "__main__" and len(sys.argv) == 5 and sys.argv[1] == "worker":
-    worker([int(s) for s in sys.argv[2].split(",")], Path(sys.argv[3]), int(sys.argv[4]))
+if __name__ == "__main__" and len(sys.argv) == 6 and sys.argv[1] == "worker":
+    worker([int(s) for s in sys.argv[2].split(",")], Path(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5]))
