@@ -10,7 +10,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from auvjax import cli, files
+from auvjax import cli, files, report
 
 PROG = "python -m auvjax.plot"
 PANELS = (("reward", "reward per step", False), ("mse_x", "MSE x [m^2]", True), ("mse_y", "MSE y [m^2]", True),
@@ -39,8 +39,6 @@ def read_curves(run) -> list[dict]:
 
 def plot_curves(curves: dict[str, list[dict]], path=None):
     """The learning-curve figure of {label: rows}, written to `path` (PNG, atomically) when given."""
-    import io
-
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -58,9 +56,7 @@ def plot_curves(curves: dict[str, list[dict]], path=None):
     axes[-1].legend(*axes[0].get_legend_handles_labels(), loc="center", fontsize=8)
     fig.tight_layout()
     if path is not None:
-        data = io.BytesIO()
-        fig.savefig(data, format="png", dpi=100)
-        files.write_bytes(path, data.getvalue())
+        report.write_figure(path, fig, dpi=100)
     return fig
 
 

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from auvjax import report
+
 LABELS = ("x [m]", "y [m]", "psi [rad]")
 
 
@@ -81,5 +83,5 @@ def _save(fig: Figure, path, title: str) -> Figure:
     fig.suptitle(title)
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=110)
+        report.write_figure(path, fig, dpi=110)
     return fig

@@ -5,10 +5,12 @@
 (`auvjax.provenance.record()`: commit, dirty tree, machine, versions), NumPy arrays become lists, the JSON is
 strict and atomic (`auvjax.files`), and `markdown(stamped_result)`, when given, is written beside it as `.md`.
 A report is built from `header` (title, command, provenance line, details), `table` and `paragraph`, joined by
-`document`.
+`document`. Its figures are written by `write_figure` (or made bytes by `png`): PNGs quantized to a palette, which
+keeps a plot's look at a fraction of the bytes (the committed results stay small), written atomically.
 """
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -87,3 +89,21 @@ def paragraph(*sentences: str) -> list[str]:
 def document(lines: Iterable[str]) -> str:
     """The report's text: the lines joined, ending in one newline."""
     return "\n".join(lines).rstrip("\n") + "\n"
+
+
+def png(fig, dpi: int = 100, colors: int = 128) -> bytes:
+    """`fig` (a matplotlib figure) as PNG bytes at `dpi`, quantized to a palette of `colors` colours."""
+    from PIL import Image  # matplotlib's own dependency
+
+    raw = io.BytesIO()
+    fig.savefig(raw, format="png", dpi=dpi)
+    raw.seek(0)
+    out = io.BytesIO()
+    Image.open(raw).convert("RGB").quantize(colors=colors, method=Image.Quantize.MEDIANCUT).save(out, "PNG",
+                                                                                                   optimize=True)
+    return out.getvalue()
+
+
+def write_figure(path: Path | str, fig, dpi: int = 100, colors: int = 128) -> None:
+    """Write `fig` to `path` as `png(fig, dpi, colors)`, atomically."""
+    files.write_bytes(Path(path), png(fig, dpi, colors))

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import cli, sharding
+from auvjax import cli, report, sharding
 from auvjax.checkpoint import CHECKPOINT
 from auvjax.metrics import AXES
 from auvjax.rollout import make_rollout
@@ -212,8 +212,5 @@ def pareto_figure(res: dict, path: Path, style: Callable[[dict], tuple[dict, str
             ax.grid(alpha=0.3, which="both")
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    report.write_figure(path, fig, dpi=90, colors=64)
     plt.close(fig)
-    from PIL import Image  # matplotlib's own dependency: 64 colours keep the plot and a fifth of the bytes
-
-    Image.open(path).convert("RGB").quantize(colors=64, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)

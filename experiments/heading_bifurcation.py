@@ -150,7 +150,7 @@ def plot(res: dict, path: Path) -> None:
     ax.set_title(f"nominal law L, paper preset, {res['rollouts']} draws of {res['key']}\n"
                  f"past the threshold: {100 * sh['empirical']:.1f} % of the draws{exact}", fontsize=10)
     ax.legend(fontsize=8, loc="lower left")
-    fig.savefig(path, dpi=120)
+    report.write_figure(path, fig, dpi=120)
     plt.close(fig)
 
 

@@ -239,7 +239,7 @@ def plot_training(metrics: dict, cfg: TrainConfig, path: Path, alone: dict | Non
     fig.suptitle(f"training ({cfg.num_envs} envs; warmup {cfg.warmup_steps} steps; exploration noise on; "
                  "random start phase/offset)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    report.write_figure(path, fig, dpi=110)
     plt.close(fig)
 
 

@@ -203,16 +203,8 @@ def plot(report: dict, path: Path) -> None:
         ax.legend()
     fig.tight_layout()
     with cli.writing(PROG, "--out", path):
-        files.write_bytes(path, _png(fig))
+        reports.write_figure(path, fig, dpi=120)
     plt.close(fig)
-
-
-def _png(fig) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    return buf.getvalue()
 
 
 # --- command line ----------------------------------------------------------------------------------------------

@@ -255,7 +255,7 @@ def plot_disturbance(rows: list[dict], path: Path) -> None:
             axes[i, j].set_ylabel("amplitude scale", fontsize=8)
     fig.colorbar(im, ax=axes, shrink=0.6, label="log10(median LRL / L)  (red: LRL worse)")
     fig.suptitle("disturbance A x paper amplitudes (200, 600, 14.1) at frequency f (training: A=1, f=1)")
-    fig.savefig(path, dpi=110)
+    report.write_figure(path, fig, dpi=110)
     plt.close(fig)
 
 
@@ -272,7 +272,7 @@ def plot_rows(rows: list[dict], path: Path, title: str) -> None:
     im = _heat(ax, mat, [r["label"] for r in rows], cols, title)
     fig.colorbar(im, ax=ax, label="log10(median LRL / L)  (red: LRL worse)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    report.write_figure(path, fig, dpi=110)
     plt.close(fig)
 
 

@@ -221,7 +221,7 @@ def write_figures(out, grid, rows, chosen, members, result, base, horizon) -> li
     axes[-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.suptitle("test streams: median MSE against mean control rate (lower left is better)")
     fig.tight_layout()
-    fig.savefig(out / "smoothness_pareto.png", dpi=110)
+    report.write_figure(out / "smoothness_pareto.png", fig, dpi=110)
     plt.close(fig)
     files = ["smoothness_pareto.png"]
     # the seed shown: the one whose unsmoothed compensator lost the fewest validation rollouts (a typical one)

@@ -989,6 +989,11 @@ MUT = [
      '"--no-plot"]',
      "an auvjax front setting dropped from its sweep command (every auvjax point the default)",
      'tests/test_peers_many.py::test_a_front_setting_reaches_the_sweep_and_the_sbx_reward'),
+    ('auvjax/report.py',
+     'Image.open(raw).convert("RGB").quantize(colors=colors, method=Image.Quantize.MEDIANCUT).save(',
+     'Image.open(raw).save(',
+     "a figure written as the full-colour PNG (the committed results grow fivefold)",
+     'tests/test_report.py::test_png_is_a_palette_of_at_most_the_colours_asked_and_keeps_the_lines'),
 ]
 # named tests allowed outside the quick tier: each trains a tiny run end to end (about 4-5 s)
 SLOW_CATCHERS = {'tests/test_tensorboard.py::test_train_writes_metrics_jsonl_scalars_to_tensorboard',

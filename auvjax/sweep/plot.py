@@ -1,10 +1,9 @@
 """reduction.png: the remaining error ratio LRL/L of every member against each swept hyperparameter, per axis."""
 from __future__ import annotations
 
-import io
-
 import numpy as np
 
+from auvjax import report
 from auvjax.metrics import AXES
 from auvjax.sweep.spec import format_value, varying_component
 
@@ -65,7 +64,6 @@ def plot_ratio(rows: list[dict], names: list[str], log_names: set[str], best_set
     fig.suptitle(f"validation: paired median MSE ratio LRL/L per scenario ({window}); dots: seeds; below 1: "
                  "LRL better", fontsize=10)
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
+    data = report.png(fig, dpi=110)
     plt.close(fig)
-    return buffer.getvalue()
+    return data
