@@ -994,6 +994,11 @@ MUT = [
      'Image.open(raw).save(',
      "a figure written as the full-colour PNG (the committed results grow fivefold)",
      'tests/test_report.py::test_png_is_a_palette_of_at_most_the_colours_asked_and_keeps_the_lines'),
+    ('experiments/peers/many.py',
+     '    return reports.write(path, merged, prov=existing.get(reports.KEY))',
+     '    return reports.write(path, merged)',
+     "the many run's provenance stamped over a time-to-quality file whose other fields earlier runs wrote",
+     'tests/test_peers_many.py::test_the_merged_file_keeps_its_provenance_and_each_entry_its_own'),
 ]
 # named tests allowed outside the quick tier: each trains a tiny run end to end (about 4-5 s)
 SLOW_CATCHERS = {'tests/test_tensorboard.py::test_train_writes_metrics_jsonl_scalars_to_tensorboard',

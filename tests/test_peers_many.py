@@ -1,6 +1,7 @@
 """experiments/peers/many.py (bench_peers --many) without training: the reached count, the per-hour arithmetic,
 the goal at N = 32, the `many` merge into the time-to-quality JSON, the split over processes and cores and the
 cold sweep command. None of it needs sbx. Each test names the one-line mistake it is there to catch."""
+import json
 import sys
 from pathlib import Path
 
@@ -54,6 +55,16 @@ def test_merge_keeps_the_other_fields_and_entries():
     assert [(e["n"], e["library"], e["reached"]) for e in merged["many"]] == \
         [(8, "auvjax", 1), (32, "auvjax", 4), (32, "sbx", 3)]
     assert many.merge_many({"seeds": [5]}, [_entry(8, "sbx", 0, 1.0)])["seeds"] == [5]
+
+
+def test_the_merged_file_keeps_its_provenance_and_each_entry_its_own(tmp_path):
+    # catches the many run stamping its own commit over a file whose other fields earlier runs wrote
+    earlier = {"commit": "abc", "dirty": False, "machine": {}, "versions": {}}
+    entry = {**_entry(32, "sbx", 3, 7.0), "provenance": {"commit": "def"}}
+    out = many.write_merged(tmp_path / "ttq.json", {"per_seed": [1], "provenance": earlier}, [entry])
+    written = json.loads((tmp_path / "ttq.json").read_text())
+    assert written["provenance"] == earlier == out["provenance"]
+    assert written["many"][0]["provenance"] == {"commit": "def"} and written["many_goal"] is None
 
 
 def test_seeds_dealt_to_no_more_workers_than_seeds_and_every_core_used():

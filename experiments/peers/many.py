@@ -114,6 +114,17 @@ def merge_many(existing: dict, entries: list[dict]) -> dict:
     return {**{k: v for k, v in existing.items() if k != "many"}, "many": many}
 
 
+def write_merged(path: Path, existing: dict, entries: list[dict]) -> dict:
+    """Write `merge_many(existing, entries)` with `many_goal` to `path`; the file keeps `existing`'s provenance
+    (its other fields came from other runs; each entry carries its own run's). Returns what was written."""
+    from auvjax import files
+    from auvjax import report as reports
+
+    merged = merge_many(existing, files.finite_json(entries))
+    merged["many_goal"] = goal(merged["many"])
+    return reports.write(path, merged, prov=existing.get(reports.KEY))
+
+
 def goal(many: list[dict], n: int = 32, factor: float = 10.0) -> dict | None:
     """Issue 33's goal at N = `n`: auvjax's policies per hour at least `factor` x sbx's, and its reached share no
     lower; None unless both libraries ran at `n`."""
@@ -287,17 +298,14 @@ def run(bp, args, ttq_path: Path | None, command: str) -> int:
             per_seed = evaluate(bp, evaluator, lib, params)
             entry = many_entry(n, lib, wall, per_seed, **how, bench_command=command, criterion=CRITERION,
                                clock=CLOCK, budget_vector_steps=cfg.total_steps, num_envs=cfg.num_envs,
-                               test_rollouts=n_test, load_avg_1min_end=bench.load_average())
+                               test_rollouts=n_test, load_avg_1min_end=bench.load_average(),
+                               provenance=provenance.record())
             entries.append(entry)
             print(f"N = {n} {lib}: {wall:.1f} s wall, {entry['reached']} of {n} reached on test, "
                   f"{entry['policies_per_hour']:.1f} policies per hour ({how['split']})", flush=True)
         if ttq_path is not None:
-            ttq = bp.read_ttq_json(ttq_path) or {}
-            merged = merge_many(ttq, files.finite_json(entries))
-            merged["many_goal"] = goal(merged["many"])
-            shown = merged["many"]
             with cli.writing(bp.PROG, "--ttq-json", ttq_path):
-                reports.write(ttq_path, merged)
+                shown = write_merged(ttq_path, bp.read_ttq_json(ttq_path) or {}, entries)["many"]
             print(f"merged `many` ({len(entries)} entries) into {ttq_path}", flush=True)
     json_path, _ = bp.output_paths(args.out)
     md = json_path.with_name(f"{json_path.stem}_many.md")
