@@ -203,7 +203,7 @@ def plot(report: dict, path: Path) -> None:
         ax.legend()
     fig.tight_layout()
     with cli.writing(PROG, "--out", path):
-        reports.write_figure(path, fig, dpi=120)
+        reports.write_figure(path, fig, dpi=90, colors=64)
     plt.close(fig)
 
 
