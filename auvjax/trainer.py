@@ -140,8 +140,9 @@ def validate(cfg: TrainConfig) -> None:
         raise ValueError("argument --estimate-actuator: needs --observation extended or relative (the paper's "
                          "state has no room for the estimate)")
     if (cfg.env.rate_weight > 0 or cfg.env.rate_from_base) and envlib.drops_previous_action(cfg.env):
-        raise ValueError("argument --rate-weight / --rate-from-base: needs --prev-action-obs true (the penalty on the action's change "
-                         "depends on the previous action, which the observation would then not carry)")
+        raise ValueError("argument --rate-weight / --rate-from-base: needs --prev-action-obs true (the penalty on "
+                         "the action's change depends on the previous action, which the observation would then not "
+                         "carry)")
     for flag, widths in (("--actor-hidden", cfg.td3.actor_hidden), ("--critic-hidden", cfg.td3.critic_hidden)):
         if not widths:
             raise ValueError(f"argument {flag}: expected at least one hidden layer width (1 to 4096), got none")

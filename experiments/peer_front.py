@@ -40,7 +40,6 @@ from peers.report import rate_over_oracle  # noqa: E402
 
 from auvjax import bench, cli, files  # noqa: E402
 from auvjax import report as reports  # noqa: E402
-from auvjax.evaluation import comparison  # noqa: E402
 from auvjax.metrics import AXES  # noqa: E402
 from auvjax.stats import geometric_mean_ci  # noqa: E402
 
@@ -140,14 +139,12 @@ def train_point(lib: str, overrides: dict, seeds: list[int], episodes: int | Non
     return params, how["split"]
 
 
-def evaluate_point(evaluator, lib: str, params: dict) -> tuple[list[dict], dict]:
+def evaluate_point(evaluator, lib: str, params: dict, bases: dict) -> tuple[list[dict], dict]:
     """Per seed: the paired median MSE of LRL and its rate over the oracle's on the test stream; and the test runs
-    {seed: (per_rollout, diverged)} for pairing."""
+    {seed: (per_rollout, diverged)} for pairing. `bases` keeps each seed's L and oracle runs across points."""
     rows, runs = [], {}
-    for seed, p in sorted(params.items()):
-        runs[seed] = evaluator.learned(lib, seed, "test", p)
-        result = comparison(evaluator.base(seed, "test"), runs[seed], evaluator.base(seed, "test", "oracle"))
-        c = bp._compact(result)
+    for seed, run, result, c in many.test_comparisons(bp, evaluator, lib, params, bases):
+        runs[seed] = run
         rows.append({"seed": seed, "mse": result["paired"]["LRL"]["mse_median"],
                      "rate_over_oracle": rate_over_oracle(c["control"]), "outcomes": c["outcomes"]})
     return rows, runs
@@ -255,11 +252,12 @@ def main(argv=None) -> int:
               "seeds": seeds, "test_rollouts": args.test_rollouts, "min_seeds": MIN_SEEDS,
               "budget_vector_steps": cfg.total_steps, "environment": bench.environment(bench.load_average())}
     runs: dict = {}
+    bases: dict = {}  # each seed's L and oracle test runs, shared by every point
     for lib, settings in points.items():
         report[lib] = []
         for name, overrides in settings:
             params, trained = train_point(lib, overrides, seeds, args.episodes, bp.example_params(lib, cfg), reuse)
-            rows, runs[lib, name] = evaluate_point(evaluator, lib, params)
+            rows, runs[lib, name] = evaluate_point(evaluator, lib, params, bases)
             report[lib].append({**point_summary(name, rows), "overrides": overrides, "trained": trained})
             p = report[lib][-1]
             print(f"{lib} {name} ({trained}): median MSE " + " / ".join(_g(p["mse_median"][a]) for a in AXES)

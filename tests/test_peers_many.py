@@ -90,6 +90,8 @@ def test_the_sweep_runs_cold_on_the_seeds():
     cmd = many.sweep_command([1000, 1001], Path("/tmp/x"), None)
     assert cmd[cmd.index("--compile-cache") + 1] == "off"
     assert cmd[cmd.index("--seeds") + 1] == "1000,1001" and "--episodes" not in cmd
+    one = many.sweep_command([1000], Path("/tmp/x"), None)  # a lone number is a count of seeds from 0
+    assert one[one.index("--seeds") + 1] == "1" and one[one.index("--seed") + 1] == "1000"
 
 
 def test_a_front_setting_reaches_the_sweep_and_the_sbx_reward():

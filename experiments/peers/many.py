@@ -163,7 +163,9 @@ def markdown_lines(many: list[dict]) -> list[str]:
 def sweep_command(seeds: list[int], out: Path, episodes: int | None, extra=()) -> list[str]:
     """`python -m auvjax.sweep` training `seeds` of the paper preset in one program into `out`, cold (`extra`: more
     sweep flags, for example one `--grid=NAME=V` per setting)."""
-    cmd = [sys.executable, "-m", "auvjax.sweep", "--preset", "paper", "--seeds", ",".join(map(str, seeds)),
+    # one seed as a count from --seed: the sweep reads a lone number as a count of seeds from 0
+    chosen = ["--seeds", "1", "--seed", str(seeds[0])] if len(seeds) == 1 else ["--seeds", ",".join(map(str, seeds))]
+    cmd = [sys.executable, "-m", "auvjax.sweep", "--preset", "paper", *chosen,
            "--out", str(out), "--compile-cache", "off", "--no-progress", "--no-plot", *extra]
     return cmd + (["--episodes", str(episodes), "--num-chunks", "1"] if episodes is not None else [])
 
@@ -260,19 +262,28 @@ TRAIN = {"auvjax": train_auvjax, "sbx": train_sbx}
 
 # --- the mode ---------------------------------------------------------------------------------------------------
 
-def evaluate(bp, evaluator, lib: str, params: dict) -> list[dict]:
-    """Each seed's final policy on its test stream (bench_peers' Evaluator): reached, reductions, control effort."""
+def test_comparisons(bp, evaluator, lib: str, params: dict, bases: dict | None = None):
+    """Per seed of `params` ({seed: actor params}), in seed order: (seed, LRL's test run (per_rollout, diverged),
+    its comparison with L and the oracle on the seed's test stream, bench_peers' compact form of it). `bases`
+    ({seed: (L's run, the oracle's)}) keeps the base runs of a seed across calls (filled as needed)."""
     from auvjax.evaluation import comparison
 
-    out = []
+    bases = {} if bases is None else bases
     for seed, p in sorted(params.items()):
-        result = comparison(evaluator.base(seed, "test"), evaluator.learned(lib, seed, "test", p),
-                            evaluator.base(seed, "test", "oracle"))
-        c = bp._compact(result)
-        out.append({"seed": seed, "reached": bench.beats_paper(result["paired"], result["L"], result["LRL"]),
-                    "test_reduction": c["reduction_of_means"], "test_reduction_median": c["reduction_median"],
-                    "outcomes": c["outcomes"], "rate_over_oracle": rate_over_oracle(c["control"])})
-    return out
+        if seed not in bases:
+            bases[seed] = (evaluator.base(seed, "test"), evaluator.base(seed, "test", "oracle"))
+        run = evaluator.learned(lib, seed, "test", p)
+        result = comparison(bases[seed][0], run, bases[seed][1])
+        yield seed, run, result, bp._compact(result)
+
+
+def evaluate(bp, evaluator, lib: str, params: dict, bases: dict | None = None) -> list[dict]:
+    """Each seed's final policy on its test stream (bench_peers' Evaluator): reached, reductions, control effort
+    (`bases`: as `test_comparisons`)."""
+    return [{"seed": seed, "reached": bench.beats_paper(result["paired"], result["L"], result["LRL"]),
+             "test_reduction": c["reduction_of_means"], "test_reduction_median": c["reduction_median"],
+             "outcomes": c["outcomes"], "rate_over_oracle": rate_over_oracle(c["control"])}
+            for seed, _, result, c in test_comparisons(bp, evaluator, lib, params, bases)]
 
 
 def run(bp, args, ttq_path: Path | None, command: str) -> int:
@@ -288,14 +299,14 @@ def run(bp, args, ttq_path: Path | None, command: str) -> int:
     load = bench.load_average()
     print(f"many runs: N = {args.many}, seeds from {FIRST_SEED}; {', '.join(libs)}; {n_test} test rollouts; "
           f"{os.cpu_count()} CPUs, load average {load}", flush=True)
-    entries, shown = [], []
+    entries, shown, bases = [], [], {}  # bases: each seed's L and oracle test runs, shared by every N and library
     for n in args.many:
         seeds = many_seeds(n)
         for lib in libs:
             with tempfile.TemporaryDirectory(prefix=f"many-{lib}-{n}-") as work:
                 wall, params, how = TRAIN[lib](seeds, Path(work), args.episodes, examples[lib])
             save_actors(ACTORS / f"{lib}-n{n}", params)
-            per_seed = evaluate(bp, evaluator, lib, params)
+            per_seed = evaluate(bp, evaluator, lib, params, bases)
             entry = many_entry(n, lib, wall, per_seed, **how, bench_command=command, criterion=CRITERION,
                                clock=CLOCK, budget_vector_steps=cfg.total_steps, num_envs=cfg.num_envs,
                                test_rollouts=n_test, load_avg_1min_end=bench.load_average(),
