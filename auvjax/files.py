@@ -27,22 +27,29 @@ class OutputError(OSError):
     """An output location that cannot be written; the message names it and why."""
 
 
-def finite_json(obj: Any) -> Any:
-    """`obj` with every non-finite float replaced by None and tuples by lists (numpy scalars become Python ones)."""
+EXACT = frozenset({"config", "settings", "grid", "grids"})  # keys that hold a run's inputs: never rounded
+
+
+def finite_json(obj: Any, digits: int | None = None) -> Any:
+    """`obj` with every non-finite float replaced by None and tuples by lists (numpy scalars become Python ones);
+    with `digits`, every finite float outside an `EXACT` key rounded to that many significant digits."""
     if isinstance(obj, dict):
-        return {str(k): finite_json(v) for k, v in obj.items()}
+        return {str(k): finite_json(v, None if k in EXACT else digits) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [finite_json(v) for v in obj]
+        return [finite_json(v, digits) for v in obj]
     if hasattr(obj, "item") and getattr(obj, "ndim", 1) == 0:
         obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
+    if isinstance(obj, float):
+        if not math.isfinite(obj):
+            return None
+        if digits is not None:
+            return float(f"{obj:.{digits}g}")
     return obj
 
 
-def dumps(obj: Any, indent: int | None = 2) -> str:
-    """Strict JSON text of `obj` (non-finite floats as null)."""
-    return json.dumps(finite_json(obj), indent=indent, allow_nan=False)
+def dumps(obj: Any, indent: int | None = 2, digits: int | None = None) -> str:
+    """Strict JSON text of `obj` (non-finite floats as null; floats to `digits` significant digits when given)."""
+    return json.dumps(finite_json(obj, digits), indent=indent, allow_nan=False)
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -90,6 +97,13 @@ def write_text(path: Path | str, text: str) -> Path:
 def write_json(path: Path | str, obj: Any, indent: int | None = 2) -> Path:
     """Write `obj` as strict JSON to `path` atomically."""
     return write_text(path, dumps(obj, indent) + "\n")
+
+
+def write_compact_json(path: Path | str, obj: Any, digits: int) -> Path:
+    """Write `obj` as strict JSON to `path` atomically, without whitespace and with every float to `digits`
+    significant digits."""
+    text = json.dumps(finite_json(obj, digits), separators=(",", ":"), allow_nan=False)
+    return write_text(path, text + "\n")
 
 
 def _reject_constant(name: str):

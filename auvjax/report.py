@@ -4,6 +4,8 @@
 `auvjax.bench`'s reports, every study in experiments/): the result gains a top-level `"provenance"` block
 (`auvjax.provenance.record()`: commit, dirty tree, machine, versions), NumPy arrays become lists, the JSON is
 strict and atomic (`auvjax.files`), and `markdown(stamped_result)`, when given, is written beside it as `.md`.
+A study's committed result is written `compact` (no whitespace, `DIGITS` significant digits), which keeps the
+committed results small and a regeneration the size of the file it replaces.
 A report is built from `header` (title, command, provenance line, details), `table` and `paragraph`, joined by
 `document`. Its figures are written by `write_figure` (or made bytes by `png`): PNGs quantized to a palette, which
 keeps a plot's look at a fraction of the bytes (the committed results stay small), written atomically.
@@ -19,6 +21,7 @@ import numpy as np
 from auvjax import files, provenance
 
 KEY = provenance.KEY
+DIGITS = 6  # significant digits a study's committed JSON keeps (its reports print three; its intervals are wider)
 
 
 def _lists(obj: Any) -> Any:
@@ -33,13 +36,17 @@ def _lists(obj: Any) -> Any:
 
 
 def write(path: Path | str, result: dict, markdown: Callable[[dict], str] | None = None,
-          prov: dict | None = None) -> dict:
+          prov: dict | None = None, compact: bool = False) -> dict:
     """Write `result` with its provenance (`prov`, default this run's `record()`: a report rebuilt from an earlier
     result passes that result's) as strict JSON to `path` (and `markdown` of it to the .md beside it); returns the
-    stamped result."""
+    stamped result. `compact` (a study's committed result) writes the JSON without whitespace and with `DIGITS`
+    significant digits of every float."""
     path = Path(path)
     stamped = {**_lists(result), KEY: provenance.record() if prov is None else prov}
-    files.write_json(path, stamped)
+    if compact:
+        files.write_compact_json(path, stamped, DIGITS)
+    else:
+        files.write_json(path, stamped)
     if markdown is not None:
         files.write_text(path.with_suffix(".md"), markdown(stamped))
     return stamped

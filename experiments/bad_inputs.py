@@ -295,7 +295,7 @@ def main(argv=None) -> int:
     res = {"cases": len(per_case), "meet": sum(c["meet"] for c in classes.values()),
            "skipped": sum(c["skipped"] for c in classes.values()), "classes": classes,
            "cpu": f"{cpu_model()}, {os.cpu_count()} cores", "seconds": time.perf_counter() - t0, "per_case": per_case}
-    report.write(out / "bad_inputs.json", res, markdown)
+    report.write(out / "bad_inputs.json", res, markdown, compact=True)
     shutil.rmtree(work, ignore_errors=True)
     print(markdown(res).split("\n\n| class | command")[0])
     return 0 if res["meet"] + res["skipped"] == res["cases"] else 1

@@ -290,7 +290,7 @@ def main(argv=None) -> int:
            "eval_rollouts": args.eval_rollouts, "streams": {"select": "validation", "report": "test"},
            "scenarios": scenarios, "wall_s": time.perf_counter() - t0}
     with cli.writing(PROG, "--out", out):
-        report.write(out / "baselines.json", res, markdown)
+        report.write(out / "baselines.json", res, markdown, compact=True)
         pareto_plot(res, out / "baselines_pareto.png")
     for name, scen in scenarios.items():
         print(f"## {name}\n" + "\n".join(table(scen)))

@@ -343,7 +343,7 @@ def main(argv=None) -> int:
                     for run, (policy, seed) in loaded.items()}}
     res["wall_s"] = time.perf_counter() - t_all
     with cli.writing(PROG, "--out", out):
-        res = report.write(out / f"{args.name}.json", res, markdown)
+        res = report.write(out / f"{args.name}.json", res, markdown, compact=True)
     print(markdown(res))
     print(f"wrote {out / args.name}.md and .json")
     return 0

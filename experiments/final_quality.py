@@ -345,7 +345,7 @@ def main(argv=None) -> int:
     if study.choose_by_goal:
         res["chosen"] = max(rows, key=lambda r: goal_score(r["goal"]))["name"]
     with cli.writing(PROG, "--out", out):
-        report.write(out / "final_quality.json", res, format_markdown)
+        report.write(out / "final_quality.json", res, format_markdown, compact=True)
     print(format_markdown(res))
     return 0
 

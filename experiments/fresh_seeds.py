@@ -125,7 +125,7 @@ def main(argv=None) -> int:
         rows.append(run_row(run, seed, runs))
     res = {"command": command_line(), "environment": environment(), "stream": "test", "dob": DOB, "runs": rows}
     with cli.writing(PROG, "--out", path):
-        report.write(path, res, format_markdown)
+        report.write(path, res, format_markdown, compact=True)
     print(format_markdown(res))
     return 0
 

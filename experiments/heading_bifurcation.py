@@ -223,7 +223,7 @@ def main(argv=None) -> int:
     with cli.writing(PROG, "--out", out):
         plot(res, out / res["figure"])
         res["wall_s"] = time.perf_counter() - t_all
-        report.write(out / "heading_bifurcation.json", res, markdown)
+        report.write(out / "heading_bifurcation.json", res, markdown, compact=True)
     sides = "; ".join(f"{side}: " + ", ".join(f"{n} {c}" for n, c in res["outcomes_by_side"][side].items())
                       for side in ("past", "within"))
     print(f"threshold delta(M_y - M_x) < {th['delta_kg']:.3f} kg; past it {100 * past.mean():.1f} % of "

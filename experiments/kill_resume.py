@@ -261,7 +261,7 @@ def main(argv=None) -> int:
         pass
     res["trial_wall_s"] = time.perf_counter() - start
     out = Path(args.out)
-    report.write(out / "kill_resume.json", res, markdown)
+    report.write(out / "kill_resume.json", res, markdown, compact=True)
     shutil.rmtree(work)
     print(markdown(res))
     return 0 if res["passed"] == res["trials"] else 1

@@ -582,7 +582,7 @@ def main(argv=None) -> int:
                         "td3_alone": None if alone is None else alone["training"]},
            "figures": figures, "checkpoint": ckpt, "wall_s": wall, "devices": devices}
     with cli.writing(PROG, "--out", out):
-        report.write(out / "paper_table1.json", res, markdown)
+        report.write(out / "paper_table1.json", res, markdown, compact=True)
     print("\n".join(paired_table(res["paired"], labels)))
     print("\n".join(outcome_table(res)))
     print(f"paired over {pair['n']} scenarios; heading-stable regime (L tracked): {heading_stable['n']}")

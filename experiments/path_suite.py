@@ -316,7 +316,7 @@ def main(argv=None) -> int:
            "run": policies[0][0], "paths": runs[0]["paths"], "runs": runs, "circle_vs_circle_only": circle_ratios,
            "goal": goal(runs[0]["paths"], circle_ratios), "wall_s": time.perf_counter() - t_all}
     with cli.writing(PROG, "--out", out):
-        report.write(out / f"{args.name}.json", res, markdown)
+        report.write(out / f"{args.name}.json", res, markdown, compact=True)
     for run in runs:
         print(f"{run['run']} (trained on {run['trained_on']})")
         print("\n".join(table(run["paths"])))

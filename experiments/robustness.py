@@ -390,7 +390,7 @@ def main(argv=None) -> int:
         plot_rows(groups["model_error"], out / figures[1], "model error: paired median LRL / L")
         plot_rows(groups["reference"], out / figures[2], "references: paired median LRL / L")
         res["wall_s"] = {"total": time.perf_counter() - t_all}
-        report.write(out / "robustness.json", res, markdown)
+        report.write(out / "robustness.json", res, markdown, compact=True)
     print("\n".join(table(groups["model_error"])))
     print("\n".join(table(groups["reference"])))
     print("LRL worse than L in:\n  " + ("\n  ".join(res["worse"]) or "nowhere"))

@@ -197,7 +197,7 @@ def main(argv=None) -> int:
             "seeds": args.seeds, "validation_rollouts": args.validation_rollouts, "stop_rule": bench.CRITERION}
     with cli.writing(PROG, "--out", stem):
         report.write(stem.with_suffix(".json"), {**meta, "candidates": rows},
-                     lambda res: format_markdown(res["candidates"], res))
+                     lambda res: format_markdown(res["candidates"], res), compact=True)
     print(format_markdown(rows, meta))
     return 0
 

@@ -188,7 +188,7 @@ def main(argv=None) -> int:
            "members": result.rows, "retuned_gains": gains, "config": config.config_to_dict(base),
            "figures": figures,
            "wall_s": {"sweep": train_s, "total": time.perf_counter() - t_all}}
-    report.write(out / "smoothness.json", res, markdown)
+    report.write(out / "smoothness.json", res, markdown, compact=True)
     print("\n".join(table(res)))
     print(f"chosen on validation: {grid[chosen][0]} {grid[chosen][1]:g}; wall time {res['wall_s']['total']:.0f} s; "
           f"wrote {out}/smoothness.md, .json and {len(figures)} figures")

@@ -182,7 +182,7 @@ def test_heading_bifurcation(tmp_path):
     assert res["key"] == f"stream_key({res['seed']}, 'test')"
     mass = np.asarray(draw_batch(stream_key(res["seed"], "test"), sim, n)[0].plant.mass, np.float64)
     delta = (mass[1] - mass[0]) - (sim.plant.mass[1] - sim.plant.mass[0])
-    assert res["per_rollout"]["delta_my_mx"][:4] == pytest.approx(delta[:4].tolist(), rel=1e-6)
+    assert res["per_rollout"]["delta_my_mx"][:4] == pytest.approx(delta[:4].tolist(), rel=1e-5)  # 6 digits kept
     assert len(res["per_rollout"]["outcome"]) == len(res["per_rollout"]["rmse_steady_psi"]) == n
     assert sum(res["outcomes"].values()) == n
     by_side = res["outcomes_by_side"]

@@ -37,9 +37,10 @@ def test_rows_fly_the_runs_own_test_scenarios(report):
     assert r["seed"] == 7 and r["excluded"] == 0 and r["paired_n"] == ev["LRL"]["num_rollouts"]
     for name in ("L", "LRL"):
         for a in AXES:
-            assert r["rows"][name]["mse_median"][a] == pytest.approx(ev[name]["mse_median"][a], rel=1e-6)
-            assert r["rows"][name]["control_rate"][a] == pytest.approx(ev[name]["control_rate"][a], rel=1e-6)
-    assert r["rows"]["LRL"]["reduction_median"] == pytest.approx(ev["paired"]["reduction_median"], rel=1e-6)
+            # the study's JSON keeps six significant digits (report.DIGITS): a half unit is 5e-6 relative
+            assert r["rows"][name]["mse_median"][a] == pytest.approx(ev[name]["mse_median"][a], rel=1e-5)
+            assert r["rows"][name]["control_rate"][a] == pytest.approx(ev[name]["control_rate"][a], rel=1e-5)
+    assert r["rows"]["LRL"]["reduction_median"] == pytest.approx(ev["paired"]["reduction_median"], rel=1e-5)
     for name in ("L", "LRL"):
         assert r["rows"][name]["outcomes_all"] == ev[name]["outcomes"]
     assert r["goal"]["lost"] == ev["LRL"]["outcomes"]["diverged"] + ev["LRL"]["outcomes"]["heading_lost"]
@@ -54,8 +55,8 @@ def test_the_baseline_is_the_tuned_dob_and_the_goal_reads_the_oracle(report):
     assert res["dob"]["controller"] == "dob" and res["dob"]["dob_bandwidth"] == [10.0, 10.0, 10.0]
     assert all(rows["dob"]["mse_median"][a] != rows["L"]["mse_median"][a] for a in AXES)
     for a in AXES:
-        assert goal["rate_over_oracle"][a] == pytest.approx(rows["LRL"]["control_rate"][a]
-                                                            / rows["oracle"]["control_rate"][a])
+        assert goal["rate_over_oracle"][a] == pytest.approx(rows["LRL"]["control_rate"][a]  # three roundings
+                                                            / rows["oracle"]["control_rate"][a], rel=2e-5)
     assert goal["feasible"] == (goal["meets_bounds"] and goal["meets_reduction"])
 
 

@@ -7,7 +7,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from PIL import Image
 
-from auvjax import report
+from auvjax import files, report
 
 
 def _figure():
@@ -40,3 +40,19 @@ def test_write_figure_writes_the_png_bytes_and_no_temporary_file(tmp_path):
     report.write_figure(tmp_path / "f.png", fig, dpi=60, colors=32)
     assert [p.name for p in tmp_path.iterdir()] == ["f.png"]
     assert (tmp_path / "f.png").read_bytes() == report.png(fig, dpi=60, colors=32)
+
+
+def test_compact_write_rounds_measurements_keeps_inputs_and_parses_back(tmp_path):
+    # catches decimal places taken for significant digits (1.23456789e-05 kept as 1e-05), a run's inputs rounded
+    # with its measurements (the config's pi read back as 3.14159), the whitespace kept, or NaN written as NaN
+    result = {"mse": [1.23456789e-05, 123456.789, 2.0, float("nan")], "n": 7,
+              "config": {"heading_slip_max": float(np.pi)}, "settings": {"gains": [0.123456789]}}
+    stamped = report.write(tmp_path / "r.json", result, compact=True, prov={"commit": None})
+    text = (tmp_path / "r.json").read_text()
+    assert " " not in text and text.endswith("}\n")
+    back = files.read_json(tmp_path / "r.json")
+    assert back["mse"] == [1.23457e-05, 123457.0, 2.0, None] and back["n"] == 7
+    assert back["config"]["heading_slip_max"] == float(np.pi) and back["settings"]["gains"] == [0.123456789]
+    assert stamped["mse"][0] == 1.23456789e-05  # the result handed back (and to the Markdown) is not rounded
+    report.write(tmp_path / "full.json", result, prov={"commit": None})
+    assert files.read_json(tmp_path / "full.json")["mse"][0] == 1.23456789e-05  # only a compact write rounds
