@@ -21,7 +21,9 @@ Per scenario (`auvjax.scenarios`), on top of the default `paper` preset:
    `scale+reward+actuator` (the law's thrust estimate tau_hat and the observer's d_hat in the observation),
    `scale+reward+actuator+history` (the last 4 observations stacked, `--obs-history 4`: 0.4 s, twice the thrust
    lag), `scale+reward+actuator+history+rate` (the reward's rate penalty sized to the base, `--rate-from-base`:
-   a compensation changing as fast as the base's command costs as much as the base's error). The sizes are read
+   a compensation changing as fast as the base's command costs as much as the base's error),
+   `scale+reward+actuator+lowpass` (a branch off `scale+reward+actuator`, not after history: the compensator's
+   output through a first-order low-pass of 0.1 s, `--comp-lowpass 0.1`, half the lag). The sizes are read
    off the base on the first seed's validation stream (`auvjax.residual`). `--ablations` runs a subset of the
    steps (in this order, whatever order it names them in).
 4. The chosen setup per base, on VALIDATION only (each seed's actor on its own validation stream, paired with the
@@ -78,6 +80,8 @@ HISTORY = 4  # samples of observation history: 0.4 s, twice the realistic thrust
 ABLATIONS["scale+reward+actuator+history"] = {**ABLATIONS["scale+reward+actuator"], "obs_history": HISTORY}
 ABLATIONS["scale+reward+actuator+history+rate"] = {**ABLATIONS["scale+reward+actuator+history"],
                                                    "rate_from_base": True}
+LOWPASS = 0.1  # the compensator's low-pass time constant [s]: half the realistic thrust lag
+ABLATIONS["scale+reward+actuator+lowpass"] = {**ABLATIONS["scale+reward+actuator"], "comp_lowpass": LOWPASS}
 LEAD_FILTERS = (0.0, 0.05, 0.1, 0.2)  # the lead's rate filter [s]: none to a cut-off near the lag's
 RATE_BOUND = 1.2  # the goal's bound on the control rate, over the base's
 
@@ -390,7 +394,7 @@ def main(argv=None) -> int:
            "eval_rollouts": args.eval_rollouts, "streams": {"select": "validation", "report": "test"},
            "scenarios": scenarios, "wall_s": time.perf_counter() - t0}
     with cli.writing(PROG, "--out", out):
-        report.write(out / "residual.json", res, markdown)
+        report.write(out / "residual.json", res, markdown, compact=True)
         pareto_plot(res, out / "residual_pareto.png")
     for name, scen in scenarios.items():
         print(f"## {name}\n" + "\n".join(table(scen)))
