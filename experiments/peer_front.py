@@ -5,8 +5,9 @@
                                                      [--out experiments/results/peer_front]
 
 Both libraries train on the `paper` preset (bench_peers' setup: its environment, budget and hyperparameter
-mapping), every point on the same seeds. auvjax's points are settings along its smoothing knob (AUVJAX_SETTINGS:
-the preset's default, CAPS 10x stronger, CAPS off, a slower actor), each trained as one `python -m auvjax.sweep`
+mapping), every point on the same seeds. auvjax's points are settings along its smoothing knobs (AUVJAX_SETTINGS:
+the preset's default, CAPS 10x stronger, CAPS off, a slower actor, and sbx's knob, the reward's action-rate
+penalty at 0.1, with CAPS and without), each trained as one `python -m auvjax.sweep`
 program over the seeds; sbx's are its default and the same environment with the action-rate penalty in the reward
 (`rate_weight`, the one smoothing knob any library can use) at `--sbx-rate-weights`, each seed in one of the worker
 processes of `bench_peers --many` (experiments/peers/many.py). With `--reuse DIR` (default runs/bench_peers_many,
@@ -46,7 +47,9 @@ from auvjax.stats import geometric_mean_ci  # noqa: E402
 PROG = "python experiments/peer_front.py"
 DEFAULT = "default"
 AUVJAX_SETTINGS = {DEFAULT: {}, "caps 1.0": {"caps_temporal": 1.0, "caps_spatial": 1.0},
-                   "caps off": {"caps_temporal": 0.0, "caps_spatial": 0.0}, "actor_lr 1e-4": {"actor_lr": 1e-4}}
+                   "caps off": {"caps_temporal": 0.0, "caps_spatial": 0.0}, "actor_lr 1e-4": {"actor_lr": 1e-4},
+                   "rate_weight 0.1": {"rate_weight": 0.1},
+                   "caps off, rate_weight 0.1": {"caps_temporal": 0.0, "caps_spatial": 0.0, "rate_weight": 0.1}}
 SBX_RATE_WEIGHTS = (0.1, 1.0)  # besides the default (0): the smoothness study's middle and top rate weights
 DEFAULT_SEEDS = tuple(many.many_seeds(9))  # trained by bench_peers --many 8,32 too (its N = 32 run: reused)
 MIN_SEEDS = 9
