@@ -62,7 +62,7 @@ from auvjax.outcomes import OUTCOMES  # noqa: E402
 from auvjax.residual import size_to_base  # noqa: E402
 from auvjax.rollout import per_axis_text  # noqa: E402
 from auvjax.scenarios import SCENARIOS, with_scenario  # noqa: E402
-from auvjax.stats import paired, summarize  # noqa: E402
+from auvjax.stats import paired, ratio_stats, summarize  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
 from auvjax.trainer import TrainConfig  # noqa: E402
@@ -211,13 +211,24 @@ def learned_runs(cfg: TrainConfig, actors: list, streams: list[list], n: int, me
     return [[jax.device_get(run(k, a)[:2]) for k, a in zip(keys, actors)] for keys in streams]
 
 
+def per_seed_ratios(base_runs: list, runs: list) -> list[dict]:
+    """Per seed (in seed order) the paired median MSE ratio of a residual to its base over that seed's scenarios
+    (those neither diverged on)."""
+    out = []
+    for (base_per, base_div), (per, div) in zip(base_runs, runs):
+        keep = ~(np.asarray(base_div, bool) | np.asarray(div, bool))
+        out.append(ratio_stats(base_per, per, keep)["ratio"]["median"])
+    return out
+
+
 def vs_base(base_runs: list, runs: list) -> dict:
-    """Pooled paired comparison of a residual with its base: ratio medians, both summaries over the kept scenarios,
-    and the residual's summary over all of its own."""
+    """Pooled paired comparison of a residual with its base: ratio medians (pooled and per seed), both summaries
+    over the kept scenarios, and the residual's summary over all of its own."""
     pooled = pool(runs)
     pair = paired({"base": pool(base_runs), "row": pooled}, base="base")
-    return {"ratio": pair["vs_base"]["row"]["ratio"]["median"], "base": pair["summaries"]["base"],
-            "row": pair["summaries"]["row"], "n": pair["n"], "row_all": summarize(*pooled)}
+    return {"ratio": pair["vs_base"]["row"]["ratio"]["median"], "per_seed": per_seed_ratios(base_runs, runs),
+            "base": pair["summaries"]["base"], "row": pair["summaries"]["row"], "n": pair["n"],
+            "row_all": summarize(*pooled)}
 
 
 def geo(block: dict) -> float:
@@ -299,7 +310,7 @@ def scenario_study(name: str, args) -> dict:
             cmp = vs_base(runs[b], test_runs)
             rows.append(row(f"{b} + residual", b, ab, cmp["row_all"], ratio=cmp["ratio"], chosen=ab == chosen,
                             validation_ratio=validation[ab]["ratio"] if ab in validation else None,
-                            paired_n=cmp["n"]))
+                            paired_n=cmp["n"], paired_ratio_per_seed=cmp["per_seed"]))
             training[f"{b} + {ab}"] = {"train_s": info["train_s"], "skipped_updates": info["skipped_updates"],
                                        "sizing": info["sizing"], "action_scale": list(info["config"].env.action_scale),
                                        "q_weight": list(info["config"].env.q_weight),
@@ -355,6 +366,10 @@ def table(scen: dict) -> list[str]:
          for r in scen["rows"]))
 
 
+def _g3(x) -> str:
+    return "n/a" if x is None else f"{x:.3g}"
+
+
 def markdown(res: dict) -> str:
     """The report."""
     lines = report.header(
@@ -378,6 +393,10 @@ def markdown(res: dict) -> str:
                          "rate " + " / ".join(f"{g['control_rate_ratio'][a]:.2f}x" for a in AXES)
                          + f" of the base; lost rollouts {g['lost']} (base {g['base_lost']}); ratio at most 1 on "
                          f"every axis: **{'yes' if g['ratio_at_most_1'] else 'no'}**.")
+        lines += ["", "Per seed (in seed order), each residual's paired median MSE ratio to its base in x / y:", ""]
+        lines += [f"- `{r['controller']}` `{r['ablation']}`: "
+                  + ", ".join(f"{_g3(q['x'])} / {_g3(q['y'])}" for q in r["paired_ratio_per_seed"])
+                  for r in scen["rows"] if r.get("paired_ratio_per_seed")]
         lines.append("")
     lines += ["Figure: `residual_pareto.png` (median MSE against control rate, per axis and scenario)."]
     return report.document(lines)

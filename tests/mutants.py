@@ -1019,6 +1019,16 @@ MUT = [
      'text = json.dumps(finite_json(obj), separators=(",", ":"), allow_nan=False)',
      "the compact writer passing no digits on (every digit kept: the file the size it was)",
      'tests/test_report.py::test_compact_write_rounds_measurements_keeps_inputs_and_parses_back'),
+    ('experiments/residual.py',
+     '    for (base_per, base_div), (per, div) in zip(base_runs, runs):',
+     '    for (base_per, base_div), (per, div) in zip(base_runs[::-1], runs):',
+     "each seed's residual paired with another seed's base",
+     'tests/test_residual.py::test_per_seed_ratios_pair_each_seed_with_its_own_base_and_drop_its_diverged'),
+    ('experiments/residual.py',
+     '        keep = ~(np.asarray(base_div, bool) | np.asarray(div, bool))',
+     '        keep = ~np.asarray(base_div, bool)',
+     "a scenario the residual diverged on kept in its seed's ratio",
+     'tests/test_residual.py::test_per_seed_ratios_pair_each_seed_with_its_own_base_and_drop_its_diverged'),
 ]
 # named tests allowed outside the quick tier: each trains a tiny run end to end (about 4-5 s)
 SLOW_CATCHERS = {'tests/test_tensorboard.py::test_train_writes_metrics_jsonl_scalars_to_tensorboard',

@@ -119,6 +119,21 @@ def test_study_choice_is_the_best_ratio_within_the_bounds():
     assert study.choose({"b": val["b"], "c": val["c"]}) == ("c", False)
 
 
+def test_per_seed_ratios_pair_each_seed_with_its_own_base_and_drop_its_diverged():
+    """Seed 0's residual doubles its base's MSE, seed 1's halves it; a scenario diverged under either is left out
+    of its seed. Catches the seeds zipped against the wrong base (3.25), the pooled median reported for each seed
+    (2 for both), and a diverged scenario's ratio kept (seed 1's median pulled to 50)."""
+    study = _study()
+    per = lambda m: {"mse": np.stack([m, m, m]), "mse_steady": np.stack([m, m, m])}
+    base = [(per(np.array([1.0, 2.0, 3.0, 4.0])), np.zeros(4, bool)),
+            (per(np.array([4.0, 8.0, 1.0, 1.0])), np.zeros(4, bool))]
+    row = [(per(np.array([2.0, 4.0, 6.0, 8.0])), np.zeros(4, bool)),
+           (per(np.array([2.0, 4.0, 100.0, 100.0])), np.array([False, False, True, True]))]
+    got = study.per_seed_ratios(base, row)
+    assert [q["x"] for q in got] == [pytest.approx(2.0), pytest.approx(0.5)]
+    assert all(q["x"] == q["y"] == q["psi"] for q in got)
+
+
 def test_rate_weight_is_sized_to_the_base_command_change():
     """rate_weight = sum_i Q_i MSE_i / sum_i (d_i / s_i)^2 with the SIZED Q and action scale s, and d_i the RMS
     change per sample of the base's applied tau, which equals the RMS of the sample-to-sample difference of the
