@@ -271,7 +271,7 @@ def main(argv=None) -> int:
     report["goal"] = goal(report["auvjax"], report["sbx"], ratios, len(seeds))
     report["mse_ratio_auvjax_over_sbx"] = [{"auvjax": a, "sbx": s, **r} for (a, s), r in ratios.items()]
     with cli.writing(PROG, "--out", json_path):
-        report = reports.write(json_path, files.finite_json(report), markdown)
+        report = reports.write(json_path, files.finite_json(report), markdown, compact=True)
     plot(report, png_path)
     print(f"goal: {report['goal']['met']} (partial: {report['goal']['partial']}); wrote {json_path}, {md_path}, "
           f"{png_path}; {many.cpu()}")
