@@ -45,6 +45,25 @@ def cpu_model() -> str | None:
     return platform.processor() or None
 
 
+# XLA:CPU compiles for the widest vector extension the CPU has, and the float bits of a training run change with it
+# (the tiny preset's trained actor differs under --xla_cpu_max_isa=AVX2 on an AVX-512 CPU): widest first.
+ISAS = (("avx512f", "AVX512"), ("avx2", "AVX2"), ("avx", "AVX"), ("sse4_2", "SSE4_2"))
+
+
+def vector_isa(cpuinfo: str | None = None) -> str | None:
+    """The widest x86 vector extension in the CPU's flags (`cpuinfo`: the text of /proc/cpuinfo, read when not
+    given), in the spelling `--xla_cpu_max_isa` takes; None when unknown (no /proc/cpuinfo, another architecture)."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as info:
+                cpuinfo = info.read()
+        except OSError:
+            return None
+    line = next((ln for ln in cpuinfo.splitlines() if ln.startswith("flags")), "")
+    flags = set(line.split(":", 1)[-1].split())
+    return next((name for flag, name in ISAS if flag in flags), None)
+
+
 def _git(root: Path, *args: str) -> str | None:
     """stdout of `git -C root ARGS`, or None when git is missing, fails or times out."""
     try:
@@ -68,7 +87,8 @@ def record(root: Path | str | None = None) -> dict:
     status = None if sha is None else _git(root, "status", "--porcelain", "--untracked-files=no", "--",
                                            f":(top,exclude){RESULTS}")
     return {"commit": sha.strip() if sha else None, "dirty": None if status is None else bool(status.strip()),
-            "machine": {"cpu": cpu_model(), "cores": os.cpu_count(), "platform": platform.platform()},
+            "machine": {"cpu": cpu_model(), "isa": vector_isa(), "cores": os.cpu_count(),
+                        "platform": platform.platform()},
             "versions": {"python": platform.python_version(), **{p: _version(p) for p in PACKAGES}}}
 
 

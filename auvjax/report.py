@@ -58,8 +58,9 @@ def unstamped(result: dict) -> dict:
 
 
 def provenance_line(prov: dict | None) -> str | None:
-    """'Commit `sha` (+ uncommitted changes); machine: CPU, N cores (platform).', None without a record; a
-    backfilled record says so and leaves out the core count and platform it does not know."""
+    """'Commit `sha` (+ uncommitted changes); machine: CPU (ISA), N cores (platform).', None without a record; a
+    backfilled record says so and leaves out the core count and platform it does not know (an older record, the
+    vector ISA)."""
     if not prov:
         return None
     commit = "unknown" if prov.get("commit") is None else f"`{prov['commit'][:10]}`"
@@ -70,7 +71,8 @@ def provenance_line(prov: dict | None) -> str | None:
     m = prov["machine"]
     cores = "" if m["cores"] is None else f", {m['cores']} cores"
     where = "" if m["platform"] is None else f" ({m['platform']})"
-    return f"Commit {commit}; machine: {m['cpu'] or 'unknown CPU'}{cores}{where}."
+    isa = f" ({m['isa']})" if m.get("isa") else ""
+    return f"Commit {commit}; machine: {m['cpu'] or 'unknown CPU'}{isa}{cores}{where}."
 
 
 def header(title: str, command: str | None, *details: str, prov: dict | None = None) -> list[str]:

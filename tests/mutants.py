@@ -1029,6 +1029,16 @@ MUT = [
      '        keep = ~np.asarray(base_div, bool)',
      "a scenario the residual diverged on kept in its seed's ratio",
      'tests/test_residual.py::test_per_seed_ratios_pair_each_seed_with_its_own_base_and_drop_its_diverged'),
+    ('auvjax/provenance.py',
+     '    return next((name for flag, name in ISAS if flag in flags), None)',
+     '    return next((name for flag, name in ISAS if flag in line), None)',
+     "a CPU flag matched as a substring of the flags line (avx512fp16 read as AVX-512)",
+     'tests/test_provenance.py::test_vector_isa_is_the_widest_extension_in_the_flags'),
+    ('auvjax/provenance.py',
+     '    return next((name for flag, name in ISAS if flag in flags), None)',
+     '    return next((name for flag, name in ISAS[::-1] if flag in flags), None)',
+     "the narrowest vector extension recorded (every x86 CPU reads SSE4_2)",
+     'tests/test_provenance.py::test_vector_isa_is_the_widest_extension_in_the_flags'),
 ]
 # named tests allowed outside the quick tier: each trains a tiny run end to end (about 4-5 s)
 SLOW_CATCHERS = {'tests/test_tensorboard.py::test_train_writes_metrics_jsonl_scalars_to_tensorboard',

@@ -38,11 +38,23 @@ def test_record_has_every_field_with_its_type():
     assert set(rec) == {"commit", "dirty", "machine", "versions"}
     assert rec["commit"] is None or (len(rec["commit"]) == 40 and int(rec["commit"], 16) >= 0)
     assert rec["dirty"] is None or isinstance(rec["dirty"], bool)
-    assert set(rec["machine"]) == {"cpu", "cores", "platform"}
+    assert set(rec["machine"]) == {"cpu", "isa", "cores", "platform"}
     assert isinstance(rec["machine"]["cores"], int) and isinstance(rec["machine"]["platform"], str)
     assert set(rec["versions"]) == {"python", "jax", "jaxlib", "flax", "optax", "numpy"}
     assert all(isinstance(v, str) for v in rec["versions"].values())
     assert json.loads(json.dumps(rec)) == rec
+
+
+def test_vector_isa_is_the_widest_extension_in_the_flags():
+    """AVX-512 where its foundation flag is there, else AVX2, ...; none from a CPU without the flags line. Catches the
+    narrowest extension reported (every x86 CPU has SSE), a flag matched as a substring of another (avx512f in
+    avx512fp16 alone, avx in avx_vnni), and the model name line read for the flags."""
+    info = lambda flags: f"processor\t: 0\nmodel name\t: AMD EPYC avx512f\nflags\t\t: {flags}\n"
+    assert provenance.vector_isa(info("fpu sse4_2 avx avx2 avx512f avx512bw")) == "AVX512"
+    assert provenance.vector_isa(info("fpu sse4_2 avx avx2 avx_vnni avx512fp16")) == "AVX2"
+    assert provenance.vector_isa(info("fpu sse4_2 avx_vnni")) == "SSE4_2"
+    assert provenance.vector_isa("processor\t: 0\nmodel name\t: avx512f\n") is None
+    assert provenance.record()["machine"]["isa"] == provenance.vector_isa()
 
 
 @needs_git
