@@ -27,9 +27,11 @@ def pytest_configure(config):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + fast).strip()
     cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "auvjax-xla-cache"))
     os.environ.setdefault("AUVJAX_COMPILE_CACHE", cache)  # the CLIs' cache (cli.use_compile_cache): never ~/.cache
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    # every program cached, however quick its compile: the tests compile hundreds of small ones (the quick tier with
+    # the cache warm, side by side on a 2-core EPYC: 111 s with a 0.5 s floor, 97 s with none)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 # The modules that take longest (module-scoped fixtures that run experiment scripts, notebooks, multi-process
