@@ -47,9 +47,9 @@ def finite_json(obj: Any, digits: int | None = None) -> Any:
     return obj
 
 
-def dumps(obj: Any, indent: int | None = 2, digits: int | None = None) -> str:
-    """Strict JSON text of `obj` (non-finite floats as null; floats to `digits` significant digits when given)."""
-    return json.dumps(finite_json(obj, digits), indent=indent, allow_nan=False)
+def dumps(obj: Any, indent: int | None = 2) -> str:
+    """Strict JSON text of `obj` (non-finite floats as null)."""
+    return json.dumps(finite_json(obj), indent=indent, allow_nan=False)
 
 
 def _fsync_dir(directory: Path) -> None:
