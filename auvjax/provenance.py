@@ -33,16 +33,24 @@ BACKFILLED = ("added after the fact from git history: commit is the last one tha
 STYLES = ({"separators": (",", ":")}, {}, {"indent": 2})  # the layouts a results JSON is found in (compact first)
 
 
-def cpu_model() -> str | None:
-    """The CPU's model name (from /proc/cpuinfo on Linux, else `platform.processor()`; None when unknown)."""
+def _cpuinfo() -> str:
+    """The text of /proc/cpuinfo ('' where there is none: not Linux)."""
     try:
         with open("/proc/cpuinfo") as info:
-            for line in info:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
+            return info.read()
     except OSError:
-        pass
-    return platform.processor() or None
+        return ""
+
+
+def _field(cpuinfo: str, name: str) -> str | None:
+    """The value of the first `name : value` line of `cpuinfo` (None when there is none)."""
+    line = next((ln for ln in cpuinfo.splitlines() if ln.startswith(name)), None)
+    return None if line is None else line.split(":", 1)[1].strip()
+
+
+def cpu_model() -> str | None:
+    """The CPU's model name (from /proc/cpuinfo on Linux, else `platform.processor()`; None when unknown)."""
+    return _field(_cpuinfo(), "model name") or platform.processor() or None
 
 
 # XLA:CPU compiles for the widest vector extension the CPU has, and the float bits of a training run change with it
@@ -53,14 +61,7 @@ ISAS = (("avx512f", "AVX512"), ("avx2", "AVX2"), ("avx", "AVX"), ("sse4_2", "SSE
 def vector_isa(cpuinfo: str | None = None) -> str | None:
     """The widest x86 vector extension in the CPU's flags (`cpuinfo`: the text of /proc/cpuinfo, read when not
     given), in the spelling `--xla_cpu_max_isa` takes; None when unknown (no /proc/cpuinfo, another architecture)."""
-    if cpuinfo is None:
-        try:
-            with open("/proc/cpuinfo") as info:
-                cpuinfo = info.read()
-        except OSError:
-            return None
-    line = next((ln for ln in cpuinfo.splitlines() if ln.startswith("flags")), "")
-    flags = set(line.split(":", 1)[-1].split())
+    flags = set((_field(_cpuinfo() if cpuinfo is None else cpuinfo, "flags") or "").split())
     return next((name for flag, name in ISAS if flag in flags), None)
 
 

@@ -42,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from auvjax import checkpoint, cli, files, report, train  # noqa: E402
+from auvjax.provenance import cpu_model  # noqa: E402
 
 FLAGS = ["--preset", "tiny", "--episodes", "400", "--num-chunks", "20", "--no-progress"]
 CHUNKS = 20
@@ -253,12 +254,7 @@ def main(argv=None) -> int:
            "spoken": len(spoken), "clean": sum(bool(s["clean"]) for s in spoken),
            "checkpoints_left": len(left), "checkpoints_valid": sum(bool(s["checkpoint_valid"]) for s in left),
            "reference_wall_s": wall, "chunk_s": chunk_s,
-           "cpu": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores", "per_trial": per_trial}
-    try:
-        res["cpu"] = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if "model name" in line) \
-            + f", {os.cpu_count()} cores"
-    except (OSError, StopIteration):
-        pass
+           "cpu": f"{cpu_model() or platform.machine()}, {os.cpu_count()} cores", "per_trial": per_trial}
     res["trial_wall_s"] = time.perf_counter() - start
     out = Path(args.out)
     report.write(out / "kill_resume.json", res, markdown, compact=True)

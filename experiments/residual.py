@@ -222,13 +222,12 @@ def per_seed_ratios(base_runs: list, runs: list) -> list[dict]:
 
 
 def vs_base(base_runs: list, runs: list) -> dict:
-    """Pooled paired comparison of a residual with its base: ratio medians (pooled and per seed), both summaries
-    over the kept scenarios, and the residual's summary over all of its own."""
+    """Pooled paired comparison of a residual with its base: ratio medians, both summaries over the kept scenarios,
+    and the residual's summary over all of its own."""
     pooled = pool(runs)
     pair = paired({"base": pool(base_runs), "row": pooled}, base="base")
-    return {"ratio": pair["vs_base"]["row"]["ratio"]["median"], "per_seed": per_seed_ratios(base_runs, runs),
-            "base": pair["summaries"]["base"], "row": pair["summaries"]["row"], "n": pair["n"],
-            "row_all": summarize(*pooled)}
+    return {"ratio": pair["vs_base"]["row"]["ratio"]["median"], "base": pair["summaries"]["base"],
+            "row": pair["summaries"]["row"], "n": pair["n"], "row_all": summarize(*pooled)}
 
 
 def geo(block: dict) -> float:
@@ -310,7 +309,7 @@ def scenario_study(name: str, args) -> dict:
             cmp = vs_base(runs[b], test_runs)
             rows.append(row(f"{b} + residual", b, ab, cmp["row_all"], ratio=cmp["ratio"], chosen=ab == chosen,
                             validation_ratio=validation[ab]["ratio"] if ab in validation else None,
-                            paired_n=cmp["n"], paired_ratio_per_seed=cmp["per_seed"]))
+                            paired_n=cmp["n"], paired_ratio_per_seed=per_seed_ratios(runs[b], test_runs)))
             training[f"{b} + {ab}"] = {"train_s": info["train_s"], "skipped_updates": info["skipped_updates"],
                                        "sizing": info["sizing"], "action_scale": list(info["config"].env.action_scale),
                                        "q_weight": list(info["config"].env.q_weight),
@@ -366,10 +365,6 @@ def table(scen: dict) -> list[str]:
          for r in scen["rows"]))
 
 
-def _g3(x) -> str:
-    return "n/a" if x is None else f"{x:.3g}"
-
-
 def markdown(res: dict) -> str:
     """The report."""
     lines = report.header(
@@ -393,9 +388,10 @@ def markdown(res: dict) -> str:
                          "rate " + " / ".join(f"{g['control_rate_ratio'][a]:.2f}x" for a in AXES)
                          + f" of the base; lost rollouts {g['lost']} (base {g['base_lost']}); ratio at most 1 on "
                          f"every axis: **{'yes' if g['ratio_at_most_1'] else 'no'}**.")
-        lines += ["", "Per seed (in seed order), each residual's paired median MSE ratio to its base in x / y:", ""]
+        lines += ["", "Per seed (in seed order), each residual's paired median MSE ratio to its base in x / y / psi:",
+                  ""]
         lines += [f"- `{r['controller']}` `{r['ablation']}`: "
-                  + ", ".join(f"{_g3(q['x'])} / {_g3(q['y'])}" for q in r["paired_ratio_per_seed"])
+                  + "; ".join(_three(q, ".3g") for q in r["paired_ratio_per_seed"])
                   for r in scen["rows"] if r.get("paired_ratio_per_seed")]
         lines.append("")
     lines += ["Figure: `residual_pareto.png` (median MSE against control rate, per axis and scenario)."]
