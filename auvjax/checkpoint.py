@@ -252,8 +252,7 @@ def check_run(directory: Path, whole: bool = True) -> Run:
     passes the command line's checks, run.json holds a seed, and the checkpoint fits the config's state (shapes
     only, through `jax.eval_shape`: nothing compiles) when there is one, whole or (not `whole`) its agent.
     Anything wrong is a one-line `FileFormatError`."""
-    from auvjax.streams import stream_key
-    from auvjax.trainer import make_trainer
+    from auvjax.trainer import state_shapes
 
     directory = Path(directory)
     if not (directory / CHECKPOINT).exists() and not (directory / CONFIG).exists():
@@ -263,8 +262,7 @@ def check_run(directory: Path, whole: bool = True) -> Run:
     meta = load_run(directory)
     if not (directory / CHECKPOINT).exists():  # a run stopped before its first checkpoint
         return Run(cfg, meta["seed"], meta["save_buffer"], None)
-    shapes = jax.eval_shape(make_trainer(cfg).init, stream_key(meta["seed"], "train"), cfg)
-    return Run(cfg, meta["seed"], meta["save_buffer"], _matched(directory, shapes, cfg, whole))
+    return Run(cfg, meta["seed"], meta["save_buffer"], _matched(directory, state_shapes(cfg), cfg, whole))
 
 
 def check_restorable(directory: Path, template_state) -> None:

@@ -1,6 +1,8 @@
 """Held-out evaluation of L (nominal law) against LRL (nominal law + learned compensator) on the same scenarios."""
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -82,22 +84,30 @@ def comparison(base_run: tuple, learned_run: tuple, oracle_run: tuple | None = N
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _rollout(sim: cl.SimConfig, num_rollouts: int, learned: tuple | None = None, trajectory: bool = False):
+    """`make_rollout` of L (or, with `learned` = (env_cfg, td3_cfg), of LRL taking the actor parameters), kept per
+    configuration: evaluating again with the same configs (a resumed run, `evaluate` on several runs, a notebook)
+    reuses the traced program instead of tracing it again."""
+    if learned is None:
+        return make_rollout(sim, num_rollouts, trajectory=trajectory)
+    return learned_rollout(*learned, sim, num_rollouts, trajectory=trajectory)
+
+
 def compare(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params, key, num_rollouts: int, horizon: float,
             oracle: bool = False) -> dict:
     """`comparison` of L and LRL (and the oracle, if asked) on `num_rollouts` scenarios drawn from `key` (use a
     validation or test stream key)."""
     sim = eval_sim(env_cfg, horizon)
-    base = make_rollout(sim, num_rollouts)(key)[:2]
-    learned = learned_rollout(env_cfg, td3_cfg, sim, num_rollouts)(key, actor_params)[:2]
-    floor = jax.device_get(make_rollout(oracle_sim(sim), num_rollouts)(key)[:2]) if oracle else None
+    base = _rollout(sim, num_rollouts)(key)[:2]
+    learned = _rollout(sim, num_rollouts, (env_cfg, td3_cfg))(key, actor_params)[:2]
+    floor = jax.device_get(_rollout(oracle_sim(sim), num_rollouts)(key)[:2]) if oracle else None
     return comparison(jax.device_get(base), jax.device_get(learned), floor)
 
 
 def traces(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params, key, horizon: float) -> dict:
     """Trajectories of one held-out rollout under L and LRL (for figures)."""
     sim = eval_sim(env_cfg, horizon)
-    out = {}
-    for label, comp, args in (("L", None, ()), ("LRL", compensator(env_cfg, td3_cfg), (actor_params,))):
-        _, _, tr = make_rollout(sim, 1, trajectory=True, compensator=comp)(key, *args)
-        out[label] = jax.device_get(tr)
-    return out
+    _, _, base = _rollout(sim, 1, trajectory=True)(key)
+    _, _, learned = _rollout(sim, 1, (env_cfg, td3_cfg), trajectory=True)(key, actor_params)
+    return {"L": jax.device_get(base), "LRL": jax.device_get(learned)}

@@ -9,6 +9,7 @@ argument, so its traced fields may be vmapped (sweeps) while its static fields f
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -260,6 +261,13 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         return jax.lax.scan(lambda s, _: chunk(s, c), ts, None, length=cfg.num_chunks)
 
     return Trainer(init, chunk, train)
+
+
+@functools.lru_cache(maxsize=8)
+def state_shapes(cfg: TrainConfig) -> TrainState:
+    """The trainer's state for `cfg` as abstract shapes (`jax.eval_shape` of its init; nothing compiles), kept per
+    config: every reader of a run folder checks its checkpoint against them."""
+    return jax.eval_shape(make_trainer(cfg).init, jax.random.key(0), cfg)
 
 
 def compile_trainer(trainer: Trainer, key, cfg: TrainConfig):

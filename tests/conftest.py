@@ -25,6 +25,10 @@ def pytest_configure(config):
             "--xla_cpu_use_fusion_emitters=false")
     if fast not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + fast).strip()
+    # no Python tracebacks in the programs' source locations: tracing and lowering the suite's hundreds of
+    # programs is most of its time, and the locations only serve error messages and dumps (same results)
+    os.environ.setdefault("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "0")
+    jax.config.update("jax_traceback_in_locations_limit", int(os.environ["JAX_TRACEBACK_IN_LOCATIONS_LIMIT"]))
     cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "auvjax-xla-cache"))
     os.environ.setdefault("AUVJAX_COMPILE_CACHE", cache)  # the CLIs' cache (cli.use_compile_cache): never ~/.cache
     # every program cached, however quick its compile: the tests compile hundreds of small ones (the quick tier with
@@ -35,19 +39,34 @@ def pytest_configure(config):
 
 
 # The modules that take longest (module-scoped fixtures that run experiment scripts, notebooks, multi-process
-# sweeps), longest first. `--dist loadfile` hands whole modules to the two workers in collection order, so these go
+# sweeps), longest first. `--dist loadgroup` hands whole groups to the two workers in collection order, so these go
 # first and the short ones fill in behind them (longest-first packing) instead of one long module starting last.
 SLOW_FIRST = ("test_experiments.py", "test_notebooks.py", "test_path_suite.py", "test_sweep_distributed.py",
               "test_sweep_cli.py", "test_resume.py", "test_train.py", "test_bench.py")
+# The modules that train and evaluate the `tiny` preset in this process run in one worker, one after another: they
+# share its traced and compiled programs (the trainer, the evaluation rollouts), which a second worker would trace
+# again. Every other module is a group of its own.
+TINY_RUNS = ("test_resume.py", "test_train.py", "test_nstep.py", "test_export.py", "test_fresh_seeds.py",
+             "test_cli_errors.py", "test_tensorboard.py", "test_programs.py", "test_gym.py")
+
+
+def _group(item) -> str:
+    return "tiny-runs" if item.path.name in TINY_RUNS else item.path.name
 
 
 def pytest_collection_modifyitems(config, items):
     """Leave the `benchmark` tests out unless the -m expression names them (so `-m "not slow"` does not bring them
-    in), and run the slowest modules first (a stable sort: the order within a module is kept)."""
+    in), put each test in its worker group, and run the slowest groups first (a stable sort: the order within a
+    module is kept)."""
     if "benchmark" not in (config.option.markexpr or ""):
         benchmarks = [item for item in items if item.get_closest_marker("benchmark")]
         if benchmarks:
             config.hook.pytest_deselected(items=benchmarks)
             items[:] = [item for item in items if not item.get_closest_marker("benchmark")]
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))
+    first = {}
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+        group_rank = first.setdefault(_group(item), rank.get(item.path.name, len(SLOW_FIRST)))
+        first[_group(item)] = min(group_rank, rank.get(item.path.name, len(SLOW_FIRST)))
+    items.sort(key=lambda item: (first[_group(item)], _group(item)))

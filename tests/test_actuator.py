@@ -27,11 +27,12 @@ def test_lag_model_is_the_plants_lag_over_a_sample():
     u = jnp.asarray([100.0, -300.0, 20.0])
     start = PlantState(jnp.zeros(3), jnp.zeros(3), jnp.asarray([50.0, 50.0, -5.0]))
     dt, n = 0.1, 200
+    slice_step = jax.jit(lambda state: plant_step(sim.plant, sim.disturbance.components, scen.plant, scen.disturbance,
+                                                  dstate, state, u, 0.0, dt / n, 1))
     taus = [start.tau]
     state = start
     for _ in range(n):  # the plant's own lag over the sample, in n slices, its mean by the trapezoid rule
-        state = plant_step(sim.plant, sim.disturbance.components, scen.plant, scen.disturbance, dstate, state, u, 0.0,
-                           dt / n, 1)
+        state = slice_step(state)
         taus.append(state.tau)
     mean = (jnp.sum(jnp.stack(taus), axis=0) - 0.5 * (taus[0] + taus[-1])) / n
     model, tau_mean = actuator.advance(actuator.initial(u).replace(tau_hat=start.tau), u, (0.2,) * 3, dt)

@@ -282,6 +282,29 @@ def test_L_and_LRL_are_evaluated_on_the_same_scenarios(tiny_cfg, jitted):
         assert abs(result["paired"]["reduction_median"][a]) < 1e-6
 
 
+def test_evaluation_programs_are_kept_per_configuration(tiny_cfg, jitted, monkeypatch):
+    """`compare` builds its rollouts once per configuration: again with the same configs it builds none and gives
+    the same figures; with the law's gain changed (a traced value the rollout holds as a constant) it builds them
+    afresh and gives other figures, and the first config's still come back. Catches a cache keyed on less than the
+    whole config (one scenario's program serving another) and one that never hits (a retrace every evaluation)."""
+    from auvjax import evaluation
+
+    built = []
+    make = evaluation.make_rollout
+    monkeypatch.setattr(evaluation, "make_rollout", lambda *a, **k: built.append(a[1]) or make(*a, **k))
+    params = jitted[0](jax.random.key(0), tiny_cfg).agent.actor_params
+    sim = tiny_cfg.env.sim
+    # gains no other test evaluates, so nothing of theirs is kept yet
+    env_of = lambda k1: tiny_cfg.env.replace(sim=sim.replace(controller=sim.controller.replace(k1=(k1,) * 3)))
+    mse = lambda env: evaluation.compare(env, tiny_cfg.td3, params, jax.random.key(11), 8, 2.0)["L"]["mse"]
+    first = mse(env_of(1.25))
+    assert built == [8, 8]  # L and LRL
+    assert mse(env_of(1.25)) == first and built == [8, 8]
+    other = mse(env_of(3.0))
+    assert built == [8, 8, 8, 8] and all(other[a] != first[a] for a in ("x", "y", "psi"))
+    assert mse(env_of(1.25)) == first and len(built) == 4
+
+
 def test_learning_rate_schedule_reaches_the_trainer(tiny_cfg, jitted):
     """The trainer feeds the budget's progress to the schedule: linear to lr_final 1 is the constant schedule (to
     rounding: two XLA programs), and linear to 0 takes much smaller actor steps than the constant schedule in the

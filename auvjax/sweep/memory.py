@@ -10,7 +10,7 @@ import numpy as np
 
 from auvjax import cli, sharding, threefry
 from auvjax.sweep.members import Member, programs
-from auvjax.trainer import TrainConfig, make_trainer
+from auvjax.trainer import TrainConfig, state_shapes
 
 
 def nbytes(shape) -> int:
@@ -24,7 +24,7 @@ def nbytes(shape) -> int:
 
 def member_memory(cfg: TrainConfig) -> dict:
     """Bytes one member holds: its replay buffer's rows and the rest of the train state (both from eval_shape)."""
-    state = jax.eval_shape(make_trainer(cfg).init, jax.random.key(0), cfg)
+    state = state_shapes(cfg)
     buffer = nbytes(state.buffer.replace(ptr=None, size=None))  # the rows; the two counters count as state
     rest = nbytes(state.replace(buffer=None))
     return {"buffer": buffer, "state": rest, "total": buffer + rest}
