@@ -1,0 +1,144 @@
+"""What a classical lag-aware law reaches inside the residual goal's rate bound: the lead inversion on DOB, chosen
+among the cells whose control rate stays within 1.2x DOB's, against DOB, in the realistic scenario.
+
+    python experiments/lead_bound.py [--seeds 962-964] [--rollouts 256] [--out experiments/results/lead_bound]
+                                     [--tiny] [--compile-cache DIR|off]
+
+1. DOB tuned as `residual.py` tunes it (`baselines.FAMILIES`' dob grid on the first seed's VALIDATION stream, the
+   lowest `baselines.score`).
+2. The lead inversion on that DOB (`--actuator lead`) over a grid of its gains k1 = kv, its rate filter and its
+   model of the lag lag_hat (a lag_hat below the plant's 0.2 s inverts less of the lag, at a lower rate), on the
+   same VALIDATION stream, paired with DOB. Chosen: among the cells whose control rate is at most 1.2x DOB's on
+   every axis and that lose no more rollouts than DOB, the lowest `baselines.score`; none if no cell is within.
+3. DOB and the chosen lead cell on the TEST streams of every seed (the same scenarios for both), pooled: the paired
+   median ratio of per-scenario MSE to DOB, the control rates, the outcomes.
+Writes lead_bound.md and lead_bound.json into --out (checked writable before any work).
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax  # noqa: E402
+
+from baselines import FAMILIES, GAINS, run_cells, score  # noqa: E402
+from common import command_line, fmt, parse_seeds, pool  # noqa: E402
+from residual import LEAD_FILTERS, RATE_BOUND, classical_runs, design_sim, designs, scenario_config  # noqa: E402
+
+from auvjax import cli, report, sharding  # noqa: E402
+from auvjax.evaluation import eval_sim  # noqa: E402
+from auvjax.metrics import AXES  # noqa: E402
+from auvjax.stats import paired, summarize  # noqa: E402
+from auvjax.streams import stream_key  # noqa: E402
+
+PROG = "python experiments/lead_bound.py"
+LAG_HATS = (0.05, 0.1, 0.2)  # the lead's model of the 0.2 s lag [s]: a quarter, half and all of it
+FILTERS = LEAD_FILTERS + (0.5, 1.0)  # residual.py's rate filters and two heavier ones [s]
+
+
+def parse(argv) -> argparse.Namespace:
+    """Command-line options."""
+    p = cli.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", default="962-964",
+                   help="seeds: the first one's validation stream chooses, every one's test stream reports "
+                        "[default: 962-964]")
+    p.add_argument("--rollouts", type=cli.bounded(int, 2, 65536), default=256,
+                   help="rollouts per stream and cell [default: 256]")
+    p.add_argument("--tiny", action="store_true", help="the tiny preset's short horizon (for the tests)")
+    p.add_argument("--out", default="experiments/results/lead_bound", help="output folder")
+    cli.add_compile_cache_flag(p)
+    args = p.parse_args(argv)
+    args.seeds = parse_seeds(p, args.seeds)
+    return args
+
+
+def lead_cells(dob_cell: dict) -> list[dict]:
+    """The lead grid on DOB's chosen bandwidth: gains x rate filters x lag models."""
+    return [{"dob_bandwidth": dob_cell["dob_bandwidth"], "k1": k, "kv": k, "lead_filter": f, "lag_hat": h}
+            for k, f, h in itertools.product(GAINS[:3], FILTERS, LAG_HATS)]
+
+
+def within(s: dict, base: dict) -> bool:
+    """Control rate at most RATE_BOUND x the base's on every axis, and no more lost rollouts."""
+    lost = lambda x: x["outcomes"]["heading_lost"] + x["outcomes"]["diverged"]
+    return all(s["control_rate"][a] <= RATE_BOUND * base["control_rate"][a] for a in AXES) and lost(s) <= lost(base)
+
+
+def study(args) -> dict:
+    """Tune DOB, screen the lead grid on validation, report DOB and the chosen lead cell on test."""
+    sim = eval_sim(scenario_config("realistic", args.tiny).env, scenario_config("realistic", args.tiny).eval_horizon)
+    mesh = sharding.rollout_mesh(args.rollouts, 1)
+    val = stream_key(args.seeds[0], "validation")
+    dob_grid = FAMILIES["dob"][1]  # as residual.py's tune chooses DOB
+    tuned = [summarize(*r) for r in run_cells(sim, "dob", dob_grid, [val] * len(dob_grid), args.rollouts, mesh)]
+    pick = min(range(len(dob_grid)), key=lambda j: score(tuned[j]))
+    dob_cell, dob_val = dob_grid[pick], tuned[pick]
+    dob = design_sim(sim, "dob", dob_cell)
+    lead_sim = designs(sim)["dob+lead"][0]
+    cells = lead_cells(dob_cell)
+    screened = [summarize(*r) for r in run_cells(lead_sim, "dob", cells, [val] * len(cells), args.rollouts, mesh)]
+    ok = [i for i, s in enumerate(screened) if within(s, dob_val)]
+    grid = [{"cell": c, "mse_median": s["mse_median"], "control_rate": s["control_rate"], "within": i in ok}
+            for i, (c, s) in enumerate(zip(cells, screened))]
+    out = {"dob_cell": dob_cell, "validation": {"dob": {"mse_median": dob_val["mse_median"],
+                                                        "control_rate": dob_val["control_rate"]}, "grid": grid},
+           "chosen": None, "test": None}
+    if not ok:
+        return out
+    best = min(ok, key=lambda i: score(screened[i]))
+    out["chosen"] = cells[best]
+    test = [stream_key(s, "test") for s in args.seeds]
+    chosen_sim = lead_sim.replace(controller=lead_sim.controller.replace(
+        **{k: (float(v),) * 3 for k, v in cells[best].items()}))
+    runs = {"dob": pool(classical_runs(dob, test, args.rollouts, mesh)),
+            "dob+lead (rate-bounded)": pool(classical_runs(chosen_sim, test, args.rollouts, mesh))}
+    pair = paired(runs, base="dob")
+    out["test"] = {"n": pair["n"], "excluded": pair["excluded"],
+                   "rows": {name: {"mse_median": s["mse_median"], "control_rate": s["control_rate"],
+                                   "outcomes": s["outcomes"]} for name, s in pair["summaries"].items()},
+                   "paired_ratio_to_dob": pair["vs_base"]["dob+lead (rate-bounded)"]["ratio"]["median"]}
+    return out
+
+
+def markdown(res: dict) -> str:
+    """The report."""
+    lines = [f"# The lead inversion inside the rate bound ({RATE_BOUND}x DOB's), realistic scenario", "",
+             f"`{res['command']}`; seeds {res['seeds']}, {res['rollouts']} rollouts per stream; DOB's cell "
+             f"{res['dob_cell']}.", "",
+             f"Validation (seed {res['seeds'][0]}): {sum(g['within'] for g in res['validation']['grid'])} of "
+             f"{len(res['validation']['grid'])} lead cells within the bound; chosen: {res['chosen']}.", ""]
+    if res["test"] is not None:
+        lines += ["| row | median MSE x / y / psi | control rate x / y / psi | outcomes |", "|---|---|---|---|"]
+        for name, r in res["test"]["rows"].items():
+            mse = " / ".join(fmt(r["mse_median"][a]) for a in AXES)
+            rate = " / ".join(f"{r['control_rate'][a]:.0f}" for a in AXES)
+            lines.append(f"| {name} | {mse} | {rate} | {r['outcomes']} |")
+        ratio = res["test"]["paired_ratio_to_dob"]
+        lines += ["", f"Paired median MSE ratio to DOB on test ({res['test']['n']} scenarios): "
+                  + " / ".join(f"{ratio[a]:.3g}" for a in AXES) + " (x / y / psi)."]
+    return report.document(lines)
+
+
+def main(argv=None) -> int:
+    """Run the screen; write lead_bound.md and .json."""
+    args = parse(sys.argv[1:] if argv is None else argv)
+    t0 = time.perf_counter()
+    cli.use_compile_cache(args.compile_cache, PROG)
+    out = cli.output_dir(PROG, "--out", args.out)
+    res = {"command": command_line(), "backend": jax.default_backend(), "seeds": args.seeds,
+           "rollouts": args.rollouts, "streams": {"select": "validation", "report": "test"}, **study(args),
+           "wall_s": time.perf_counter() - t0}
+    with cli.writing(PROG, "--out", out):
+        report.write(out / "lead_bound.json", res, markdown, compact=True)
+    print(markdown(res), end="")
+    print(f"wall time {time.perf_counter() - t0:.0f} s; wrote {out}/lead_bound.md, .json")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
