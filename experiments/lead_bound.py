@@ -28,7 +28,8 @@ import jax  # noqa: E402
 
 from baselines import FAMILIES, GAINS, run_cells, score  # noqa: E402
 from common import command_line, fmt, parse_seeds, pool  # noqa: E402
-from residual import LEAD_FILTERS, RATE_BOUND, classical_runs, design_sim, designs, scenario_config  # noqa: E402
+from residual import (LEAD_FILTERS, RATE_BOUND, classical_runs, design_sim, designs, scenario_config,  # noqa: E402
+                      within_bounds)
 
 from auvjax import cli, report, sharding  # noqa: E402
 from auvjax.evaluation import eval_sim  # noqa: E402
@@ -63,10 +64,11 @@ def lead_cells(dob_cell: dict) -> list[dict]:
             for k, f, h in itertools.product(GAINS[:3], FILTERS, LAG_HATS)]
 
 
-def within(s: dict, base: dict) -> bool:
-    """Control rate at most RATE_BOUND x the base's on every axis, and no more lost rollouts."""
-    lost = lambda x: x["outcomes"]["heading_lost"] + x["outcomes"]["diverged"]
-    return all(s["control_rate"][a] <= RATE_BOUND * base["control_rate"][a] for a in AXES) and lost(s) <= lost(base)
+def choose_cell(screened: list[dict], base: dict) -> int | None:
+    """The index of the lowest `baselines.score` among the cells (summaries) within `residual.within_bounds` of
+    the base's summary, or None when none is."""
+    ok = [i for i, s in enumerate(screened) if within_bounds({"row": s, "base": base})]
+    return min(ok, key=lambda i: score(screened[i])) if ok else None
 
 
 def study(args) -> dict:
@@ -82,15 +84,14 @@ def study(args) -> dict:
     lead_sim = designs(sim)["dob+lead"][0]
     cells = lead_cells(dob_cell)
     screened = [summarize(*r) for r in run_cells(lead_sim, "dob", cells, [val] * len(cells), args.rollouts, mesh)]
-    ok = [i for i, s in enumerate(screened) if within(s, dob_val)]
-    grid = [{"cell": c, "mse_median": s["mse_median"], "control_rate": s["control_rate"], "within": i in ok}
-            for i, (c, s) in enumerate(zip(cells, screened))]
+    grid = [{"cell": c, "mse_median": s["mse_median"], "control_rate": s["control_rate"],
+             "within": within_bounds({"row": s, "base": dob_val})} for c, s in zip(cells, screened)]
     out = {"dob_cell": dob_cell, "validation": {"dob": {"mse_median": dob_val["mse_median"],
                                                         "control_rate": dob_val["control_rate"]}, "grid": grid},
            "chosen": None, "test": None}
-    if not ok:
+    best = choose_cell(screened, dob_val)
+    if best is None:
         return out
-    best = min(ok, key=lambda i: score(screened[i]))
     out["chosen"] = cells[best]
     test = [stream_key(s, "test") for s in args.seeds]
     chosen_sim = lead_sim.replace(controller=lead_sim.controller.replace(
@@ -112,6 +113,21 @@ def markdown(res: dict) -> str:
              f"{res['dob_cell']}.", "",
              f"Validation (seed {res['seeds'][0]}): {sum(g['within'] for g in res['validation']['grid'])} of "
              f"{len(res['validation']['grid'])} lead cells within the bound; chosen: {res['chosen']}.", ""]
+    dob = res["validation"]["dob"]
+    rel = lambda g: ({a: g["mse_median"][a] / dob["mse_median"][a] for a in AXES},
+                     max(g["control_rate"][a] / dob["control_rate"][a] for a in AXES))
+    cells = [(g, *rel(g)) for g in res["validation"]["grid"]]
+    inside = [c for c in cells if c[0]["within"]]
+    half = [c for c in cells if c[1]["x"] <= 0.5 and c[1]["y"] <= 0.5]
+    if inside:
+        g, m, r = min(inside, key=lambda c: max(c[1]["x"], c[1]["y"]))
+        lines.append(f"Inside the bound on validation the lowest x / y median MSE over DOB's is {m['x']:.3g} / "
+                     f"{m['y']:.3g} ({g['cell']}, {r:.2f}x DOB's rate on its highest axis).")
+    if half:
+        g, m, r = min(half, key=lambda c: c[2])
+        lines.append(f"The lowest rate among the cells at most 0.5x DOB's median in x and y on validation is "
+                     f"{r:.2f}x DOB's on its highest axis ({g['cell']}: {m['x']:.3g} / {m['y']:.3g}).")
+    lines.append("")
     if res["test"] is not None:
         lines += ["| row | median MSE x / y / psi | control rate x / y / psi | outcomes |", "|---|---|---|---|"]
         for name, r in res["test"]["rows"].items():

@@ -1054,6 +1054,16 @@ MUT = [
      '_matched(directory, state_shapes(cfg.replace(num_envs=1)), cfg, whole)',
      "a checkpoint checked against the shapes of another config (here one environment)",
      'tests/test_resume.py::test_a_run_without_its_buffer_resumes_with_a_warning'),
+    ('experiments/lead_bound.py',
+     '    ok = [i for i, s in enumerate(screened) if within_bounds({"row": s, "base": base})]',
+     '    ok = list(range(len(screened)))',
+     "the lead screen's rate bound dropped (the best cell at any control rate chosen)",
+     'tests/test_residual.py::test_lead_bound_chooses_the_best_cell_inside_the_rate_bound'),
+    ('experiments/lead_bound.py',
+     'LAG_HATS = (0.05, 0.1, 0.2)',
+     'LAG_HATS = (0.05, 0.1)',
+     "the lead screen without the full inversion of the lag",
+     'tests/test_residual.py::test_lead_bound_grid_sits_on_dobs_bandwidth_and_reaches_the_full_inversion'),
 ]
 # named tests allowed outside the quick tier: each trains a tiny run end to end (about 4-5 s)
 SLOW_CATCHERS = {'tests/test_tensorboard.py::test_train_writes_metrics_jsonl_scalars_to_tensorboard',

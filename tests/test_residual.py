@@ -172,3 +172,39 @@ def test_study_ablations_flag_takes_a_subset_in_the_study_order(capsys):
             study.parse(["--ablations", bad])
         err = capsys.readouterr().err.strip()
         assert exc.value.code == 2 and len(err.splitlines()) == 1 and "argument --ablations" in err
+
+
+def _lead_bound():
+    """experiments/lead_bound.py as a module."""
+    _study()  # puts experiments/ on the path
+    import lead_bound
+
+    return lead_bound
+
+
+def _summary(mse, rate=1.0, lost=0):
+    """A rollout summary with the given median MSE (all axes), yaw rate over 100 and lost rollouts."""
+    block = lambda v: {a: v for a in ("x", "y", "psi")}
+    return {"mse_median": block(mse), "control_rate": {"x": 100.0, "y": 100.0, "psi": 100.0 * rate},
+            "outcomes": {"tracked": 10 - lost, "heading_lost": lost, "diverged": 0}}
+
+
+def test_lead_bound_chooses_the_best_cell_inside_the_rate_bound():
+    """The lead screen chooses the lowest median MSE among the cells within 1.2x DOB's rate and no more lost
+    rollouts, passing over a better cell at 1.3x the yaw rate or with a lost rollout, and none when no cell is
+    within. Catches the bound dropped (the 2.6x-rate lead law chosen, as in the main study) or read on one axis."""
+    lb = _lead_bound()
+    base = _summary(1.0)
+    cells = [_summary(0.5), _summary(0.2, rate=1.3), _summary(0.1, lost=1), _summary(0.6, rate=1.2)]
+    assert lb.choose_cell(cells, base) == 0
+    assert lb.choose_cell(cells[1:3], base) is None
+
+
+def test_lead_bound_grid_sits_on_dobs_bandwidth_and_reaches_the_full_inversion():
+    """Every cell keeps DOB's chosen bandwidth, k1 = kv, and the grid holds the plant's own lag (0.2 s) beside the
+    partial inversions, with the main study's rate filters among its own: 3 gains x 6 filters x 3 lag models."""
+    lb = _lead_bound()
+    cells = lb.lead_cells({"dob_bandwidth": 30.0, "k1": 1.0, "kv": 1.0})
+    assert len(cells) == 54 and all(c["dob_bandwidth"] == 30.0 and c["k1"] == c["kv"] for c in cells)
+    assert {c["lag_hat"] for c in cells} == {0.05, 0.1, 0.2}
+    assert set(lb.LEAD_FILTERS) <= {c["lead_filter"] for c in cells}
