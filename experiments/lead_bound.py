@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 
-from baselines import FAMILIES, GAINS, run_cells, score  # noqa: E402
+from baselines import FAMILIES, GAINS, run_cells, score, uniform  # noqa: E402
 from common import command_line, fmt, parse_seeds, pool  # noqa: E402
 from residual import (LEAD_FILTERS, RATE_BOUND, classical_runs, design_sim, designs, scenario_config,  # noqa: E402
                       within_bounds)
@@ -73,7 +73,8 @@ def choose_cell(screened: list[dict], base: dict) -> int | None:
 
 def study(args) -> dict:
     """Tune DOB, screen the lead grid on validation, report DOB and the chosen lead cell on test."""
-    sim = eval_sim(scenario_config("realistic", args.tiny).env, scenario_config("realistic", args.tiny).eval_horizon)
+    cfg = scenario_config("realistic", args.tiny)
+    sim = eval_sim(cfg.env, cfg.eval_horizon)
     mesh = sharding.rollout_mesh(args.rollouts, 1)
     val = stream_key(args.seeds[0], "validation")
     dob_grid = FAMILIES["dob"][1]  # as residual.py's tune chooses DOB
@@ -94,8 +95,7 @@ def study(args) -> dict:
         return out
     out["chosen"] = cells[best]
     test = [stream_key(s, "test") for s in args.seeds]
-    chosen_sim = lead_sim.replace(controller=lead_sim.controller.replace(
-        **{k: (float(v),) * 3 for k, v in cells[best].items()}))
+    chosen_sim = lead_sim.replace(controller=lead_sim.controller.replace(**uniform(cells[best])))
     runs = {"dob": pool(classical_runs(dob, test, args.rollouts, mesh)),
             "dob+lead (rate-bounded)": pool(classical_runs(chosen_sim, test, args.rollouts, mesh))}
     pair = paired(runs, base="dob")

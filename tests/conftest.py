@@ -64,9 +64,8 @@ def pytest_collection_modifyitems(config, items):
             config.hook.pytest_deselected(items=benchmarks)
             items[:] = [item for item in items if not item.get_closest_marker("benchmark")]
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
-    first = {}
+    first = {}  # a group's rank: that of its slowest module
     for item in items:
         item.add_marker(pytest.mark.xdist_group(_group(item)))
-        group_rank = first.setdefault(_group(item), rank.get(item.path.name, len(SLOW_FIRST)))
-        first[_group(item)] = min(group_rank, rank.get(item.path.name, len(SLOW_FIRST)))
+        first[_group(item)] = min(first.get(_group(item), len(SLOW_FIRST)), rank.get(item.path.name, len(SLOW_FIRST)))
     items.sort(key=lambda item: (first[_group(item)], _group(item)))
