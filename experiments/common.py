@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -180,6 +181,20 @@ def check_report_args(parser, runs, name: str) -> None:
 def command_line() -> str:
     """How this script was invoked (for the reports)."""
     return " ".join(["python", os.path.relpath(sys.argv[0])] + sys.argv[1:])
+
+
+def run_study(prog: str, args: argparse.Namespace, name: str, body: Callable[[], dict], markdown) -> tuple[dict, Path]:
+    """A study's frame: the compile cache on, --out checked writable before any work, then `body()`'s fields after
+    the command line, backend, seeds and streams (chosen on validation, reported on test), with the wall time,
+    written to `name`.json and .md in --out; returns the result and the folder."""
+    t0 = time.perf_counter()
+    cli.use_compile_cache(args.compile_cache, prog)
+    out = cli.output_dir(prog, "--out", args.out)
+    res = {"command": command_line(), "backend": jax.default_backend(), "seeds": args.seeds,
+           "streams": {"select": "validation", "report": "test"}, **body(), "wall_s": time.perf_counter() - t0}
+    with cli.writing(prog, "--out", out):
+        report.write(out / f"{name}.json", res, markdown, compact=True)
+    return res, out
 
 
 def pareto_figure(res: dict, path: Path, style: Callable[[dict], tuple[dict, str]], title: str) -> None:

@@ -19,15 +19,12 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import jax  # noqa: E402
-
 from baselines import FAMILIES, GAINS, run_cells, score, uniform  # noqa: E402
-from common import command_line, fmt, parse_seeds, pool  # noqa: E402
+from common import fmt, parse_seeds, pool, run_study  # noqa: E402
 from residual import (LEAD_FILTERS, RATE_BOUND, classical_runs, design_sim, designs, scenario_config,  # noqa: E402
                       within_bounds)
 
@@ -143,16 +140,9 @@ def markdown(res: dict) -> str:
 def main(argv=None) -> int:
     """Run the screen; write lead_bound.md and .json."""
     args = parse(sys.argv[1:] if argv is None else argv)
-    t0 = time.perf_counter()
-    cli.use_compile_cache(args.compile_cache, PROG)
-    out = cli.output_dir(PROG, "--out", args.out)
-    res = {"command": command_line(), "backend": jax.default_backend(), "seeds": args.seeds,
-           "rollouts": args.rollouts, "streams": {"select": "validation", "report": "test"}, **study(args),
-           "wall_s": time.perf_counter() - t0}
-    with cli.writing(PROG, "--out", out):
-        report.write(out / "lead_bound.json", res, markdown, compact=True)
+    res, out = run_study(PROG, args, "lead_bound", lambda: {"rollouts": args.rollouts, **study(args)}, markdown)
     print(markdown(res), end="")
-    print(f"wall time {time.perf_counter() - t0:.0f} s; wrote {out}/lead_bound.md, .json")
+    print(f"wall time {res['wall_s']:.0f} s; wrote {out}/lead_bound.md, .json")
     return 0
 
 

@@ -50,8 +50,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from baselines import FAMILIES, run_cells, score, uniform  # noqa: E402
-from common import (add_scenario_study_flags, command_line, pareto_figure, pool,  # noqa: E402
-                    resolve_scenario_study_flags, train_seeds)
+from common import (add_scenario_study_flags, pareto_figure, pool, resolve_scenario_study_flags,  # noqa: E402
+                    run_study, train_seeds)
 
 from auvjax import cli, report, sharding  # noqa: E402
 from auvjax.closed_loop import SimConfig  # noqa: E402
@@ -401,19 +401,14 @@ def markdown(res: dict) -> str:
 def main(argv=None) -> int:
     """Run every scenario's study; write residual.md, .json and the Pareto plot."""
     args = parse(sys.argv[1:] if argv is None else argv)
-    t0 = time.perf_counter()
-    cli.use_compile_cache(args.compile_cache, PROG)
-    out = cli.output_dir(PROG, "--out", args.out)
-    scenarios = {name: scenario_study(name, args) for name in args.scenarios}
-    res = {"command": command_line(), "backend": jax.default_backend(), "seeds": args.seeds,
-           "eval_rollouts": args.eval_rollouts, "streams": {"select": "validation", "report": "test"},
-           "scenarios": scenarios, "wall_s": time.perf_counter() - t0}
+    body = lambda: {"eval_rollouts": args.eval_rollouts,
+                    "scenarios": {name: scenario_study(name, args) for name in args.scenarios}}
+    res, out = run_study(PROG, args, "residual", body, markdown)
     with cli.writing(PROG, "--out", out):
-        report.write(out / "residual.json", res, markdown, compact=True)
         pareto_plot(res, out / "residual_pareto.png")
-    for name, scen in scenarios.items():
+    for name, scen in res["scenarios"].items():
         print(f"## {name}\n" + "\n".join(table(scen)))
-    print(f"wall time {time.perf_counter() - t0:.0f} s; wrote {out}/residual.md, .json, residual_pareto.png")
+    print(f"wall time {res['wall_s']:.0f} s; wrote {out}/residual.md, .json, residual_pareto.png")
     return 0
 
 
