@@ -48,9 +48,10 @@ def _field(cpuinfo: str, name: str) -> str | None:
     return None if line is None else line.split(":", 1)[1].strip()
 
 
-def cpu_model() -> str | None:
-    """The CPU's model name (from /proc/cpuinfo on Linux, else `platform.processor()`; None when unknown)."""
-    return _field(_cpuinfo(), "model name") or platform.processor() or None
+def cpu_model(cpuinfo: str | None = None) -> str | None:
+    """The CPU's model name (from `cpuinfo`, the text of /proc/cpuinfo, read when not given; else
+    `platform.processor()`; None when unknown)."""
+    return _field(_cpuinfo() if cpuinfo is None else cpuinfo, "model name") or platform.processor() or None
 
 
 # XLA:CPU compiles for the widest vector extension the CPU has, and the float bits of a training run change with it
@@ -87,8 +88,9 @@ def record(root: Path | str | None = None) -> dict:
     sha = _git(root, "rev-parse", "HEAD")
     status = None if sha is None else _git(root, "status", "--porcelain", "--untracked-files=no", "--",
                                            f":(top,exclude){RESULTS}")
+    info = _cpuinfo()
     return {"commit": sha.strip() if sha else None, "dirty": None if status is None else bool(status.strip()),
-            "machine": {"cpu": cpu_model(), "isa": vector_isa(), "cores": os.cpu_count(),
+            "machine": {"cpu": cpu_model(info), "isa": vector_isa(info), "cores": os.cpu_count(),
                         "platform": platform.platform()},
             "versions": {"python": platform.python_version(), **{p: _version(p) for p in PACKAGES}}}
 

@@ -104,14 +104,20 @@ def run_cells(sim: SimConfig, kind: str, cells: list[dict], keys: list, n: int, 
     return split_cells(*grid_rollouts(sim_of, n, mesh=mesh)(arrays, stack_keys(keys)))
 
 
+def tune_grid(sim: SimConfig, kind: str, grid: list[dict], key, n: int, mesh) -> tuple[int, list, list]:
+    """The law `kind` over `grid` on `key`'s scenarios: the index of the lowest `score`, and every cell's summary
+    and score."""
+    summaries = [summarize(*r) for r in run_cells(sim, kind, grid, [key] * len(grid), n, mesh)]
+    scores = [score(s) for s in summaries]
+    return min(range(len(grid)), key=lambda j: scores[j]), summaries, scores
+
+
 def tune(sim: SimConfig, seed: int, n: int, mesh) -> dict:
     """Each family's grid on the seed's VALIDATION stream; its chosen cell; and the best family (all by `score`)."""
     key = stream_key(seed, "validation")
     out = {}
     for family, (kind, grid) in FAMILIES.items():
-        summaries = [summarize(*r) for r in run_cells(sim, kind, grid, [key] * len(grid), n, mesh)]
-        scores = [score(s) for s in summaries]
-        i = min(range(len(grid)), key=lambda j: scores[j])
+        i, summaries, scores = tune_grid(sim, kind, grid, key, n, mesh)
         out[family] = {"kind": kind, "chosen": grid[i], "score": list(scores[i]),
                        "grid": [{**c, "score": list(sc), "outcomes": s["outcomes"], "mse_median": s["mse_median"],
                                  "control_rate": s["control_rate"]} for c, sc, s in zip(grid, scores, summaries)]}

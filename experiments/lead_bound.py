@@ -23,7 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from baselines import FAMILIES, GAINS, run_cells, score, uniform  # noqa: E402
+from baselines import FAMILIES, GAINS, run_cells, score, tune_grid, uniform  # noqa: E402
 from common import fmt, parse_seeds, pool, run_study  # noqa: E402
 from residual import (LEAD_FILTERS, RATE_BOUND, classical_runs, design_sim, designs, scenario_config,  # noqa: E402
                       within_bounds)
@@ -75,8 +75,7 @@ def study(args) -> dict:
     mesh = sharding.rollout_mesh(args.rollouts, 1)
     val = stream_key(args.seeds[0], "validation")
     dob_grid = FAMILIES["dob"][1]  # as residual.py's tune chooses DOB
-    tuned = [summarize(*r) for r in run_cells(sim, "dob", dob_grid, [val] * len(dob_grid), args.rollouts, mesh)]
-    pick = min(range(len(dob_grid)), key=lambda j: score(tuned[j]))
+    pick, tuned, _ = tune_grid(sim, "dob", dob_grid, val, args.rollouts, mesh)
     dob_cell, dob_val = dob_grid[pick], tuned[pick]
     dob = design_sim(sim, "dob", dob_cell)
     lead_sim = designs(sim)["dob+lead"][0]

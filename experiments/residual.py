@@ -49,7 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from baselines import FAMILIES, run_cells, score, uniform  # noqa: E402
+from baselines import FAMILIES, run_cells, tune_grid, uniform  # noqa: E402
 from common import (add_scenario_study_flags, pareto_figure, pool, resolve_scenario_study_flags,  # noqa: E402
                     run_study, train_seeds)
 
@@ -174,10 +174,7 @@ def tune(sim: SimConfig, seed: int, n: int, mesh) -> dict:
     key = stream_key(seed, "validation")
     out = {}
     for name, (dsim, grid) in designs(sim).items():
-        summaries = [summarize(*r) for r in run_cells(dsim, dsim.controller.controller, grid, [key] * len(grid), n,
-                                                      mesh)]
-        scores = [score(s) for s in summaries]
-        i = min(range(len(grid)), key=lambda j: scores[j])
+        i, _, scores = tune_grid(dsim, dsim.controller.controller, grid, key, n, mesh)
         out[name] = {"chosen": grid[i], "score": list(scores[i])}
     best = min(out, key=lambda f: tuple(out[f]["score"]))
     return {"designs": out, "best": best, "key": f"stream_key({seed}, 'validation')", "rollouts": n}

@@ -14,7 +14,7 @@ from auvjax.rollout import make_rollout
 from auvjax.streams import stream_key
 from auvjax.sweep.members import Member
 from auvjax.sweep.spec import SELECT_STREAM
-from auvjax.trainer import TrainConfig, make_trainer
+from auvjax.trainer import TrainConfig, make_trainer, state_shapes
 
 
 def stack_configs(cfgs: list[TrainConfig]) -> TrainConfig:
@@ -56,7 +56,7 @@ class Program:
         self.cfg = cfg
         self.mesh = sharding.population_mesh() if mesh is None else mesh
         trainer = make_trainer(cfg)
-        self.state_shape = jax.eval_shape(trainer.init, jax.random.key(0), cfg)
+        self.state_shape = state_shapes(cfg)
         batched = jax.tree.map(lambda _: True, self.state_shape)
         self.batched = batched.replace(step=False, agent=batched.agent.replace(step=False))
         axes = jax.tree.map(lambda b: 0 if b else None, self.batched)
