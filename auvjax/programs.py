@@ -9,7 +9,9 @@ the backend and its first device, XLA_FLAGS and the JAX options that change a lo
 choice is a static config field, so it is in the tree). A hit loads the executable in about a second; a miss
 traces, lowers and compiles (the misses side by side in threads) and stores the result atomically, removing that
 program's entries from other source code. It lives in `executables/` inside the compilation cache folder and is
-on exactly when that cache is.
+on exactly when that cache is. Within a process the last `KEPT` executables loaded or compiled stay in memory by
+their entry's path, so a second run of one config in the same process (a resume, a notebook, `evaluate` on several
+runs) loads nothing again.
 
 A program may only depend on its arguments and this package's code (as the trainer's init and chunk do); it runs
 on the first device. Entries are Python pickles, like JAX's cache written by this user for this user; an entry
@@ -24,6 +26,7 @@ import pickle
 import secrets
 import sys
 import threading
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -35,6 +38,7 @@ from auvjax import files
 
 FOLDER = "executables"
 SOURCE_PREFIX = 12  # an entry's file name carries this much of the source digest, so older code's entries are known
+KEPT = 8  # executables kept in memory per process (a trainer's two take a few MB)
 # JAX options that change how a program lowers (or what it computes) without showing in its arguments
 LOWERING_OPTIONS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
                     "jax_default_matmul_precision", "jax_numpy_rank_promotion")
@@ -96,15 +100,42 @@ def load(name: str, program: Program):
     return _load(entry_path(name, program))
 
 
+_kept: OrderedDict = OrderedDict()  # entry path -> its executable, least recently used first
+_kept_lock = threading.Lock()
+
+
+def _keep(path: Path | None, compiled) -> None:
+    """Keep `compiled` in memory under its entry's path, dropping the least recently used beyond KEPT."""
+    if path is None:
+        return
+    with _kept_lock:
+        _kept[path] = compiled
+        _kept.move_to_end(path)
+        while len(_kept) > KEPT:
+            _kept.popitem(last=False)
+
+
+def forget() -> None:
+    """Drop the executables kept in memory (their entries stay on disk): what a new process starts with."""
+    with _kept_lock:
+        _kept.clear()
+
+
 def _load(path: Path | None):
     from jax.experimental import serialize_executable
 
     if path is None:
         return None
+    with _kept_lock:
+        if path in _kept:
+            _kept.move_to_end(path)
+            return _kept[path]
     try:
         blob, in_tree, out_tree = pickle.loads(path.read_bytes())
-        return serialize_executable.deserialize_and_load(blob, in_tree, out_tree,
-                                                         execution_devices=jax.devices()[:1])
+        loaded = serialize_executable.deserialize_and_load(blob, in_tree, out_tree,
+                                                           execution_devices=jax.devices()[:1])
+        _keep(path, loaded)
+        return loaded
     except FileNotFoundError:
         return None
     except Exception as err:  # noqa: BLE001 - any unreadable entry is only a miss
@@ -187,6 +218,7 @@ def compile_programs(programs: dict[str, Program]) -> tuple[dict, list[str]]:
         if paths[n] is not None and served:
             compiled, served = _compile(lower(n, secrets.token_hex(8)))
         out[n] = compiled
+        _keep(paths[n], compiled)
         if paths[n] is not None:
             if served:
                 print(f"auvjax: note: {n} came from JAX's compilation cache, which cannot be kept whole: not "

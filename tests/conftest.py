@@ -10,6 +10,17 @@ def tiny_cfg():
     return preset_config("tiny")
 
 
+@pytest.fixture(scope="module")
+def no_figures():
+    """`train.run` without its three PNGs (about 1 s a run), for a module whose runs are read through their
+    checkpoints, logs and eval.json; test_train's run checks the figures."""
+    from auvjax import train
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(train, "write_figures", lambda *args, **kwargs: None)
+        yield
+
+
 def pytest_configure(config):
     """Share one persistent XLA compilation cache between the test process and the CLIs it starts."""
     import os

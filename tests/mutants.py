@@ -1064,6 +1064,16 @@ MUT = [
      'LAG_HATS = (0.05, 0.1)',
      "the lead screen without the full inversion of the lag",
      'tests/test_residual.py::test_lead_bound_grid_sits_on_dobs_bandwidth_and_reaches_the_full_inversion'),
+    ('auvjax/programs.py',
+     '        if path in _kept:\n',
+     '        if False:\n',
+     "executables kept in memory but never served (every run in a process loads them from disk again)",
+     'tests/test_programs.py::test_a_process_keeps_its_last_programs_in_memory'),
+    ('auvjax/programs.py',
+     '        while len(_kept) > KEPT:\n',
+     '        while False:\n',
+     "the in-memory executables never dropped (a process grows by every program it ever ran)",
+     'tests/test_programs.py::test_a_process_keeps_its_last_programs_in_memory'),
 ]
 # named tests allowed outside the quick tier: each trains a tiny run end to end (about 4-5 s)
 SLOW_CATCHERS = {'tests/test_tensorboard.py::test_train_writes_metrics_jsonl_scalars_to_tensorboard',

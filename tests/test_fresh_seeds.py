@@ -15,6 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 import fresh_seeds  # noqa: E402
 
+pytestmark = pytest.mark.usefixtures("no_figures")
+
 AXES = ("x", "y", "psi")
 
 

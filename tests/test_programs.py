@@ -14,7 +14,8 @@ def cache(tmp_path, monkeypatch):
     """A private executable cache folder (JAX's own cache is left as it is)."""
     folder = tmp_path / "executables"
     monkeypatch.setattr(programs, "cache_folder", lambda: folder)
-    return folder
+    yield folder
+    programs.forget()
 
 
 def _counting(trainer: Trainer, counts: dict) -> Trainer:
@@ -30,10 +31,10 @@ def _counting(trainer: Trainer, counts: dict) -> Trainer:
 
 
 def test_trainer_hit_traces_nothing_and_matches(cache, tiny_cfg):
-    """The second compile_trainer of one config loads both programs and traces neither, and the loaded chunk gives
-    the compiled one's state and metrics bit for bit (catches a hit path that traces init for the state shape, a
-    chunk keyed on shapes that differ between the two paths so it always misses, and entries swapped between
-    init and chunk)."""
+    """The second compile_trainer of one config (in a new process: nothing kept in memory) loads both programs from
+    disk and traces neither, and the loaded chunk gives the compiled one's state and metrics bit for bit (catches a
+    hit path that traces init for the state shape, a chunk keyed on shapes that differ between the two paths so it
+    always misses, and entries swapped between init and chunk)."""
     key = jax.random.key(3)
     counts = {"init": 0, "chunk": 0}
     init, chunk, compiled = compile_trainer(_counting(make_trainer(tiny_cfg), counts), key, tiny_cfg)
@@ -41,6 +42,7 @@ def test_trainer_hit_traces_nothing_and_matches(cache, tiny_cfg):
     assert len(list(cache.glob("trainer-*.pkl"))) == 2
     first = chunk(init(key, tiny_cfg), tiny_cfg)
 
+    programs.forget()
     counts = {"init": 0, "chunk": 0}
     init2, chunk2, compiled2 = compile_trainer(_counting(make_trainer(tiny_cfg), counts), key, tiny_cfg)
     assert compiled2 == [] and counts == {"init": 0, "chunk": 0}
@@ -87,6 +89,7 @@ def test_bad_entry_is_compiled_again(cache, capsys):
     path = programs.entry_path("double", program)
     assert compiled == ["double"] and path.exists()
     path.write_bytes(path.read_bytes()[:100])
+    programs.forget()  # a new process
     got, compiled = programs.compile_programs({"double": program})
     assert compiled == ["double"] and "did not load" in capsys.readouterr().err
     loaded = programs.load("double", program)
@@ -133,11 +136,30 @@ def test_a_program_jax_served_is_compiled_again_and_never_stored(cache, monkeypa
     np.testing.assert_array_equal(np.asarray(got["double"](jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
 
     programs.entry_path("double", program).unlink()
+    programs.forget()
     monkeypatch.setattr(programs, "_compile", lambda lowered: (lowered.compile(), True))
     got, compiled = programs.compile_programs({"double": program})
     assert compiled == ["double"] and not programs.entry_path("double", program).exists()
     assert "not stored" in capsys.readouterr().err
     np.testing.assert_array_equal(np.asarray(got["double"](jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
+
+
+def test_a_process_keeps_its_last_programs_in_memory(cache, monkeypatch):
+    """Within a process a compiled or loaded program is served from memory (its entry deleted, the same program comes
+    back), another shape is still its own program, and only the last KEPT stay (catches a memory layer keyed on the
+    name alone, which would serve a (3,) program for a (5,) argument, one that never hits, and one that grows
+    without bound)."""
+    monkeypatch.setattr(programs, "KEPT", 2)
+    three, five, seven = (programs.Program(_double, (jnp.arange(float(n)),)) for n in (3, 5, 7))
+    got, _ = programs.compile_programs({"double": three})
+    programs.entry_path("double", three).unlink()
+    assert programs.load("double", three) is got["double"]
+    assert programs.load("double", five) is None
+    for p in (five, seven):
+        programs.compile_programs({"double": p})
+        programs.entry_path("double", p).unlink()
+    assert programs.load("double", three) is None  # the least recently used, dropped
+    np.testing.assert_array_equal(np.asarray(programs.load("double", seven)(jnp.arange(7.0))), 2.0 * np.arange(7))
 
 
 def _triple(x):

@@ -13,6 +13,8 @@ import pytest
 from auvjax import checkpoint, files, train
 from auvjax.train import run
 
+pytestmark = pytest.mark.usefixtures("no_figures")
+
 
 class Interrupted(Exception):
     """Stands in for a kill between chunks."""
