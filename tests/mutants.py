@@ -38,7 +38,8 @@ def main(only: list[str]) -> int:
         shutil.copytree(SRC, dst, ignore=shutil.ignore_patterns(".venv*", "runs", ".git", "*.egg-info", "__pycache__"))
         text = (dst / path).read_text()
         if old not in text:
-            raise SystemExit(f"mutation {i} ({name}): {old!r} is no longer in {path}; update MUT")
+            raise SystemExit(f"mutation {i} ({name}): {old!r} is no longer in {path}; "
+                             "update its entry in tests/mutations/")
         (dst / path).write_text(text.replace(old, new))
         env = {**os.environ, "PYTHONPATH": str(dst)}
         tier = [] if test in SLOW_CATCHERS else ["-m", "not slow"]
@@ -47,7 +48,7 @@ def main(only: list[str]) -> int:
         shutil.rmtree(dst.parent, ignore_errors=True)
         if r.returncode == 5:  # pytest collected nothing: the test is gone or marked slow
             raise SystemExit(f"mutation {i} ({name}): {test} is not a test of the quick tier (-m 'not slow'); "
-                             "update MUT")
+                             "update its entry in tests/mutations/")
         caught = r.returncode != 0
         results.append((name, caught))
         print(f"{'CAUGHT' if caught else 'MISSED'}  {name}  ({test})", flush=True)
