@@ -4,11 +4,12 @@
 
 The table lives in tests/mutations/, one module per area of the code (sim, learning, runs, studies); an INDEX is a
 position in their concatenation, in that order, and a PART (say `auvjax/programs.py` or `test_resume`) picks every
-mutation whose file or test contains it; with neither, all run. Copies the repository (without .venv, runs, .git) to a temporary folder, applies one mutation at a time, runs
-the test that exists to catch it (with the copy first on PYTHONPATH) and prints CAUGHT or MISSED. Each named test
-is of the quick tier (-m "not slow"), so the quick tests catch every mutation here, except those in SLOW_CATCHERS
-(end-to-end CLI runs the quick tier cannot afford; run in the whole suite). Not collected by pytest (it runs one test
-per mutation); run it after changing a test or the code a mutation names.
+mutation whose file or test contains it; with neither, all run. Copies the repository (without .venv, runs, .git) to
+a temporary folder, applies one mutation at a time, runs the test that exists to catch it (with the copy first on
+PYTHONPATH) and prints CAUGHT or MISSED. Each named test is of the quick tier (-m "not slow"), so the quick tests
+catch every mutation here, except those in SLOW_CATCHERS (end-to-end CLI runs the quick tier cannot afford; run in
+the whole suite). Not collected by pytest (it runs one test per mutation); run it after changing a test or the code
+a mutation names.
 """
 import os
 import shutil
