@@ -1,12 +1,15 @@
 """Shared fixtures: a tiny training configuration that compiles and runs in seconds."""
-import pytest
+import os
+import sys
 
-from auvjax.train import preset_config
+import pytest
 
 
 @pytest.fixture(scope="session")
 def tiny_cfg():
     """The `tiny` preset."""
+    from auvjax.train import preset_config  # here, not at the top: the controller starts its workers without JAX
+
     return preset_config("tiny")
 
 
@@ -23,10 +26,7 @@ def no_figures():
 
 def pytest_configure(config):
     """Share one persistent XLA compilation cache between the test process and the CLIs it starts."""
-    import os
     import tempfile
-
-    import jax
 
     # Test shapes are tiny, so compile time dominates: trade XLA's backend optimisation for 3-5x faster compiles
     # (in this process and in every CLI or kernel it starts), and XLA:CPU's MLIR fusion emitters for its older
@@ -39,14 +39,20 @@ def pytest_configure(config):
     # no Python tracebacks in the programs' source locations: tracing and lowering the suite's hundreds of
     # programs is most of its time, and the locations only serve error messages and dumps (same results)
     os.environ.setdefault("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "0")
-    jax.config.update("jax_traceback_in_locations_limit", int(os.environ["JAX_TRACEBACK_IN_LOCATIONS_LIMIT"]))
     cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "auvjax-xla-cache"))
     os.environ.setdefault("AUVJAX_COMPILE_CACHE", cache)  # the CLIs' cache (cli.use_compile_cache): never ~/.cache
     # every program cached, however quick its compile: the tests compile hundreds of small ones (the quick tier with
     # the cache warm, side by side on a 2-core EPYC: 111 s with a 0.5 s floor, 97 s with none)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    # JAX reads its flags from these variables when it is first imported: in a worker, after this hook (the
+    # controller never imports it, and starts its workers 2 s sooner); a process that imported it already is told
+    if "jax" in sys.modules:
+        import jax
+
+        jax.config.update("jax_traceback_in_locations_limit", int(os.environ["JAX_TRACEBACK_IN_LOCATIONS_LIMIT"]))
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                          float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 # The modules that take longest (module-scoped fixtures that run experiment scripts, notebooks, multi-process
@@ -80,3 +86,14 @@ def pytest_collection_modifyitems(config, items):
         item.add_marker(pytest.mark.xdist_group(_group(item)))
         first[_group(item)] = min(first.get(_group(item), len(SLOW_FIRST)), rank.get(item.path.name, len(SLOW_FIRST)))
     items.sort(key=lambda item: (first[_group(item)], _group(item)))
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """An xdist worker ends here, its results already with the controller: leave without the interpreter's teardown,
+    where JAX frees the thousands of programs it compiled and pytest collects garbage over them (about 7 s of the
+    quick tier's wall on a 2-core EPYC, while the controller waits)."""
+    if hasattr(config, "workerinput"):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(config.workeroutput.get("exitstatus", 0))

@@ -14,6 +14,11 @@ from auvjax.nstep import window_init, window_push
 from auvjax.train import run
 from auvjax.trainer import make_trainer
 
+# one program each, not hundreds of eager ones
+update = jax.jit(td3.td3_update)
+push = jax.jit(window_push)
+init = jax.jit(td3.td3_init, static_argnums=(2, 3))
+
 
 def _reference(rewards, ended, valid, terminated, n, gamma):
     """{(t, env): (ret, last step, discount, terminal)} of every n-step transition, computed step by step."""
@@ -52,7 +57,7 @@ def test_the_window_emits_exactly_the_reference_transitions(n):
     for t in range(steps):
         obs = np.full((envs, 1), float(t))  # the start step
         action = np.arange(envs, dtype=float)[:, None]  # the environment
-        win, rows, leave = window_push(
+        win, rows, leave = push(
             win, jnp.asarray(obs, win.obs.dtype), jnp.asarray(action, win.obs.dtype), jnp.asarray(rewards[t]),
             jnp.full((envs, 1), float(t), win.obs.dtype), jnp.asarray(terminated[t]), jnp.asarray(ended[t]),
             jnp.asarray(valid[t]), gamma)
@@ -72,7 +77,7 @@ def _warmup_buffer(cfg, n_step):
     """The buffer after one chunk entirely inside the warm-up (no updates: the same actions whatever n_step)."""
     cfg = cfg.replace(n_step=n_step, warmup_steps=cfg.total_steps)
     trainer = make_trainer(cfg)
-    state, _ = jax.jit(trainer.chunk)(trainer.init(jax.random.key(5), cfg), cfg)
+    state, _ = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.key(5), cfg), cfg)
     return jax.device_get(state.buffer), cfg
 
 
@@ -111,13 +116,13 @@ def test_the_critic_target_uses_the_batch_discount(tiny_cfg):
     """A batch discount equal to gamma gives TD3's one-step update bit for bit; a discount of 0 makes the target the
     reward. Catches td3_update ignoring `batch.discount` (always gamma) or using it for terminal rows too."""
     cfg = tiny_cfg.td3
-    state = td3.td3_init(jax.random.key(0), cfg, 5, 3)
+    state = init(jax.random.key(0), cfg, 5, 3)
     k = jax.random.split(jax.random.key(1), 5)
     b = Transition(jax.random.normal(k[0], (8, 5)), jnp.tanh(jax.random.normal(k[1], (8, 3))),
                    jax.random.normal(k[2], (8,)), jax.random.normal(k[3], (8, 5)), jnp.zeros(8))
-    _, base = td3.td3_update(state, b, k[4], cfg)
-    _, same = td3.td3_update(state, b.replace(discount=jnp.full(8, cfg.gamma)), k[4], cfg)
-    _, none = td3.td3_update(state, b.replace(discount=jnp.zeros(8)), k[4], cfg)
+    _, base = update(state, b, k[4], cfg)
+    _, same = update(state, b.replace(discount=jnp.full(8, cfg.gamma)), k[4], cfg)
+    _, none = update(state, b.replace(discount=jnp.zeros(8)), k[4], cfg)
     assert float(same["target_mean"]) == float(base["target_mean"])
     np.testing.assert_allclose(none["target_mean"], jnp.mean(b.reward), rtol=1e-6)
     assert float(none["target_mean"]) != float(base["target_mean"])
@@ -127,14 +132,14 @@ def test_caps_temporal_term_reads_the_one_step_next_observation(tiny_cfg):
     """With `step_next_obs` equal to `obs` the temporal CAPS term is 0 whatever the (n-step) `next_obs`: the actor
     loss is that without the term. Catches CAPS handed the n-step next observation (pi(s_t) against pi(s_t+n))."""
     cfg = tiny_cfg.td3.replace(caps_temporal=1.0, caps_spatial=0.0, policy_delay=1, actor_init="default")
-    state = td3.td3_init(jax.random.key(0), cfg, 5, 3)  # flax's default output layer: not a no-op actor
+    state = init(jax.random.key(0), cfg, 5, 3)  # flax's default output layer: not a no-op actor
     k = jax.random.split(jax.random.key(2), 5)
     obs = jax.random.normal(k[0], (8, 5))
     b = Transition(obs, jnp.tanh(jax.random.normal(k[1], (8, 3))), jax.random.normal(k[2], (8,)),
                    jax.random.normal(k[3], (8, 5)), jnp.zeros(8), jnp.full(8, cfg.gamma), obs)
-    _, with_term = td3.td3_update(state, b, k[4], cfg)
-    _, without = td3.td3_update(state, b, k[4], cfg.replace(caps_temporal=0.0))
-    _, n_step_next = td3.td3_update(state, b.replace(step_next_obs=None), k[4], cfg)
+    _, with_term = update(state, b, k[4], cfg)
+    _, without = update(state, b, k[4], cfg.replace(caps_temporal=0.0))
+    _, n_step_next = update(state, b.replace(step_next_obs=None), k[4], cfg)
     np.testing.assert_allclose(with_term["actor_loss"], without["actor_loss"], rtol=1e-6)
     assert float(n_step_next["actor_loss"]) > float(without["actor_loss"]) + 1e-4
 
