@@ -32,6 +32,7 @@ def _filter(eta_m, nu_m, sensors_cfg, nav_cfg, accel=None, wrap=False):
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def _truth(key, steps, n, q, eta0, w0):
     """A truth that moves exactly as the filter's model: white earth-frame acceleration of std q per axis
     (the discrete model p+ = p + T w + T^2/2 a, w+ = w + T a), (K, 3, n) each for eta and w."""
@@ -48,6 +49,7 @@ def _truth(key, steps, n, q, eta0, w0):
     return jnp.concatenate([start[0][None], p]), jnp.concatenate([start[1][None], w])
 
 
+@jax.jit
 def _measure(key, eta, w, sensors_cfg):
     """eta_m = eta + white noise, nu_m = J(psi)^T w + white noise (body-frame DVL / gyro noise)."""
     k_eta, k_nu = jax.random.split(key)
