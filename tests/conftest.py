@@ -91,8 +91,8 @@ def pytest_collection_modifyitems(config, items):
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
     """An xdist worker ends here, its results already with the controller: leave without the interpreter's teardown,
-    where JAX frees the thousands of programs it compiled and pytest collects garbage over them (about 7 s of the
-    quick tier's wall on a 2-core EPYC, while the controller waits)."""
+    where JAX frees the thousands of programs it compiled and pytest collects garbage over them, while the
+    controller waits (on a 2-core EPYC the quick tier ended 4.2-4.8 s after its last test, now 1.2-1.3 s)."""
     if hasattr(config, "workerinput"):
         sys.stdout.flush()
         sys.stderr.flush()
