@@ -55,14 +55,11 @@ def pytest_configure(config):
                           float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
-# The modules that take longest (module-scoped fixtures that run experiment scripts, notebooks, multi-process
-# sweeps), longest first. `--dist loadgroup` hands whole groups to the two workers in collection order, so these go
-# first and the short ones fill in behind them (longest-first packing) instead of one long module starting last.
-SLOW_FIRST = ("test_experiments.py", "test_notebooks.py", "test_path_suite.py", "test_sweep_distributed.py",
-              "test_sweep_cli.py", "test_resume.py", "test_train.py", "test_bench.py")
 # The modules that train and evaluate the `tiny` preset in this process run in one worker, one after another: they
 # share its traced and compiled programs (the trainer, the evaluation rollouts), which a second worker would trace
-# again. Every other module is a group of its own.
+# again. Every other module is a group of its own. pytest-xdist (3.9 here) hands the groups out largest first, by
+# their number of tests, whatever their collection order (a longest-first order by module time, put back with
+# --no-loadscope-reorder, showed no gain: docs/decisions.md).
 TINY_RUNS = ("test_resume.py", "test_train.py", "test_nstep.py", "test_export.py", "test_fresh_seeds.py",
              "test_cli_errors.py", "test_tensorboard.py", "test_programs.py", "test_gym.py")
 
@@ -73,19 +70,14 @@ def _group(item) -> str:
 
 def pytest_collection_modifyitems(config, items):
     """Leave the `benchmark` tests out unless the -m expression names them (so `-m "not slow"` does not bring them
-    in), put each test in its worker group, and run the slowest groups first (a stable sort: the order within a
-    module is kept)."""
+    in), and put each test in its worker group."""
     if "benchmark" not in (config.option.markexpr or ""):
         benchmarks = [item for item in items if item.get_closest_marker("benchmark")]
         if benchmarks:
             config.hook.pytest_deselected(items=benchmarks)
             items[:] = [item for item in items if not item.get_closest_marker("benchmark")]
-    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
-    first = {}  # a group's rank: that of its slowest module
     for item in items:
         item.add_marker(pytest.mark.xdist_group(_group(item)))
-        first[_group(item)] = min(first.get(_group(item), len(SLOW_FIRST)), rank.get(item.path.name, len(SLOW_FIRST)))
-    items.sort(key=lambda item: (first[_group(item)], _group(item)))
 
 
 @pytest.hookimpl(trylast=True)
