@@ -17,16 +17,7 @@ tau_{-1} = 0 and tau_dot_{-1} = 0 (the thrusters start at rest: the first comman
 T_hat = T, the exact rate and matching initial thrust); sampled, its backward difference lags by half a sample.
 The sampled exact inverse (u_k making the sample mean of tau_hat equal tau_k) was tried and not kept: its
 recursion has the pole a - (1 - a) phi / (1 - phi) = -0.85 at T = 0.2 s, T_s = 0.1 s, a ringing mode that with the
-disturbance observer turns into chattering (docs/decisions.md).
-
-lead-model takes the rate in closed form where the law has one: tau_k = tau_s,k + tau_r,k, tau_s the law's smooth
-part (backstepping, and the sliding term for smc) with its exact time derivative along the motion the law's model
-predicts (`closed_loop.law_rate`), tau_r what has no closed form (the disturbance observer's -d_hat; 0 for the other
-laws), differenced and low-passed as above:
-
-    u_k = tau_k + T_hat (tau_s_dot_k + tau_r_dot_k),    tau_r_dot_k = b tau_r_dot_{k-1} + (1 - b) (tau_r,k - tau_r,k-1) / T_s,
-
-so the measurement noise in tau_s is not differenced at 1 / T_s. Arrays are (3,) or (3, *batch); T_hat and T_f may
+disturbance observer turns into chattering (docs/decisions.md). Arrays are (3,) or (3, *batch); T_hat and T_f may
 be traced.
 """
 from __future__ import annotations
@@ -37,13 +28,13 @@ from flax import struct
 
 from auvjax.dynamics import column
 
-ACTUATORS = ("none", "lead", "lead-model")
+ACTUATORS = ("none", "lead")
 
 
 @struct.dataclass
 class ActuatorState:
-    """The law's actuator model: estimated delivered thrust tau_hat, the previous value of the differenced part of
-    the law's output (all of it for lead, tau_r for lead-model) and its filtered rate."""
+    """The law's actuator model: estimated delivered thrust tau_hat, the law's previous output and its filtered
+    rate."""
 
     tau_hat: jax.Array
     tau_law: jax.Array
@@ -65,16 +56,13 @@ def lag_factors(lag_hat, dt, like):
     return a, phi
 
 
-def lead(state: ActuatorState, tau, lag_hat, lead_filter, dt, smooth=None) -> tuple[jax.Array, ActuatorState]:
-    """The lead command for the law's output `tau`, its rate the filtered backward difference of tau, or given
-    `smooth` = (tau_s, tau_s_dot), a part of tau with its rate in closed form, tau_s_dot plus the filtered difference
-    of the rest; and the model state carrying the differenced part (tau_hat is advanced by `advance`)."""
-    rest = tau if smooth is None else tau - smooth[0]
+def lead(state: ActuatorState, tau, lag_hat, lead_filter, dt) -> tuple[jax.Array, ActuatorState]:
+    """The lead command for the law's output `tau` and the model state carrying tau as the previous output (tau_hat
+    is advanced by `advance` once the command is known)."""
     filt = column(lead_filter, tau) * jnp.ones_like(tau)
     b = jnp.where(filt > 0, jnp.exp(-dt / jnp.where(filt > 0, filt, 1.0)), 0.0)
-    rest_dot = b * state.tau_dot + (1 - b) * (rest - state.tau_law) / dt
-    tau_dot = rest_dot if smooth is None else smooth[1] + rest_dot
-    return tau + column(lag_hat, tau) * tau_dot, state.replace(tau_law=rest, tau_dot=rest_dot)
+    tau_dot = b * state.tau_dot + (1 - b) * (tau - state.tau_law) / dt
+    return tau + column(lag_hat, tau) * tau_dot, state.replace(tau_law=tau, tau_dot=tau_dot)
 
 
 def advance(state: ActuatorState, u, lag_hat, dt) -> tuple[ActuatorState, jax.Array]:

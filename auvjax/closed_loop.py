@@ -14,7 +14,7 @@ from auvjax import disturbances as dist
 from auvjax.config import field
 from auvjax.controller import ControllerConfig, Tracking, backstepping, sliding_term, tracking_error, virtual_control
 from auvjax.disturbances import DisturbanceConfig, DisturbanceParams, DisturbanceState
-from auvjax.dynamics import AUVParams, column, columns, cos_sin, nu_dot, rotate, rotate_T
+from auvjax.dynamics import AUVParams, column, columns, cos_sin, rotate_T
 from auvjax.plant import PlantConfig, PlantState, nominal_params, plant_step, saturate, true_params
 from auvjax.references import Path, ReferenceConfig, draw_path, drawn, reference
 from auvjax.sensors import SensorConfig
@@ -173,38 +173,6 @@ def initial_state(cfg: SimConfig, scen: Scenario, dstate: DisturbanceState, offs
     return LoopState(PlantState(eta, nu, zeros), zeros, dstate, zeros, jnp.asarray(False), z_obs, white, act, nav)
 
 
-def law(cfg: SimConfig, scen: Scenario, dstate: DisturbanceState, time, eta, nu, z):
-    """The chosen law's tau at mission time `time` from the measured eta and nu and the error integral z (for dob
-    without its -d_hat), with the reference (eta_d, eta_d_dot, eta_d_ddot) and the tracking quantities."""
-    ref = tuple(column(r, eta) for r in reference(time, cfg.reference, scen.path))
-    trk = virtual_control(eta, nu, z, ref, cfg.controller)
-    kind = cfg.controller.controller
-    if kind in ("nominal", "dob", "smc"):
-        tau = backstepping(columns(nominal_params(cfg.plant, eta.dtype), nu), nu, trk, cfg.controller)
-        if kind == "smc":
-            tau = tau + sliding_term(nu, trk, cfg.controller)
-    elif kind == "oracle":
-        comps = cfg.disturbance.components
-        c, s = cos_sin(eta[2])
-        nu_cur = dist.current_body(c, s, comps, dstate)
-        nu_r = nu if nu_cur is None else nu - nu_cur
-        d_mid = dist.force(time + 0.5 * cfg.dt, comps, scen.disturbance, dstate)
-        tau = backstepping(scen.plant, nu, trk, cfg.controller, nu_r=nu_r) - d_mid
-    else:
-        tau = jnp.zeros_like(nu)
-    return tau, ref, trk
-
-
-def law_rate(cfg: SimConfig, scen: Scenario, state: LoopState, time, eta, nu, e, d_hat):
-    """d tau / dt of `law`, exact (a jvp), along the motion the law's model predicts: eta_dot = J(psi) nu,
-    M_hat nu_dot = tau_hat - C_hat(nu) nu - D_hat(nu) nu + d_hat (the lag model's delivered thrust; d_hat 0 without
-    an observer), z_dot = e, the disturbance's state held."""
-    model = columns(nominal_params(cfg.plant, nu.dtype), nu)
-    d = jnp.zeros_like(nu) if d_hat is None else d_hat
-    tangents = (jnp.ones_like(time), rotate(*cos_sin(eta[2]), nu), nu_dot(model, nu, state.actuator.tau_hat, d), e)
-    return jax.jvp(lambda *p: law(cfg, scen, state.dist, *p)[0], (time, eta, nu, state.z), tangents)[1]
-
-
 def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
     """Reference, tracking error, virtual control and the chosen law's tau at time t (mission time t0 + t), from the
     measured eta and nu (the true ones without sensor noise; the navigation filter's estimate with --navigation
@@ -218,18 +186,32 @@ def measure(cfg: SimConfig, scen: Scenario, state: LoopState, t) -> Measurement:
         stepped = navigation.step(state.nav, eta, nu, cfg.dt, cfg.sensors, cfg.nav)
         nav = jax.tree.map(lambda first, later: jnp.where(t > 0, later, first), state.nav, stepped)
         eta, nu = navigation.estimate(nav)
-    tau_law, ref, trk = law(cfg, scen, state.dist, time, eta, nu, state.z)
+    ref = tuple(column(r, eta) for r in reference(time, cfg.reference, scen.path))
+    trk = virtual_control(eta, nu, state.z, ref, cfg.controller)
+    kind = cfg.controller.controller
     d_hat = None
     if runs_observer(cfg):
         model, gain = observer_model(cfg, nu)
         d_hat = observer.estimate(model, state.observer, nu, gain, cfg.dt)
-    tau = tau_law - d_hat if cfg.controller.controller == "dob" else tau_law
-    act, ctl = state.actuator, cfg.controller
-    if ctl.actuator == "lead":
+    if kind in ("nominal", "dob", "smc"):
+        tau = backstepping(columns(nominal_params(cfg.plant, eta.dtype), nu), nu, trk, cfg.controller)
+        if kind == "dob":
+            tau = tau - d_hat
+        elif kind == "smc":
+            tau = tau + sliding_term(nu, trk, cfg.controller)
+    elif kind == "oracle":
+        comps = cfg.disturbance.components
+        c, s = cos_sin(eta[2])
+        nu_cur = dist.current_body(c, s, comps, state.dist)
+        nu_r = nu if nu_cur is None else nu - nu_cur
+        d_mid = dist.force(time + 0.5 * cfg.dt, comps, scen.disturbance, state.dist)
+        tau = backstepping(scen.plant, nu, trk, cfg.controller, nu_r=nu_r) - d_mid
+    else:
+        tau = jnp.zeros_like(nu)
+    act = state.actuator
+    if cfg.controller.actuator != "none":
+        ctl = cfg.controller
         tau, act = actuator.lead(act, tau, ctl.lag_hat, ctl.lead_filter, cfg.dt)
-    elif ctl.actuator == "lead-model":
-        rate = law_rate(cfg, scen, state, time, eta, nu, trk.e, d_hat)
-        tau, act = actuator.lead(act, tau, ctl.lag_hat, ctl.lead_filter, cfg.dt, smooth=(tau_law, rate))
     estimated = cfg.sensors.sensor_noise or cfg.nav.navigation != "none"
     e_true = tracking_error(state.plant.eta, ref[0]) if estimated else trk.e
     eta_d, eta_d_dot, eta_d_ddot = (jnp.broadcast_to(r, eta.shape) for r in ref)

@@ -7,7 +7,7 @@ s = nu - nu_c (the sliding variable: J(psi) s = e_dot + k1 e + k2 int e):
 - dob: the same minus d_hat, the lumped disturbance (model error + d) estimated by `auvjax.observer`;
 - smc: the same minus K sat(s / phi), a switching term of gain K with a boundary layer of width phi
   (sat(x) = clip(x, -1, 1): linear inside the layer, so the law does not chatter).
-Any of them may invert the thrusters' first-order lag (`--actuator lead` or `lead-model`, `auvjax/actuator.py`).
+Any of them may invert the thrusters' first-order lag (`--actuator lead`, `auvjax/actuator.py`).
 """
 from __future__ import annotations
 
@@ -43,12 +43,11 @@ class ControllerConfig:
     actuator: str = field("none", "the law's thrust-lag inversion (auvjax/actuator.py), on any law: none (the law's "
                           "tau is commanded as is); lead (tau + lag_hat d tau / dt, the rate a filtered backward "
                           "difference; the disturbance observer then sees the lag model's delivered thrust, not the "
-                          "command); lead-model (the same with the law's rate exact along its model's motion, only "
-                          "the observer's d_hat differenced)", static=True, choices=ACTUATORS)
+                          "command)", static=True, choices=ACTUATORS)
     lag_hat: tuple = field((0.2, 0.2, 0.2), "the law's model of the thrust lag's time constant per axis [s] (the "
                            "realistic scenario's is 0.2 s)", low=0.0, high=100.0)
     lead_filter: tuple = field((0.0, 0.0, 0.0), "lead: time constant of the low-pass on the law's rate d tau / dt "
-                               "per axis (lead-model: on d_hat's) [s] (0: the raw backward difference)", low=0.0, high=100.0)
+                               "per axis [s] (0: the raw backward difference)", low=0.0, high=100.0)
 
 
 @struct.dataclass
