@@ -1,14 +1,14 @@
 """What a classical lag-aware law reaches inside the residual goal's rate bound: the lead inversion on DOB, chosen
 among the cells whose control rate stays within 1.2x DOB's, against DOB, in the realistic scenario.
 
-    python experiments/lead_bound.py [--seeds 962-964] [--rollouts 256] [--out experiments/results/lead_bound]
-                                     [--tiny] [--compile-cache DIR|off]
+    python experiments/lead_bound.py [--seeds 962-964] [--rollouts 256] [--bandwidths dob|B,...]
+                                     [--out experiments/results/lead_bound] [--tiny] [--compile-cache DIR|off]
 
 1. DOB tuned as `residual.py` tunes it (`baselines.FAMILIES`' dob grid on the first seed's VALIDATION stream, the
    lowest `baselines.score`).
 2. The lead inversion on that DOB (`--actuator lead`) over a grid of its gains k1 = kv, its rate filter and its
-   model of the lag lag_hat (a lag_hat below the plant's 0.2 s inverts less of the lag, at a lower rate), on the
-   same VALIDATION stream, paired with DOB. Chosen: among the cells whose control rate is at most 1.2x DOB's on
+   model of the lag lag_hat (a lag_hat below the plant's 0.2 s inverts less of the lag, at a lower rate), on DOB's
+   bandwidth or on each of `--bandwidths`, on the same VALIDATION stream, paired with DOB. Chosen: among the cells whose control rate is at most 1.2x DOB's on
    every axis and that lose no more rollouts than DOB, the lowest `baselines.score`; none if no cell is within.
 3. DOB and the chosen lead cell on the TEST streams of every seed (the same scenarios for both), pooled: the paired
    median ratio of per-scenario MSE to DOB, the control rates, the outcomes.
@@ -47,18 +47,34 @@ def parse(argv) -> argparse.Namespace:
                         "[default: 962-964]")
     p.add_argument("--rollouts", type=cli.bounded(int, 2, 65536), default=256,
                    help="rollouts per stream and cell [default: 256]")
+    p.add_argument("--bandwidths", default="dob", metavar="dob|B,...",
+                   help="the lead grid's observer bandwidths: dob (the tuned DOB's) or a comma list in (0, 1000] "
+                        "rad/s [default: dob]")
     p.add_argument("--tiny", action="store_true", help="the tiny preset's short horizon (for the tests)")
     p.add_argument("--out", default="experiments/results/lead_bound", help="output folder")
     cli.add_compile_cache_flag(p)
     args = p.parse_args(argv)
     args.seeds = parse_seeds(p, args.seeds)
+    args.bandwidths = None if args.bandwidths == "dob" else parse_bandwidths(p, args.bandwidths)
     return args
 
 
-def lead_cells(dob_cell: dict) -> list[dict]:
-    """The lead grid on DOB's chosen bandwidth: gains x rate filters x lag models."""
-    return [{"dob_bandwidth": dob_cell["dob_bandwidth"], "k1": k, "kv": k, "lead_filter": f, "lag_hat": h}
-            for k, f, h in itertools.product(GAINS[:3], FILTERS, LAG_HATS)]
+def parse_bandwidths(p, text: str) -> tuple[float, ...]:
+    """A comma list of distinct bandwidths in (0, 1000] rad/s, else a one-line error naming --bandwidths."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or len(set(values)) < len(values) or not all(0 < v <= 1e3 for v in values):
+        p.error(f"argument --bandwidths: expected dob or a comma list of distinct values in (0, 1000], got {text!r}")
+    return values
+
+
+def lead_cells(dob_cell: dict, bandwidths=None) -> list[dict]:
+    """The lead grid on DOB's chosen bandwidth (or on each of `bandwidths`): gains x rate filters x lag models."""
+    return [{"dob_bandwidth": b, "k1": k, "kv": k, "lead_filter": f, "lag_hat": h}
+            for b, k, f, h in itertools.product(bandwidths or (dob_cell["dob_bandwidth"],), GAINS[:3], FILTERS,
+                                                LAG_HATS)]
 
 
 def choose_cell(screened: list[dict], base: dict) -> int | None:
@@ -79,12 +95,12 @@ def study(args) -> dict:
     dob_cell, dob_val = dob_grid[pick], tuned[pick]
     dob = design_sim(sim, "dob", dob_cell)
     lead_sim = designs(sim)["dob+lead"][0]
-    cells = lead_cells(dob_cell)
+    cells = lead_cells(dob_cell, args.bandwidths)
     screened = [summarize(*r) for r in run_cells(lead_sim, "dob", cells, [val] * len(cells), args.rollouts, mesh)]
     grid = [{"cell": c, "mse_median": s["mse_median"], "control_rate": s["control_rate"],
              "within": within_bounds({"row": s, "base": dob_val})} for c, s in zip(cells, screened)]
-    out = {"dob_cell": dob_cell, "validation": {"dob": {"mse_median": dob_val["mse_median"],
-                                                        "control_rate": dob_val["control_rate"]}, "grid": grid},
+    dob_summary = {"mse_median": dob_val["mse_median"], "control_rate": dob_val["control_rate"]}
+    out = {"dob_cell": dob_cell, "bandwidths": args.bandwidths, "validation": {"dob": dob_summary, "grid": grid},
            "chosen": None, "test": None}
     best = choose_cell(screened, dob_val)
     if best is None:
@@ -106,7 +122,8 @@ def markdown(res: dict) -> str:
     """The report."""
     lines = [f"# The lead inversion inside the rate bound ({RATE_BOUND}x DOB's), realistic scenario", "",
              f"`{res['command']}`; seeds {res['seeds']}, {res['rollouts']} rollouts per stream; DOB's cell "
-             f"{res['dob_cell']}.", "",
+             f"{res['dob_cell']}" + ("." if res["bandwidths"] is None else
+                                     f"; the lead grid on the bandwidths {list(res['bandwidths'])} rad/s."), "",
              f"Validation (seed {res['seeds'][0]}): {sum(g['within'] for g in res['validation']['grid'])} of "
              f"{len(res['validation']['grid'])} lead cells within the bound; chosen: {res['chosen']}.", ""]
     dob = res["validation"]["dob"]

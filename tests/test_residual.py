@@ -208,3 +208,19 @@ def test_lead_bound_grid_sits_on_dobs_bandwidth_and_reaches_the_full_inversion()
     assert len(cells) == 54 and all(c["dob_bandwidth"] == 30.0 and c["k1"] == c["kv"] for c in cells)
     assert {c["lag_hat"] for c in cells} == {0.05, 0.1, 0.2}
     assert set(lb.LEAD_FILTERS) <= {c["lead_filter"] for c in cells}
+    wide = lb.lead_cells({"dob_bandwidth": 30.0, "k1": 1.0, "kv": 1.0}, (3.0, 30.0))  # --bandwidths 3,30
+    assert len(wide) == 108 and [c for c in wide if c["dob_bandwidth"] == 30.0] == cells
+    assert [{**c, "dob_bandwidth": 30.0} for c in wide if c["dob_bandwidth"] == 3.0] == cells
+
+
+def test_lead_bound_bandwidths_flag(capsys):
+    """--bandwidths: dob (the tuned DOB's, None) or distinct values in (0, 1000]; anything else one line naming the
+    flag, exit 2 (a zero bandwidth would screen a law without its observer)."""
+    lb = _lead_bound()
+    assert lb.parse([]).bandwidths is None
+    assert lb.parse(["--bandwidths", "1,3,10,30"]).bandwidths == (1.0, 3.0, 10.0, 30.0)
+    for bad in ("0,3", "3,3", "ten", "3,2000"):
+        with pytest.raises(SystemExit) as exc:
+            lb.parse(["--bandwidths", bad])
+        err = capsys.readouterr().err.strip()
+        assert exc.value.code == 2 and len(err.splitlines()) == 1 and "argument --bandwidths" in err
