@@ -97,10 +97,10 @@ def study(args) -> dict:
     lead_sim = designs(sim)["dob+lead"][0]
     cells = lead_cells(dob_cell, args.bandwidths)
     screened = [summarize(*r) for r in run_cells(lead_sim, "dob", cells, [val] * len(cells), args.rollouts, mesh)]
-    grid = [{"cell": c, "mse_median": s["mse_median"], "control_rate": s["control_rate"],
+    screen = [{"cell": c, "mse_median": s["mse_median"], "control_rate": s["control_rate"],
              "within": within_bounds({"row": s, "base": dob_val})} for c, s in zip(cells, screened)]
     dob_summary = {"mse_median": dob_val["mse_median"], "control_rate": dob_val["control_rate"]}
-    out = {"dob_cell": dob_cell, "bandwidths": args.bandwidths, "validation": {"dob": dob_summary, "grid": grid},
+    out = {"dob_cell": dob_cell, "bandwidths": args.bandwidths, "validation": {"dob": dob_summary, "cells": screen},
            "chosen": None, "test": None}
     best = choose_cell(screened, dob_val)
     if best is None:
@@ -118,28 +118,58 @@ def study(args) -> dict:
     return out
 
 
+def relative(cell: dict, dob: dict) -> tuple[dict, float]:
+    """A screened cell's median MSE over DOB's per axis, and its control rate over DOB's on its highest axis."""
+    return ({a: cell["mse_median"][a] / dob["mse_median"][a] for a in AXES},
+            max(cell["control_rate"][a] / dob["control_rate"][a] for a in AXES))
+
+
+def extremes(cells: list[dict], dob: dict) -> tuple:
+    """(cell, relative MSE, relative rate) of the lowest larger-of-x-and-y MSE among the cells within the bound, of
+    the same at any rate, and of the lowest rate among those at most 0.5x DOB's median in x and y (None where none)."""
+    rows = [(c, *relative(c, dob)) for c in cells]
+    worst_xy = lambda row: max(row[1]["x"], row[1]["y"])
+    inside = [row for row in rows if row[0]["within"]]
+    half = [row for row in rows if worst_xy(row) <= 0.5]
+    return (min(inside, key=worst_xy) if inside else None, min(rows, key=worst_xy),
+            min(half, key=lambda row: row[2]) if half else None)
+
+
+def bandwidth_table(res: dict) -> list[str]:
+    """Per bandwidth of the lead grid: the cells within the bound and `extremes`' three, on validation."""
+    dob, cells = res["validation"]["dob"], res["validation"]["cells"]
+    xy = lambda row: "none" if row is None else f"{max(row[1]['x'], row[1]['y']):.3g} ({row[2]:.2f}x rate)"
+    rows = []
+    for b in res["bandwidths"]:
+        mine = [c for c in cells if c["cell"]["dob_bandwidth"] == b]
+        inside, best, cheap = extremes(mine, dob)
+        rows.append([f"{b:g}", sum(c["within"] for c in mine), xy(inside), xy(best),
+                     "none" if cheap is None else f"{cheap[2]:.2f}x"])
+    return ["Per bandwidth on validation (x / y: the larger of the two medians over DOB's; rate: on the highest axis "
+            "over DOB's):", "", *report.table(["bandwidth [rad/s]", "cells within the bound", "best x / y within it",
+                                                "best x / y at any rate", "least rate at 0.5x or less"], rows)]
+
+
 def markdown(res: dict) -> str:
     """The report."""
+    cells = res["validation"]["cells"]
     lines = [f"# The lead inversion inside the rate bound ({RATE_BOUND}x DOB's), realistic scenario", "",
              f"`{res['command']}`; seeds {res['seeds']}, {res['rollouts']} rollouts per stream; DOB's cell "
              f"{res['dob_cell']}" + ("." if res["bandwidths"] is None else
                                      f"; the lead grid on the bandwidths {list(res['bandwidths'])} rad/s."), "",
-             f"Validation (seed {res['seeds'][0]}): {sum(g['within'] for g in res['validation']['grid'])} of "
-             f"{len(res['validation']['grid'])} lead cells within the bound; chosen: {res['chosen']}.", ""]
-    dob = res["validation"]["dob"]
-    rel = lambda g: ({a: g["mse_median"][a] / dob["mse_median"][a] for a in AXES},
-                     max(g["control_rate"][a] / dob["control_rate"][a] for a in AXES))
-    cells = [(g, *rel(g)) for g in res["validation"]["grid"]]
-    inside = [c for c in cells if c[0]["within"]]
-    half = [c for c in cells if c[1]["x"] <= 0.5 and c[1]["y"] <= 0.5]
+             f"Validation (seed {res['seeds'][0]}): {sum(c['within'] for c in cells)} of {len(cells)} lead cells "
+             f"within the bound; chosen: {res['chosen']}.", ""]
+    inside, _, half = extremes(cells, res["validation"]["dob"])
     if inside:
-        g, m, r = min(inside, key=lambda c: max(c[1]["x"], c[1]["y"]))
+        g, m, r = inside
         lines.append(f"Inside the bound on validation the lowest x / y median MSE over DOB's is {m['x']:.3g} / "
                      f"{m['y']:.3g} ({g['cell']}, {r:.2f}x DOB's rate on its highest axis).")
     if half:
-        g, m, r = min(half, key=lambda c: c[2])
+        g, m, r = half
         lines.append(f"The lowest rate among the cells at most 0.5x DOB's median in x and y on validation is "
                      f"{r:.2f}x DOB's on its highest axis ({g['cell']}: {m['x']:.3g} / {m['y']:.3g}).")
+    if res["bandwidths"] is not None:
+        lines += [""] + bandwidth_table(res)
     lines.append("")
     if res["test"] is not None:
         lines += ["| row | median MSE x / y / psi | control rate x / y / psi | outcomes |", "|---|---|---|---|"]

@@ -213,6 +213,21 @@ def test_lead_bound_grid_sits_on_dobs_bandwidth_and_reaches_the_full_inversion()
     assert [{**c, "dob_bandwidth": 30.0} for c in wide if c["dob_bandwidth"] == 3.0] == cells
 
 
+def test_lead_bound_extremes_read_the_worse_of_x_and_y():
+    """The report's best cell within the bound, best at any rate and cheapest at half DOB's error judge a cell by the
+    larger of its x and y medians over DOB's: a cell low in x but not in y is neither best nor at half (a report
+    reading x alone, or the smaller of the two, picks it)."""
+    lb = _lead_bound()
+    dob = _summary(1.0)
+    cell = lambda x, y, rate, within: {"cell": {"x": x}, "within": within, "mse_median": {"x": x, "y": y, "psi": 1.0},
+                                       "control_rate": {"x": 100.0 * rate, "y": 100.0, "psi": 100.0}}
+    cells = [cell(0.1, 0.9, 1.0, True), cell(0.6, 0.6, 1.1, True), cell(0.4, 0.45, 3.0, False),
+             cell(0.2, 0.3, 5.0, False)]
+    inside, best, cheap = lb.extremes(cells, dob)
+    assert inside[0] is cells[1] and best[0] is cells[3] and cheap[0] is cells[2] and cheap[2] == pytest.approx(3.0)
+    assert lb.extremes(cells[:2], dob)[2] is None
+
+
 def test_lead_bound_bandwidths_flag(capsys):
     """--bandwidths: dob (the tuned DOB's, None) or distinct values in (0, 1000]; anything else one line naming the
     flag, exit 2 (a zero bandwidth would screen a law without its observer)."""
