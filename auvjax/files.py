@@ -28,15 +28,25 @@ class OutputError(OSError):
 
 
 EXACT = frozenset({"config", "settings", "grid", "grids"})  # keys that hold a run's inputs: never rounded
+MEASURED = frozenset({"validation", "test"})  # under an EXACT key, a setting's measured results: rounded after all
 
 
-def finite_json(obj: Any, digits: int | None = None) -> Any:
+def finite_json(obj: Any, digits: int | None = None, held: int | None = None) -> Any:
     """`obj` with every non-finite float replaced by None and tuples by lists (numpy scalars become Python ones);
-    with `digits`, every finite float outside an `EXACT` key rounded to that many significant digits."""
+    with `digits`, every finite float rounded to that many significant digits, except under an `EXACT` key (where
+    `held` keeps the digits for a `MEASURED` key below it)."""
     if isinstance(obj, dict):
-        return {str(k): finite_json(v, None if k in EXACT else digits) for k, v in obj.items()}
+        out = {}
+        for k, v in obj.items():
+            if k in EXACT and digits is not None:
+                out[str(k)] = finite_json(v, None, digits)
+            elif k in MEASURED and held is not None:
+                out[str(k)] = finite_json(v, held)
+            else:
+                out[str(k)] = finite_json(v, digits, held)
+        return out
     if isinstance(obj, (list, tuple)):
-        return [finite_json(v, digits) for v in obj]
+        return [finite_json(v, digits, held) for v in obj]
     if hasattr(obj, "item") and getattr(obj, "ndim", 1) == 0:
         obj = obj.item()
     if isinstance(obj, float):

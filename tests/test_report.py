@@ -44,15 +44,18 @@ def test_write_figure_writes_the_png_bytes_and_no_temporary_file(tmp_path):
 
 def test_compact_write_rounds_measurements_keeps_inputs_and_parses_back(tmp_path):
     # catches decimal places taken for significant digits (1.23456789e-05 kept as 1e-05), a run's inputs rounded
-    # with its measurements (the config's pi read back as 3.14159), the whitespace kept, or NaN written as NaN
+    # with its measurements (the config's pi read back as 3.14159), a setting's measured results kept whole beside
+    # its inputs (smoothness' settings), the whitespace kept, or NaN written as NaN
     result = {"mse": [1.23456789e-05, 123456.789, 2.0, float("nan")], "n": 7,
-              "config": {"heading_slip_max": float(np.pi)}, "settings": {"gains": [0.123456789]}}
+              "config": {"heading_slip_max": float(np.pi)},
+              "settings": {"gains": [0.123456789], "validation": {"rate": 0.987654321}, "test": [{"mse": 2 / 3}]}}
     stamped = report.write(tmp_path / "r.json", result, compact=True, prov={"commit": None})
     text = (tmp_path / "r.json").read_text()
     assert " " not in text and text.endswith("}\n")
     back = files.read_json(tmp_path / "r.json")
     assert back["mse"] == [1.23457e-05, 123457.0, 2.0, None] and back["n"] == 7
     assert back["config"]["heading_slip_max"] == float(np.pi) and back["settings"]["gains"] == [0.123456789]
+    assert back["settings"]["validation"] == {"rate": 0.987654} and back["settings"]["test"] == [{"mse": 0.666667}]
     assert stamped["mse"][0] == 1.23456789e-05  # the result handed back (and to the Markdown) is not rounded
     report.write(tmp_path / "full.json", result, prov={"commit": None})
     assert files.read_json(tmp_path / "full.json")["mse"][0] == 1.23456789e-05  # only a compact write rounds
