@@ -8,8 +8,9 @@ among the cells whose control rate stays within 1.2x DOB's, against DOB, in the 
    lowest `baselines.score`).
 2. The lead inversion on that DOB (`--actuator lead`) over a grid of its gains k1 = kv, its rate filter and its
    model of the lag lag_hat (a lag_hat below the plant's 0.2 s inverts less of the lag, at a lower rate), on DOB's
-   bandwidth or on each of `--bandwidths`, on the same VALIDATION stream, paired with DOB. Chosen: among the cells whose control rate is at most 1.2x DOB's on
-   every axis and that lose no more rollouts than DOB, the lowest `baselines.score`; none if no cell is within.
+   bandwidth or on each of `--bandwidths`, on the same VALIDATION stream, paired with DOB. Chosen: among the cells
+   whose control rate is at most 1.2x DOB's on every axis and that lose no more rollouts than DOB, the lowest
+   `baselines.score`; none if no cell is within.
 3. DOB and the chosen lead cell on the TEST streams of every seed (the same scenarios for both), pooled: the paired
    median ratio of per-scenario MSE to DOB, the control rates, the outcomes.
 Writes lead_bound.md and lead_bound.json into --out (checked writable before any work).
@@ -98,7 +99,7 @@ def study(args) -> dict:
     cells = lead_cells(dob_cell, args.bandwidths)
     screened = [summarize(*r) for r in run_cells(lead_sim, "dob", cells, [val] * len(cells), args.rollouts, mesh)]
     screen = [{"cell": c, "mse_median": s["mse_median"], "control_rate": s["control_rate"],
-             "within": within_bounds({"row": s, "base": dob_val})} for c, s in zip(cells, screened)]
+               "within": within_bounds({"row": s, "base": dob_val})} for c, s in zip(cells, screened)]
     dob_summary = {"mse_median": dob_val["mse_median"], "control_rate": dob_val["control_rate"]}
     out = {"dob_cell": dob_cell, "bandwidths": args.bandwidths, "validation": {"dob": dob_summary, "cells": screen},
            "chosen": None, "test": None}
