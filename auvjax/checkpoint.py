@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from auvjax import files, threefry
+from auvjax import entry, files, threefry
 from auvjax.config import check_fields, config_from_dict, config_to_dict
 from auvjax.td3 import policy_apply
 from auvjax.trainer import TrainConfig
@@ -76,9 +76,11 @@ class BackgroundSaver:
         """Wait for the previous write, take a host copy of `state`, and write it in the background."""
         self.wait()
         host = host_copy(state, include_buffer)
-        self._thread = threading.Thread(target=self._write, args=(directory, host, cfg),
-                                        kwargs={"include_buffer": include_buffer, "seed": seed}, daemon=True)
-        self._thread.start()
+        thread = threading.Thread(target=self._write, args=(directory, host, cfg),
+                                  kwargs={"include_buffer": include_buffer, "seed": seed}, daemon=True)
+        with entry.stops_held():  # a stop lands once the thread runs and is tracked, so `join` waits for its write
+            thread.start()
+            self._thread = thread
 
     def join(self) -> None:
         """Block until the last write has finished (or failed), without raising its error."""

@@ -3,6 +3,7 @@ naming the variable, exit 2) and turn SIGINT and SIGTERM into `Stopped` (exit 13
 from __future__ import annotations
 
 import atexit
+import contextlib
 import os
 import signal
 import sys
@@ -35,11 +36,26 @@ def environment_error(environ=os.environ) -> str | None:
 
 _stops: list[int] = []  # the signals received, first first
 _said: list[bool] = []  # whether the program has said how it stopped (else `_last_word` says it)
+_held: list[bool] = []  # inside `stops_held`: a signal is recorded, raised when the block ends
 
 
 def _stop(signum, frame):
     _stops.append(signum)
-    raise Stopped(signum)
+    if not _held:
+        raise Stopped(signum)
+
+
+@contextlib.contextmanager
+def stops_held():
+    """Run the block with SIGINT and SIGTERM recorded but not raised, and raise `Stopped` when it ends if one came:
+    for a call that a raise must not cut in two, such as a thread's start (cut inside, the thread may run untracked
+    and can no longer be joined)."""
+    _held.append(True)
+    try:
+        yield
+    finally:
+        _held.pop()
+    check_stop()
 
 
 def check_stop() -> None:

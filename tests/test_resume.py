@@ -504,6 +504,46 @@ def test_a_signal_ends_in_one_line_with_the_checkpoint_complete(tmp_path, name, 
     assert checkpoint.check_run(out).raw["step"] > 0
 
 
+def test_a_stop_while_the_writer_thread_starts_lands_after_it_and_its_write_completes(tmp_path):
+    """SIGINT arriving while the checkpoint writer's thread starts (on a busy machine that window is wide enough to
+    be hit: the signal test above failed so in 2 of 25 runs beside a CPU hog): the stop is raised once the thread
+    runs and is tracked, and `join` waits for its write. Catches the stop left to land inside Thread.start (the
+    thread is then never joinable: 'cannot join thread before it is started', a traceback instead of the one-line
+    stop, and the folder unlocked under a write)."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from auvjax import entry
+
+    def slow_save(directory, host, cfg, include_buffer=True, seed=None):
+        time.sleep(0.2)
+        (directory / "written").write_text(str(host))
+
+    start = threading.Thread.start
+
+    def start_under_a_signal(thread):
+        os.kill(os.getpid(), signal.SIGINT)
+        start(thread)
+
+    saver = checkpoint.BackgroundSaver()
+    previous = signal.signal(signal.SIGINT, entry._stop)
+    try:
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(checkpoint, "save", slow_save)
+            patch.setattr(checkpoint, "host_copy", lambda state, include_buffer: state)
+            patch.setattr(entry, "_stops", [])
+            patch.setattr(threading.Thread, "start", start_under_a_signal)
+            with pytest.raises(entry.Stopped):
+                saver.save(tmp_path, "state", None)
+            assert entry._stops == [signal.SIGINT]
+            saver.join()  # inside: the thread looks up the stubbed `save` whenever it gets to run
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert (tmp_path / "written").read_text() == "state"
+
+
 def test_a_policy_loads_from_a_checkpoint_of_an_older_layout(uninterrupted, tmp_path):
     """A checkpoint whose environment state has another layout (here: a field removed, as in checkpoints written
     before it existed) cannot be resumed, but its policy loads (evaluate, load_policy check the agent alone, the same
