@@ -3,8 +3,8 @@
 # (its time to quality on seeds 500-502, cold and warm) and the many-runs throughput (auvjax's side of
 # `bench_peers.py --many 8,32`: the N seeds as one sweep program; sbx is not installed there).
 #
-#   AUVJAX_COMMIT=$(git rev-parse HEAD) bash experiments/device_bench.sh    # on the device (not yet timed there)
-#   bash experiments/device_bench.sh --quick                                # a smoke run on any machine (91 s on 2 cores)
+#   AUVJAX_COMMIT=$(git rev-parse HEAD) bash experiments/device_bench.sh  # on the device (not yet timed there)
+#   bash experiments/device_bench.sh --quick  # a smoke run on any machine (91 s on 2 cores)
 #
 # Uses the machine's own interpreter ($PYTHON, default python3: the device image has JAX with CUDA, flax, optax,
 # chex and matplotlib); nothing is installed. Writes at most 8 files into $OUT (or runs/device_bench): device.txt
