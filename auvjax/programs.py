@@ -4,21 +4,22 @@ JAX's persistent compilation cache (`cli.use_compile_cache`) skips XLA's compile
 and lowers every program to find its entry: about 3 s for the `paper` trainer's init and chunk on a 2-core CPU.
 This cache stores the compiled executable itself (`jax.experimental.serialize_executable`), keyed on what shapes
 the program without tracing it: a name, the arguments' tree structure (which holds every static config field) and
-abstract values, the donated arguments, the digest of this package's source files, the JAX and jaxlib versions,
-the backend and its first device, XLA_FLAGS and the JAX options that change a lowering (the trainer's threefry
-choice is a static config field, so it is in the tree). A hit loads the executable in about a second; a miss
-traces, lowers and compiles (the misses side by side in threads) and stores the result atomically, removing that
-program's entries from other source code. It lives in `executables/` inside the compilation cache folder and is
-on exactly when that cache is. Within a process the last `KEPT` executables loaded or compiled stay in memory by
-their entry's path, so a second run of one config in the same process (a resume, a notebook, `evaluate` on several
-runs) loads nothing again.
+abstract values, the donated arguments, the digest of the package's source files its module can reach
+(`source_digest`), the JAX and jaxlib versions, the backend and its first device, XLA_FLAGS and the JAX options that
+change a lowering (the trainer's threefry choice is a static config field, so it is in the tree). A hit loads the
+executable in about a second; a miss traces, lowers and compiles (the misses side by side in threads) and stores the
+result atomically, removing that program's entries from other source code. It lives in `executables/` inside the
+compilation cache folder and is on exactly when that cache is. Within a process the last `KEPT` executables loaded
+or compiled stay in memory by their entry's path, so a second run of one config in the same process (a resume, a
+notebook, `evaluate` on several runs) loads nothing again.
 
-A program may only depend on its arguments and this package's code (as the trainer's init and chunk do); it runs
-on the first device. Entries are Python pickles, like JAX's cache written by this user for this user; an entry
+A program may only depend on its arguments and the package's code that its function's module reaches through
+imports (as the trainer's init and chunk do); it runs on the first device. Entries are Python pickles, like JAX's cache written by this user for this user; an entry
 that does not load (truncated, another build) is compiled again and replaced, with a note on stderr.
 """
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import os
@@ -59,14 +60,56 @@ def cache_folder() -> Path | None:
     return Path(folder) / FOLDER
 
 
-@functools.lru_cache(maxsize=1)
-def source_digest() -> str:
-    """SHA-256 of every Python file of the auvjax package (path and bytes): any code change misses the cache."""
-    root = Path(__file__).resolve().parent
+def _imports(root: Path, path: Path) -> set[Path]:
+    """The files of the package's modules that the `auvjax` imports anywhere in `path` name (in a function too)."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_bytes())):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names if a.name.split(".")[0] == "auvjax")
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "auvjax":
+            names.add(node.module)
+            names.update(f"{node.module}.{a.name}" for a in node.names)  # a submodule, where one is so named
+    names.discard("auvjax")  # `from auvjax import x` names x, not the package's __init__
+    return {f for f in (_module_file(root, n) for n in names) if f is not None}
+
+
+def _module_file(root: Path, module: str) -> Path | None:
+    """The file of the package's `module` (auvjax.x.y: x/y.py or x/y/__init__.py under `root`), None if none."""
+    parts = module.split(".")[1:]
+    if not parts:
+        return root / "__init__.py"
+    return next((p for p in (root.joinpath(*parts).with_suffix(".py"), root.joinpath(*parts, "__init__.py"))
+                 if p.is_file()), None)
+
+
+@functools.lru_cache(maxsize=None)
+def source_digest(module: str = "auvjax", root: str | None = None) -> str:
+    """SHA-256 (path and bytes) of the package's Python files that `module` can reach (its own and, through the
+    package's imports written anywhere in them, theirs) and of the package's __init__ (not of what it imports).
+    So an edit to a file a program cannot reach (the CLIs, the reports, the checkpoints) keeps its entries; any
+    other edit misses them. For the package itself, or a module outside it (a test's function): every file of the
+    package. `root`: the package's folder (default: this one's)."""
+    base = Path(__file__).resolve().parent if root is None else Path(root)
+    start = _module_file(base, module) if module.split(".")[0] == "auvjax" else None
+    if start is None or module == "auvjax":
+        reach = set(base.rglob("*.py"))
+    else:
+        reach, todo = set(), [start]
+        while todo:
+            path = todo.pop()
+            if path not in reach:
+                reach.add(path)
+                todo += _imports(base, path)
+        reach.add(base / "__init__.py")  # run by every import of the package (its lazy imports serve no program)
     h = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    for path in sorted(reach):
+        h.update(str(path.relative_to(base)).encode() + b"\0" + path.read_bytes() + b"\0")
     return h.hexdigest()
+
+
+def program_source(program: Program) -> str:
+    """`source_digest` of the module that defines the program's function."""
+    return source_digest(getattr(program.fn, "__module__", None) or "")
 
 
 def _abstract(leaf) -> str:
@@ -80,7 +123,7 @@ def program_key(name: str, program: Program) -> str:
     leaves, tree = jax.tree.flatten(program.args)
     device = jax.devices()[0]
     parts = [name, repr(tree), ",".join(map(_abstract, leaves)), repr(tuple(program.donate_argnums)),
-             source_digest(), jax.__version__, jaxlib.__version__,
+             program_source(program), jax.__version__, jaxlib.__version__,
              device.platform, device.device_kind, device.client.platform_version, str(len(jax.devices())),
              os.environ.get("XLA_FLAGS", "")] \
         + [repr(getattr(jax.config, o, None)) for o in LOWERING_OPTIONS]
@@ -92,7 +135,7 @@ def entry_path(name: str, program: Program) -> Path | None:
     folder = cache_folder()
     if folder is None:
         return None
-    return folder / f"{name}-{source_digest()[:SOURCE_PREFIX]}-{program_key(name, program)}.pkl"
+    return folder / f"{name}-{program_source(program)[:SOURCE_PREFIX]}-{program_key(name, program)}.pkl"
 
 
 def load(name: str, program: Program):

@@ -73,8 +73,32 @@ def test_key_follows_what_shapes_the_program(tiny_cfg, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=true")
     assert programs.program_key("p", programs.Program(trainer.init, (key, tiny_cfg))) != base
     monkeypatch.undo()
-    monkeypatch.setattr(programs, "source_digest", lambda: "edited")
+    monkeypatch.setattr(programs, "source_digest", lambda *where: "edited")
     assert programs.program_key("p", programs.Program(trainer.init, (key, tiny_cfg))) != base
+
+
+def test_the_source_digest_covers_the_files_a_module_reaches_and_no_other(tmp_path):
+    """A program's source digest covers its module, the package modules it imports at any depth (from inside a
+    function too) and the package's __init__, and nothing else: an edit to a module it cannot reach keeps its
+    executables (the edit loop's), an edit to one it can misses them. Catches a closure that stops at the first
+    level or skips a function's import (a stale executable after an edit), and one that follows __init__'s lazy
+    imports into the whole package (every edit a miss again)."""
+    pkg = tmp_path / "auvjax"
+    (pkg / "sub").mkdir(parents=True)
+    text = {"__init__.py": "def late():\n    from auvjax import other\n", "a.py": "from auvjax import b\n\n\n"
+            "def f():\n    from auvjax.sub import c\n", "b.py": "import auvjax.d\n", "d.py": "D = 1\n",
+            "sub/__init__.py": "", "sub/c.py": "C = 1\n", "other.py": "O = 1\n"}
+    for name, body in text.items():
+        (pkg / name).write_text(body)
+    digest = lambda module="auvjax.a": programs.source_digest.__wrapped__(module, str(pkg))
+    base, whole = digest(), digest("test_module")
+    (pkg / "other.py").write_text("O = 2\n")
+    assert digest() == base and digest("test_module") != whole  # a test's function: the whole package
+    for name in ("a.py", "b.py", "d.py", "sub/c.py", "__init__.py"):
+        (pkg / name).write_text(text[name] + "# edited\n")
+        assert digest() != base, name
+        (pkg / name).write_text(text[name])
+    assert digest() == base
 
 
 def _double(x):
@@ -171,10 +195,10 @@ def test_entries_of_older_code_are_removed(cache, monkeypatch):
     programs' (catches a cache that grows by one entry per code edit, and a prune that removes live entries)."""
     program, wider = programs.Program(_double, (jnp.arange(3.0),)), programs.Program(_double, (jnp.arange(5.0),))
     other = programs.Program(_triple, (jnp.arange(3.0),))
-    monkeypatch.setattr(programs, "source_digest", lambda: "a" * 64)
+    monkeypatch.setattr(programs, "source_digest", lambda *where: "a" * 64)
     programs.compile_programs({"double": program, "triple": other})
     old = programs.entry_path("double", program)
-    monkeypatch.setattr(programs, "source_digest", lambda: "b" * 64)
+    monkeypatch.setattr(programs, "source_digest", lambda *where: "b" * 64)
     programs.compile_programs({"double": program})
     programs.compile_programs({"double": wider})
     kept = {p.name for p in cache.iterdir()}
