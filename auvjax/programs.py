@@ -14,8 +14,9 @@ or compiled stay in memory by their entry's path, so a second run of one config 
 notebook, `evaluate` on several runs) loads nothing again.
 
 A program may only depend on its arguments and the package's code that its function's module reaches through
-imports (as the trainer's init and chunk do); it runs on the first device. Entries are Python pickles, like JAX's cache written by this user for this user; an entry
-that does not load (truncated, another build) is compiled again and replaced, with a note on stderr.
+imports (as the trainer's init and chunk do); it runs on the first device. Entries are Python pickles, like JAX's
+cache written by this user for this user; an entry that does not load (truncated, another build) is compiled again
+and replaced, with a note on stderr.
 """
 from __future__ import annotations
 
@@ -74,10 +75,9 @@ def _imports(root: Path, path: Path) -> set[Path]:
 
 
 def _module_file(root: Path, module: str) -> Path | None:
-    """The file of the package's `module` (auvjax.x.y: x/y.py or x/y/__init__.py under `root`), None if none."""
+    """The file of the package's submodule `module` (auvjax.x.y: x/y.py or x/y/__init__.py under `root`), None if
+    none."""
     parts = module.split(".")[1:]
-    if not parts:
-        return root / "__init__.py"
     return next((p for p in (root.joinpath(*parts).with_suffix(".py"), root.joinpath(*parts, "__init__.py"))
                  if p.is_file()), None)
 
@@ -90,8 +90,8 @@ def source_digest(module: str = "auvjax", root: str | None = None) -> str:
     other edit misses them. For the package itself, or a module outside it (a test's function): every file of the
     package. `root`: the package's folder (default: this one's)."""
     base = Path(__file__).resolve().parent if root is None else Path(root)
-    start = _module_file(base, module) if module.split(".")[0] == "auvjax" else None
-    if start is None or module == "auvjax":
+    start = _module_file(base, module) if module.startswith("auvjax.") else None
+    if start is None:
         reach = set(base.rglob("*.py"))
     else:
         reach, todo = set(), [start]
