@@ -5,6 +5,23 @@ import sys
 import pytest
 
 
+CACHE_OPTIONS = ("jax_enable_compilation_cache", "jax_compilation_cache_dir",
+                 "jax_persistent_cache_min_compile_time_secs", "jax_persistent_cache_min_entry_size_bytes")
+
+
+@pytest.fixture(autouse=True)
+def _keep_jax_cache_config():
+    """A CLI run in this process sets its compilation-cache options (bench_peers turns the cache off for its cold
+    timings): put the session's back after each test, so the tests after it in the worker keep their caches."""
+    import jax
+
+    saved = {k: jax.config.values[k] for k in CACHE_OPTIONS}
+    yield
+    for k, v in saved.items():
+        if jax.config.values[k] != v:
+            jax.config.update(k, v)
+
+
 @pytest.fixture(scope="session")
 def tiny_cfg():
     """The `tiny` preset."""
