@@ -42,9 +42,11 @@ def compensator(env_cfg: EnvConfig, td3_cfg: TD3Config, actor_params=None, polic
 def learned_rollout(env_cfg: EnvConfig, td3_cfg: TD3Config, sim: cl.SimConfig, num_rollouts: int,
                     actor_params=None, **kwargs):
     """`make_rollout` of LRL: the compensator of (env_cfg, td3_cfg) with its action scale (for the saturation
-    fraction); without `actor_params` the run takes them as its argument."""
+    fraction); without `actor_params` the run takes them as its argument (and the configs key its program in the
+    executable cache)."""
     return make_rollout(sim, num_rollouts, compensator=compensator(env_cfg, td3_cfg, actor_params),
-                        action_scale=env_cfg.action_scale, **kwargs)
+                        action_scale=env_cfg.action_scale,
+                        cache_key=(env_cfg, td3_cfg) if actor_params is None else None, **kwargs)
 
 
 def oracle_sim(sim: cl.SimConfig) -> cl.SimConfig:
@@ -88,7 +90,8 @@ def comparison(base_run: tuple, learned_run: tuple, oracle_run: tuple | None = N
 def _rollout(sim: cl.SimConfig, num_rollouts: int, learned: tuple | None = None, trajectory: bool = False):
     """`make_rollout` of L (or, with `learned` = (env_cfg, td3_cfg), of LRL taking the actor parameters), kept per
     configuration: evaluating again with the same configs (a resumed run, `evaluate` on several runs, a notebook)
-    reuses the traced program instead of tracing it again."""
+    reuses the traced program instead of tracing it again (and a new process loads it from the executable cache:
+    `make_rollout`)."""
     if learned is None:
         return make_rollout(sim, num_rollouts, trajectory=trajectory)
     return learned_rollout(*learned, sim, num_rollouts, trajectory=trajectory)

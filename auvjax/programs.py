@@ -269,3 +269,45 @@ def compile_programs(programs: dict[str, Program]) -> tuple[dict, list[str]]:
             else:
                 _store(paths[n], compiled)
     return out, missed
+
+
+
+def cached_jit(fn: Callable, static_argnums: tuple[int, ...] = (), closure=(), sources: tuple[str, ...] = ()):
+    """`jax.jit(fn, static_argnums=...)` whose programs go through the executable cache: a new process that calls
+    it with argument shapes (and static values) seen before loads the executable and traces nothing (a small
+    program: about a quarter of a trace, lower and JAX-cache load). Each signature compiles once per process.
+
+    `fn` may depend only on its arguments, on `closure` (a hashable whose repr shows its whole value: the configs a
+    closure was built from) and on the package's code that its own module and the modules named in `sources`
+    reach (`source_digest`); static arguments' reprs must show their whole value too. Called inside a trace (a
+    tracer among the arguments) it traces `fn` in place, as a nested jit would; `.lower` is `jax.jit`'s. A closure
+    holding anything but plain values (an array, a tracer) cannot be keyed: then it is `jax.jit(fn)` itself."""
+    jitted = jax.jit(fn, static_argnums=static_argnums)
+    if not all(isinstance(leaf, (bool, int, float, complex, str)) for leaf in jax.tree.leaves(closure)):
+        return jitted
+    base = f"{fn.__module__}.{fn.__qualname__}".replace("<locals>.", "").replace("<", "").replace(">", "")
+    fixed_part = repr(closure) + "".join(source_digest(m) for m in sources)
+    memo: dict = {}
+
+    def call(*args):
+        statics = tuple(args[i] for i in static_argnums)
+        dynamic = tuple(a for i, a in enumerate(args) if i not in static_argnums)
+        leaves, tree = jax.tree.flatten(dynamic)
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+            return jitted(*args)
+        signature = (statics, tree, tuple(map(_abstract, leaves)))
+        if signature not in memo:
+            fixed, count = dict(zip(static_argnums, statics)), len(args)
+
+            def bound(*dyn):
+                it = iter(dyn)
+                return fn(*(fixed[i] if i in fixed else next(it) for i in range(count)))
+
+            bound.__module__ = fn.__module__  # the source digest is that of fn's module
+            extra = fixed_part + repr(statics) if closure or sources or statics else ""
+            name = f"{base}.{hashlib.sha256(extra.encode()).hexdigest()[:12]}" if extra else base
+            memo[signature] = compile_programs({name: Program(bound, dynamic)})[0][name]
+        return memo[signature](*dynamic)
+
+    call.lower = jitted.lower
+    return call

@@ -16,6 +16,7 @@ from flax import struct
 from jax.sharding import Mesh
 
 from auvjax import closed_loop as cl
+from auvjax import programs
 from auvjax.dynamics import column
 from auvjax.metrics import AXES, Accum, accum_init, accumulate, finalize, highpass
 from auvjax.outcomes import OUTCOMES, classify
@@ -70,7 +71,8 @@ def draw_batch(key, cfg: cl.SimConfig, num_rollouts: int, t0=0.0):
 
 
 def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
-                 compensator: Compensator | None = None, mesh: Mesh | None = None, action_scale=None):
+                 compensator: Compensator | None = None, mesh: Mesh | None = None, action_scale=None,
+                 cache_key=None):
     """A jitted `run(key, *comp_args) -> (per_rollout_metrics, diverged, trace or None)` for N randomised rollouts.
 
     The per-rollout metrics include `outcome`, each rollout's code in `outcomes.OUTCOMES`.
@@ -86,6 +88,10 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
 
     `mesh` (a `sharding.batch_mesh()`) splits the rollouts into one block per device, with the results of one
     device to float rounding; num_rollouts must then be a multiple of the mesh size.
+
+    Without a mesh the program goes through the executable cache (`programs.cached_jit`: a new process loads it
+    and traces nothing) when everything it closes over is a plain value: the config, and for a compensator
+    `cache_key`, a hashable naming all it was built from (its configs; without one it is jitted afresh).
     """
     if mesh is not None and num_rollouts % mesh.size:
         raise ValueError(f"num_rollouts ({num_rollouts}) must be a multiple of the number of devices ({mesh.size})")
@@ -135,7 +141,10 @@ def make_rollout(cfg: cl.SimConfig, num_rollouts: int, trajectory: bool = False,
         per["outcome"] = classify(per, state.diverged, cfg)
         return per, state.diverged, trace
 
-    return jax.jit(run)
+    if mesh is not None or (compensator is not None and cache_key is None):
+        return jax.jit(run)
+    origin = () if compensator is None else ((compensator.apply if stateful else compensator).__module__,)
+    return programs.cached_jit(run, closure=(cfg, num_rollouts, trajectory, action_scale, cache_key), sources=origin)
 
 
 # XLA's temporaries within a sample (the RK4 stages, the law's and the metrics' intermediates) on top of the state

@@ -15,7 +15,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from auvjax import bench, cli, files, rollout, sharding
+from auvjax import bench, cli, files, programs, rollout, sharding
 from auvjax.bench import sim as bench_sim
 from auvjax.bench import train as bench_train
 
@@ -26,18 +26,7 @@ import heading_bifurcation  # noqa: E402
 import paper_table1  # noqa: E402
 import robustness  # noqa: E402
 
-CACHE_OPTIONS = ("jax_enable_compilation_cache", "jax_compilation_cache_dir",
-                 "jax_persistent_cache_min_compile_time_secs", "jax_persistent_cache_min_entry_size_bytes")
 ROOT_USER = hasattr(os, "geteuid") and os.geteuid() == 0
-
-
-@pytest.fixture(autouse=True)
-def _keep_jax_cache_config():
-    """The CLIs set the compilation-cache options of this process: put the session's back after each test."""
-    saved = {k: jax.config.values[k] for k in CACHE_OPTIONS}
-    yield
-    for k, v in saved.items():
-        jax.config.update(k, v)
 
 
 def _no_work(*_, **__):
@@ -142,6 +131,8 @@ def test_write_failure_at_the_end_is_one_line(code, exit_code, tmp_path, monkeyp
         raise OSError(code, os.strerror(code), str(path))
 
     monkeypatch.setattr(files, "write_bytes", full)
+    # the executable cache off: its entry would fail the same way, with a note of its own on stderr
+    monkeypatch.setattr(programs, "cache_folder", lambda: None)
     with pytest.raises(SystemExit) as exc:
         rollout.main(["--horizon", "1", "--num-rollouts", "2", "--devices", "1", "--out", str(tmp_path / "r")])
     assert exc.value.code == exit_code

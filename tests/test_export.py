@@ -18,6 +18,7 @@ from auvjax import checkpoint, load_policy  # noqa: E402
 from auvjax import env as envlib  # noqa: E402
 from auvjax import export  # noqa: E402
 from auvjax.files import FileFormatError  # noqa: E402
+from auvjax.programs import cached_jit  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 from auvjax.train import preset_config  # noqa: E402
 from auvjax.trainer import make_trainer  # noqa: E402
@@ -28,7 +29,7 @@ SEED = 3
 def _run(tmp_path_factory, preset, gain=1.0):
     """A run folder of `preset` whose actor has the preset's shapes, with weights at `gain` (unit by default)."""
     cfg = preset_config(preset)
-    state = jax.jit(make_trainer(cfg).init)(stream_key(SEED, "train"), cfg)  # (eager init: 2.5x the time)
+    state = cached_jit(make_trainer(cfg).init)(stream_key(SEED, "train"), cfg)  # (eager init: 2.5x the time)
     rng = np.random.default_rng(1)
     redraw = lambda x: jnp.asarray(rng.normal(size=x.shape) * gain / np.sqrt(x.shape[0] if x.ndim == 2 else 10),
                                    x.dtype)
@@ -166,7 +167,7 @@ def test_a_run_with_an_observation_history_is_refused_in_one_line(tmp_path, caps
 
     cfg = preset_config("tiny")
     cfg = cfg.replace(env=cfg.env.replace(observation="extended", obs_history=2))
-    state = jax.jit(make_trainer(cfg).init)(stream_key(SEED, "train"), cfg)  # (eager init: 2.5x the time)
+    state = cached_jit(make_trainer(cfg).init)(stream_key(SEED, "train"), cfg)  # (eager init: 2.5x the time)
     run = tmp_path / "history"
     run.mkdir()
     checkpoint.save(run, state, cfg, include_buffer=False, seed=SEED)

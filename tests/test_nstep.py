@@ -11,13 +11,14 @@ import pytest
 from auvjax import checkpoint, td3
 from auvjax.buffer import Transition
 from auvjax.nstep import window_init, window_push
+from auvjax.programs import cached_jit
 from auvjax.train import run
 from auvjax.trainer import make_trainer
 
 # one program each, not hundreds of eager ones
-update = jax.jit(td3.td3_update)
+update = cached_jit(td3.td3_update)
 push = jax.jit(window_push)
-init = jax.jit(td3.td3_init, static_argnums=(2, 3))
+init = cached_jit(td3.td3_init, static_argnums=(2, 3))
 
 
 def _reference(rewards, ended, valid, terminated, n, gamma):
@@ -77,7 +78,7 @@ def _warmup_buffer(cfg, n_step):
     """The buffer after one chunk entirely inside the warm-up (no updates: the same actions whatever n_step)."""
     cfg = cfg.replace(n_step=n_step, warmup_steps=cfg.total_steps)
     trainer = make_trainer(cfg)
-    state, _ = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.key(5), cfg), cfg)
+    state, _ = cached_jit(trainer.chunk)(cached_jit(trainer.init)(jax.random.key(5), cfg), cfg)
     return jax.device_get(state.buffer), cfg
 
 

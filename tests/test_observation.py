@@ -8,6 +8,7 @@ import pytest
 from auvjax import closed_loop as cl
 from auvjax import env as envlib
 from auvjax.dynamics import rotate
+from auvjax.programs import cached_jit
 from auvjax.references import FAMILIES, ReferenceConfig
 from auvjax.train import preset_config
 from auvjax.trainer import make_trainer
@@ -81,7 +82,7 @@ def test_a_vmapped_batch_mixes_families_and_trains():
     _, states = jax.vmap(envlib.reset, in_axes=(0, None))(jax.random.split(jax.random.key(0), 16), cfg.env)
     assert len(set(np.asarray(states.scen.path.family).tolist())) >= 3
     trainer = make_trainer(cfg)
-    ts, metrics = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.key(1), cfg), cfg)
+    ts, metrics = cached_jit(trainer.chunk)(cached_jit(trainer.init)(jax.random.key(1), cfg), cfg)
     assert np.isfinite(float(metrics["reward"])) and ts.obs.shape == (16, 24)
 
 

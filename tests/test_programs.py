@@ -204,3 +204,51 @@ def test_entries_of_older_code_are_removed(cache, monkeypatch):
     kept = {p.name for p in cache.iterdir()}
     assert old.name not in kept and programs.entry_path("double", program).name in kept
     assert programs.entry_path("double", wider).name in kept and len(kept) == 3  # and the old triple, untouched
+
+
+def _scaled(gain: float, counts: dict):
+    """x -> gain * x + n, counting its traces: a closure over `gain` (what `cached_jit`'s closure names)."""
+    def scaled(x, n):
+        counts["traces"] = counts.get("traces", 0) + 1
+        return gain * x + n
+    return scaled
+
+
+def test_cached_jit_loads_in_a_new_process_and_keys_on_its_closure_and_statics(cache):
+    """A second `cached_jit` of one function (nothing kept in memory: a new process) loads the executable, traces
+    nothing and gives the same values; another closure value or static value is its own program (catches a key
+    without the closure, which would serve gain 2's program for gain 3, and one without the static arguments)."""
+    x = jnp.arange(4.0)
+    counts = {}
+    first = programs.cached_jit(_scaled(2.0, counts), static_argnums=(1,), closure=2.0)
+    np.testing.assert_array_equal(np.asarray(first(x, 1)), 2.0 * np.arange(4) + 1)
+    first(x + 1, 1)  # another value, the same signature: compiled once
+    assert counts == {"traces": 1} and len(list(cache.glob("*.pkl"))) == 1
+    programs.forget()
+    counts.clear()
+    again = programs.cached_jit(_scaled(2.0, counts), static_argnums=(1,), closure=2.0)
+    np.testing.assert_array_equal(np.asarray(again(x, 1)), 2.0 * np.arange(4) + 1)
+    assert counts == {}
+    other = programs.cached_jit(_scaled(3.0, counts), static_argnums=(1,), closure=3.0)
+    np.testing.assert_array_equal(np.asarray(other(x, 1)), 3.0 * np.arange(4) + 1)
+    np.testing.assert_array_equal(np.asarray(again(x, 5)), 2.0 * np.arange(4) + 5)
+    assert counts == {"traces": 2} and len(list(cache.glob("*.pkl"))) == 3
+
+
+def test_cached_jit_inside_a_trace_and_its_sources(cache, monkeypatch):
+    """Called under jit or vmap it traces in place (no entry: a tracer has no executable), and `lower` is jit's; an
+    edit to a module named in `sources` is another program (catches a key without the sources' digest: an edited
+    compensator's module would load the old code's rollout)."""
+    x = jnp.arange(3.0)
+    cj = programs.cached_jit(_scaled(2.0, {}), closure=2.0)
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda v: cj(v, 1.0))(x)), 2.0 * np.arange(3) + 1)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(cj, (0, None))(x, 1.0)), 2.0 * np.arange(3) + 1)
+    assert not list(cache.glob("*.pkl"))
+    assert "multiply" in cj.lower(x, 1.0).as_text()
+    names = set()
+    for digest in ("a" * 64, "b" * 64):
+        monkeypatch.setattr(programs, "source_digest", lambda module="auvjax", root=None, d=digest:
+                            d if module == "auvjax.evaluation" else "c" * 64)
+        programs.cached_jit(_scaled(2.0, {}), closure=2.0, sources=("auvjax.evaluation",))(x, 1.0)
+        names |= {p.name.rsplit("-", 2)[0] for p in cache.glob("*.pkl")}
+    assert len(names) == 2

@@ -259,6 +259,7 @@ def test_a_checkpoint_older_than_an_optional_field_restores(uninterrupted, tmp_p
     import jax
     from flax import serialization
 
+    from auvjax.programs import cached_jit
     from auvjax.streams import stream_key
     from auvjax.trainer import TrainConfig, make_trainer
 
@@ -270,7 +271,7 @@ def test_a_checkpoint_older_than_an_optional_field_restores(uninterrupted, tmp_p
     payload = serialization.msgpack_serialize(raw)
     path.write_bytes(checkpoint.MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
     cfg = checkpoint.load_config(d, TrainConfig())
-    template = jax.jit(make_trainer(cfg).init)(stream_key(3, "train"), cfg)
+    template = cached_jit(make_trainer(cfg).init)(stream_key(3, "train"), cfg)
     restored = checkpoint.restore(d, template)
     original = checkpoint.restore(uninterrupted, template)
     assert int(restored.step) == int(original.step) > 0
@@ -288,13 +289,14 @@ def test_restore_gives_the_key_its_implementation(uninterrupted):
     the chunk would retrace for them and run the slower rolled loop, silently)."""
     import jax
 
+    from auvjax.programs import cached_jit
     from auvjax.streams import stream_key
     from auvjax.trainer import TrainConfig, make_trainer
 
     cfg = checkpoint.load_config(uninterrupted, TrainConfig())
     init = make_trainer(cfg).init
     saved = checkpoint.read_state_dict(uninterrupted / checkpoint.CHECKPOINT)["key"]
-    for template in (jax.jit(init)(stream_key(3, "train"), cfg), jax.eval_shape(init, stream_key(3, "train"), cfg)):
+    for template in (cached_jit(init)(stream_key(3, "train"), cfg), jax.eval_shape(init, stream_key(3, "train"), cfg)):
         restored = checkpoint.restore(uninterrupted, template)
         assert restored.key.dtype == template.key.dtype and "fry_u" in str(template.key.dtype)
         np.testing.assert_array_equal(np.asarray(jax.random.key_data(restored.key)), np.asarray(saved))

@@ -10,6 +10,7 @@ import pytest
 from auvjax import closed_loop as cl
 from auvjax import env as envlib
 from auvjax import metrics, rollout
+from auvjax.programs import cached_jit
 from auvjax.td3 import TD3Config, caps_penalty, policy_apply, td3_init, td3_update
 from tests.test_td3 import ACT, OBS, _batch
 
@@ -145,7 +146,7 @@ SMALL = TD3Config(actor_hidden=(16, 16), critic_hidden=(16, 16), batch_size=32, 
 
 
 def test_caps_penalty_matches_its_definition():
-    st = jax.jit(td3_init, static_argnums=(2, 3))(jax.random.key(0), SMALL, OBS, ACT)
+    st = cached_jit(td3_init, static_argnums=(2, 3))(jax.random.key(0), SMALL, OBS, ACT)
     batch = _batch(3)
     cfg = SMALL.replace(caps_temporal=2.0, caps_spatial=0.5, caps_sigma=0.3)
     key = jax.random.key(9)
@@ -159,8 +160,8 @@ def test_caps_penalty_matches_its_definition():
 
 
 def test_caps_terms_enter_the_actor_loss():
-    update = jax.jit(td3_update)
-    st = jax.jit(td3_init, static_argnums=(2, 3))(jax.random.key(0), SMALL, OBS, ACT)
+    update = cached_jit(td3_update)
+    st = cached_jit(td3_init, static_argnums=(2, 3))(jax.random.key(0), SMALL, OBS, ACT)
     batch, key = _batch(4), jax.random.key(5)
     _, plain = update(st, batch, key, SMALL)
     cfg = SMALL.replace(caps_temporal=3.0, caps_spatial=1.0)

@@ -9,6 +9,7 @@ import pytest
 
 from auvjax.buffer import Transition, buffer_add, buffer_init, buffer_sample
 from auvjax.networks import DoubleCritic
+from auvjax.programs import cached_jit
 from auvjax.td3 import (
     TD3Config,
     TD3State,
@@ -26,9 +27,9 @@ from auvjax.td3 import (
 OBS, ACT, N = 4, 2, 32
 SMALL = TD3Config(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=N)
 
-update = jax.jit(td3_update)
-init = jax.jit(td3_init, static_argnums=(2, 3))
-apply = jax.jit(policy_apply)
+update = cached_jit(td3_update)
+init = cached_jit(td3_init, static_argnums=(2, 3))
+apply = cached_jit(policy_apply)
 critic_apply = jax.jit(lambda cfg, p, o, a: DoubleCritic(cfg.critic_hidden).apply(p, o, a))
 
 

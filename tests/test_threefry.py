@@ -101,6 +101,7 @@ def test_key_data_round_trip_keeps_each_implementation():
 SAME_BITS = """
 import dataclasses, json, jax, numpy as np
 from auvjax import threefry
+from auvjax.programs import cached_jit
 from auvjax.streams import stream_key
 from auvjax.train import preset_config
 from auvjax.trainer import make_trainer
@@ -108,7 +109,7 @@ key, states = stream_key(5, "train"), {}
 for lowering in threefry.LOWERINGS:
     cfg = dataclasses.replace(preset_config("tiny"), threefry=lowering)
     trainer = make_trainer(cfg)
-    state = jax.jit(trainer.chunk)(jax.jit(trainer.init)(key, cfg), cfg)
+    state = cached_jit(trainer.chunk)(cached_jit(trainer.init)(key, cfg), cfg)
     states[lowering] = [np.asarray(x) for x in jax.tree.leaves(threefry.keys_as_data(state))]
 print(json.dumps(all(np.array_equal(a, b) for a, b in zip(states["unrolled"], states["rolled"]))))
 """

@@ -11,6 +11,7 @@ import pytest
 from auvjax import checkpoint, threefry
 from auvjax.checkpoint import load_policy
 from auvjax.env import observe
+from auvjax.programs import cached_jit
 from auvjax.td3 import policy_apply
 from auvjax.trainer import make_trainer
 from auvjax.train import run
@@ -20,7 +21,7 @@ from auvjax.train import run
 def jitted(tiny_cfg):
     """init, chunk and train of the tiny config, compiled once for the module."""
     tr = make_trainer(tiny_cfg)
-    return jax.jit(tr.init), jax.jit(tr.chunk), jax.jit(tr.train)
+    return cached_jit(tr.init), cached_jit(tr.chunk), cached_jit(tr.train)
 
 
 def _leaves(tree):
@@ -224,7 +225,7 @@ def test_reset_diverged_replaces_a_diverged_environment_at_once(tiny_cfg, jitted
     diverging = tiny_cfg.replace(env=tiny_cfg.env.replace(sim=tiny_cfg.env.sim.replace(err_max=0.7)))
     frozen_state, frozen = jitted[2](jax.random.key(0), diverging)
     tr = make_trainer(diverging.replace(reset_diverged=True))
-    state, metrics = jax.jit(tr.train)(jax.random.key(0), diverging.replace(reset_diverged=True))
+    state, metrics = cached_jit(tr.train)(jax.random.key(0), diverging.replace(reset_diverged=True))
     rows = _stored(state)
     assert len(rows["reward"]) == tiny_cfg.total_steps * tiny_cfg.num_envs > len(_stored(frozen_state)["reward"])
     assert int(np.sum(rows["terminal"])) == int(np.sum(metrics["diverged"])) > int(np.sum(frozen["diverged"]))
@@ -257,7 +258,7 @@ def test_uniform_warmup_stores_uniform_actions_then_the_policy(tiny_cfg):
     after it, the policy plus N(0, expl_noise^2) as before. Catches the flag ignored (the warm-up's noise kept, std
     0.1), a one-sided draw (U[0, 1]) or the uniform actions leaking past the warm-up."""
     cfg = tiny_cfg.replace(warmup_action="uniform", td3=tiny_cfg.td3.replace(actor_lr=0.0))
-    state, _ = jax.jit(make_trainer(cfg).train)(jax.random.key(2), cfg)
+    state, _ = cached_jit(make_trainer(cfg).train)(jax.random.key(2), cfg)
     rows = _stored(state)
     warm = cfg.warmup_steps * cfg.num_envs
     a = rows["action"][:warm]
@@ -303,6 +304,11 @@ def test_evaluation_programs_are_kept_per_configuration(tiny_cfg, jitted, monkey
     other = mse(env_of(3.0))
     assert built == [8, 8, 8, 8] and all(other[a] != first[a] for a in ("x", "y", "psi"))
     assert mse(env_of(1.25)) == first and len(built) == 4
+    # an observation scale is in the env config, not the simulation's: LRL's program is keyed on it too (catches
+    # a learned rollout cached without its configs, which would fly the first config's observations)
+    lrl = lambda env: evaluation.compare(env, tiny_cfg.td3, params, jax.random.key(11), 8, 2.0)["LRL"]["mse"]
+    rescaled = env_of(1.25).replace(pos_scale=4.0 * tiny_cfg.env.pos_scale)
+    assert all(lrl(rescaled)[a] != lrl(env_of(1.25))[a] for a in ("x", "y", "psi"))
 
 
 def test_learning_rate_schedule_reaches_the_trainer(tiny_cfg, jitted):
@@ -314,7 +320,7 @@ def test_learning_rate_schedule_reaches_the_trainer(tiny_cfg, jitted):
     budget (a schedule that ends at its first chunk)."""
     init, chunk, _ = jitted
     linear = tiny_cfg.replace(td3=tiny_cfg.td3.replace(lr_schedule="linear"))
-    linear_chunk = jax.jit(make_trainer(linear).chunk)
+    linear_chunk = cached_jit(make_trainer(linear).chunk)
 
     def last_chunk_actor_step(step, cfg):
         state = init(jax.random.key(4), cfg)
