@@ -14,9 +14,10 @@ or compiled stay in memory by their entry's path, so a second run of one config 
 notebook, `evaluate` on several runs) loads nothing again.
 
 A program may only depend on its arguments and the package's code that its function's module reaches through
-imports (as the trainer's init and chunk do); it runs on the first device. Entries are Python pickles, like JAX's
-cache written by this user for this user; an entry that does not load (truncated, another build) is compiled again
-and replaced, with a note on stderr.
+imports (as the trainer's init and chunk do); it runs on the first device. `cached_jit` serves any such function
+as a jit (the rollouts, the tests' programs), and keys a closure on the plain values it was built from. Entries
+are zlib-compressed Python pickles, like JAX's cache written by this user for this user; an entry that does not
+load (truncated, another build) is compiled again and replaced, with a note on stderr.
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ import pickle
 import secrets
 import sys
 import threading
+import zlib
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -41,6 +43,8 @@ from auvjax import files
 FOLDER = "executables"
 SOURCE_PREFIX = 12  # an entry's file name carries this much of the source digest, so older code's entries are known
 KEPT = 8  # executables kept in memory per process (a trainer's two take a few MB)
+COMPRESSION = 6  # zlib level of an entry: 6-8x smaller than the pickle (a rollout's 1.2 MB -> 155 KB, about JAX's
+# own entry), a few ms to inflate
 # JAX options that change how a program lowers (or what it computes) without showing in its arguments
 LOWERING_OPTIONS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
                     "jax_default_matmul_precision", "jax_numpy_rank_promotion")
@@ -174,7 +178,7 @@ def _load(path: Path | None):
             _kept.move_to_end(path)
             return _kept[path]
     try:
-        blob, in_tree, out_tree = pickle.loads(path.read_bytes())
+        blob, in_tree, out_tree = pickle.loads(zlib.decompress(path.read_bytes()))
         loaded = serialize_executable.deserialize_and_load(blob, in_tree, out_tree,
                                                            execution_devices=jax.devices()[:1])
         _keep(path, loaded)
@@ -192,7 +196,8 @@ def _store(path: Path, compiled) -> None:
 
     try:
         blob, in_tree, out_tree = serialize_executable.serialize(compiled)
-        files.write_bytes(files.ensure_dir(path.parent) / path.name, pickle.dumps((blob, in_tree, out_tree)))
+        files.write_bytes(files.ensure_dir(path.parent) / path.name,
+                          zlib.compress(pickle.dumps((blob, in_tree, out_tree)), COMPRESSION))
     except (OSError, files.OutputError, ValueError) as err:  # a full disk or a program that cannot serialize
         print(f"auvjax: note: executable cache entry {path.name} not written ({err})", file=sys.stderr)
         return
