@@ -276,7 +276,6 @@ def compile_programs(programs: dict[str, Program]) -> tuple[dict, list[str]]:
     return out, missed
 
 
-
 def cached_jit(fn: Callable, static_argnums: tuple[int, ...] = (), closure=(), sources: tuple[str, ...] = ()):
     """`jax.jit(fn, static_argnums=...)` whose programs go through the executable cache: a new process that calls
     it with argument shapes (and static values) seen before loads the executable and traces nothing (a small

@@ -22,6 +22,18 @@ def _keep_jax_cache_config():
             jax.config.update(k, v)
 
 
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    """A private executable cache folder, nothing of it kept in memory afterwards (JAX's own cache is left as it
+    is)."""
+    from auvjax import programs
+
+    folder = tmp_path / "executables"
+    monkeypatch.setattr(programs, "cache_folder", lambda: folder)
+    yield folder
+    programs.forget()
+
+
 @pytest.fixture(scope="session")
 def tiny_cfg():
     """The `tiny` preset."""

@@ -3,19 +3,9 @@ compiled program computes; the key tells apart what changes a program and only t
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from auvjax import programs, threefry
 from auvjax.trainer import Trainer, compile_trainer, make_trainer
-
-
-@pytest.fixture
-def cache(tmp_path, monkeypatch):
-    """A private executable cache folder (JAX's own cache is left as it is)."""
-    folder = tmp_path / "executables"
-    monkeypatch.setattr(programs, "cache_folder", lambda: folder)
-    yield folder
-    programs.forget()
 
 
 def _counting(trainer: Trainer, counts: dict) -> Trainer:

@@ -292,22 +292,17 @@ def test_the_steady_window_starts_at_steady_t0_in_seconds_for_any_dt():
         np.testing.assert_allclose(per["mse_steady"], np.mean(trace.e[window] ** 2, axis=0), rtol=1e-4)
 
 
-def test_a_compensator_without_a_cache_key_is_never_cached(tmp_path, monkeypatch):
+def test_a_compensator_without_a_cache_key_is_never_cached(cache):
     """Rollouts without a compensator, or with one and the `cache_key` naming it, go through the executable cache;
     two compensators that nothing names are each traced, never served from it (catches a cache keyed on the config
     alone, which would fly the first compensator's program for the second: its entry's key is the same)."""
-    from auvjax import programs
-
-    folder = tmp_path / "executables"
-    monkeypatch.setattr(programs, "cache_folder", lambda: folder)
     cfg, key = ON_REF.replace(horizon=1.0), jax.random.key(2)
     push = lambda force: (lambda meas: jnp.full_like(meas.nu, force))
     plain = rollout.make_rollout(cfg, 2)(key)[0]["mse"]
-    assert len(list(folder.glob("*.pkl"))) == 1
+    assert len(list(cache.glob("*.pkl"))) == 1
     pushed = [rollout.make_rollout(cfg, 2, compensator=push(f))(key)[0]["mse"] for f in (50.0, -50.0)]
-    assert len(list(folder.glob("*.pkl"))) == 1
+    assert len(list(cache.glob("*.pkl"))) == 1
     named = [rollout.make_rollout(cfg, 2, compensator=push(f), cache_key=f)(key)[0]["mse"] for f in (50.0, -50.0)]
-    assert len(list(folder.glob("*.pkl"))) == 3
+    assert len(list(cache.glob("*.pkl"))) == 3
     for got in (pushed, named):
         assert np.all(np.asarray(got[0]) != np.asarray(got[1])) and np.all(np.asarray(got[0]) != np.asarray(plain))
-    programs.forget()
