@@ -2,16 +2,16 @@
 
 JAX's persistent compilation cache (`cli.use_compile_cache`) skips XLA's compile, but a new process still traces
 and lowers every program to find its entry: about 3 s for the `paper` trainer's init and chunk on a 2-core CPU.
-This cache stores the compiled executable itself (`jax.experimental.serialize_executable`), keyed on what shapes
-the program without tracing it: a name, the arguments' tree structure (which holds every static config field) and
-abstract values, the donated arguments, the digest of the package's source files its module can reach
-(`source_digest`), the JAX and jaxlib versions, the backend and its first device, XLA_FLAGS and the JAX options that
-change a lowering (the trainer's threefry choice is a static config field, so it is in the tree). A hit loads the
-executable in about a second; a miss traces, lowers and compiles (the misses side by side in threads) and stores the
-result atomically, removing that program's entries from other source code. It lives in `executables/` inside the
-compilation cache folder and is on exactly when that cache is. Within a process the last `KEPT` executables loaded
-or compiled stay in memory by their entry's path, so a second run of one config in the same process (a resume, a
-notebook, `evaluate` on several runs) loads nothing again.
+This cache stores the compiled executable itself (`jax.experimental.serialize_executable`), keyed on what shapes the
+program without tracing it: a name, the arguments' tree structure (which holds every static config field) and
+abstract values, the donated arguments, the digest of the code (not the comments or docstrings) of the package's
+files its module can reach (`source_digest`), the JAX and jaxlib versions, the backend and its first device,
+XLA_FLAGS and the JAX options that change a lowering (the trainer's threefry choice is a static config field, so it
+is in the tree). A hit loads the executable in about a second; a miss traces, lowers and compiles (the misses side by
+side in threads) and stores the result atomically, removing that program's entries from other source code. It lives
+in `executables/` inside the compilation cache folder and is on exactly when that cache is. Within a process the last
+`KEPT` executables loaded or compiled stay in memory by their entry's path, so a second run of one config in the same
+process (a resume, a notebook, `evaluate` on several runs) loads nothing again.
 
 A program may only depend on its arguments and the package's code that its function's module reaches through
 imports (as the trainer's init and chunk do); it runs on the first device. `cached_jit` serves any such function
@@ -65,16 +65,15 @@ def cache_folder() -> Path | None:
     return Path(folder) / FOLDER
 
 
-def _imports(root: Path, path: Path) -> set[Path]:
-    """The files of the package's modules that the `auvjax` imports anywhere in `path` name (in a function too)."""
+def _imports(root: Path, tree: ast.Module) -> set[Path]:
+    """The files of the package's modules that the `auvjax` imports anywhere in `tree` name (in a function too)."""
     names = set()
-    for node in ast.walk(ast.parse(path.read_bytes())):
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names.update(a.name for a in node.names if a.name.split(".")[0] == "auvjax")
         elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "auvjax":
             names.add(node.module)
             names.update(f"{node.module}.{a.name}" for a in node.names)  # a submodule, where one is so named
-    names.discard("auvjax")  # `from auvjax import x` names x, not the package's __init__
     return {f for f in (_module_file(root, n) for n in names) if f is not None}
 
 
@@ -86,28 +85,40 @@ def _module_file(root: Path, module: str) -> Path | None:
                  if p.is_file()), None)
 
 
+def _code(tree: ast.Module) -> bytes:
+    """What of a module's syntax tree a program can depend on: the tree without its docstrings, dumped without line
+    numbers (so a comment, a docstring or a layout edit leaves it as it is)."""
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body
+                and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                and isinstance(body[0].value.value, str)):
+            node.body = body[1:]
+    return ast.dump(tree).encode()
+
+
 @functools.lru_cache(maxsize=None)
 def source_digest(module: str = "auvjax", root: str | None = None) -> str:
-    """SHA-256 (path and bytes) of the package's Python files that `module` can reach (its own and, through the
-    package's imports written anywhere in them, theirs) and of the package's __init__ (not of what it imports).
-    So an edit to a file a program cannot reach (the CLIs, the reports, the checkpoints) keeps its entries; any
-    other edit misses them. For the package itself, or a module outside it (a test's function): every file of the
-    package. `root`: the package's folder (default: this one's)."""
+    """SHA-256 (path and code, `_code`) of the package's Python files that `module` can reach (its own and, through
+    the package's imports written anywhere in them, theirs) and of the package's __init__ (not of what it imports).
+    So an edit to a file a program cannot reach (the CLIs, the reports, the checkpoints), or to a comment or a
+    docstring anywhere, keeps its entries; any other edit misses them. For the package itself, or a module outside
+    it (a test's function): every file of the package. `root`: the package's folder (default: this one's)."""
     base = Path(__file__).resolve().parent if root is None else Path(root)
     start = _module_file(base, module) if module.startswith("auvjax.") else None
+    trees = {}
     if start is None:
-        reach = set(base.rglob("*.py"))
+        trees = {path: ast.parse(path.read_bytes()) for path in base.rglob("*.py")}
     else:
-        reach, todo = set(), [start]
-        while todo:
+        todo = [start, base / "__init__.py"]  # __init__ runs on every import of the package (its lazy imports
+        while todo:  # serve no program)
             path = todo.pop()
-            if path not in reach:
-                reach.add(path)
-                todo += _imports(base, path)
-        reach.add(base / "__init__.py")  # run by every import of the package (its lazy imports serve no program)
+            if path not in trees:
+                trees[path] = ast.parse(path.read_bytes())
+                todo += _imports(base, trees[path]) if path != base / "__init__.py" else []
     h = hashlib.sha256()
-    for path in sorted(reach):
-        h.update(str(path.relative_to(base)).encode() + b"\0" + path.read_bytes() + b"\0")
+    for path in sorted(trees):
+        h.update(str(path.relative_to(base)).encode() + b"\0" + _code(trees[path]) + b"\0")
     return h.hexdigest()
 
 
@@ -240,16 +251,21 @@ def _named(fn: Callable, name: str) -> Callable:
     return program
 
 
-def compile_programs(programs: dict[str, Program]) -> tuple[dict, list[str]]:
+def compile_programs(programs: dict[str, Program], reuse_jax: bool = False) -> tuple[dict, list[str]]:
     """Each program as a `jax.stages.Compiled`, loaded from the executable cache or compiled (and stored there);
     also the names that were compiled. The misses are traced and lowered in turn, then compiled in threads side
     by side (XLA releases the interpreter while it compiles). With the cache off every program is compiled.
 
     An executable that JAX's persistent cache loaded does not serialize whole on XLA:CPU (a later process would
-    fail with "Function ... not found"), so only executables XLA compiled here are stored. To keep JAX's cache
-    from serving them, each program's module is named after its entry's path (`<name>_<hash of the path>`, and
-    the path holds the key), so JAX holds one only after this cache stored it. Where JAX still serves it (the
-    entry was removed or broken since), it is compiled once more under a name of its own and stored."""
+    fail with "Function ... not found"), so only executables XLA compiled here are stored. After an edit that
+    leaves a program's lowering as it was, JAX's cache holds it, and `reuse_jax` says what to do:
+    - False (the trainer's programs: a one-off compile buys every later run a load): each program's module is
+      named after its entry's path (`<name>_<hash of the path>`, and the path holds the key), so JAX holds one only
+      after this cache stored it; where JAX still serves it (the entry was removed or broken since), it is compiled
+      once more under a name of its own and stored;
+    - True (`cached_jit`'s small programs, the edit loop's): the module is named after the cache's folder, not the
+      source, so JAX's cache serves the program as it serves a plain jit, and it is used and not stored (until an
+      edit changes its lowering and XLA compiles it)."""
     paths = {n: entry_path(n, p) for n, p in programs.items()}
     out = {n: _load(paths[n]) for n in programs}
     missed = [n for n in programs if out[n] is None]
@@ -258,28 +274,33 @@ def compile_programs(programs: dict[str, Program]) -> tuple[dict, list[str]]:
         fn = _named(programs[n].fn, f"{n.replace('-', '_')}_{salt}")
         return jax.jit(fn, donate_argnums=programs[n].donate_argnums).lower(*programs[n].args)
 
-    lowered = {n: lower(n, hashlib.sha256(str(paths[n]).encode()).hexdigest()[:16]) for n in missed}
+    def salt(n: str) -> str:
+        return hashlib.sha256(str(paths[n].parent if reuse_jax else paths[n]).encode()).hexdigest()[:16]
+
+    lowered = {n: lower(n, salt(n) if paths[n] is not None else "") for n in missed}
     with ThreadPoolExecutor(max(1, min(len(missed), os.cpu_count() or 1))) as pool:
         results = dict(zip(missed, pool.map(lambda n: _compile(lowered[n]), missed)))
     for n in missed:
         compiled, served = results[n]
-        if paths[n] is not None and served:
+        if paths[n] is not None and served and not reuse_jax:
             compiled, served = _compile(lower(n, secrets.token_hex(8)))
         out[n] = compiled
         _keep(paths[n], compiled)
         if paths[n] is not None:
-            if served:
+            if not served:
+                _store(paths[n], compiled)
+            elif not reuse_jax:
                 print(f"auvjax: note: {n} came from JAX's compilation cache, which cannot be kept whole: not "
                       "stored", file=sys.stderr)
-            else:
-                _store(paths[n], compiled)
     return out, missed
 
 
 def cached_jit(fn: Callable, static_argnums: tuple[int, ...] = (), closure=(), sources: tuple[str, ...] = ()):
     """`jax.jit(fn, static_argnums=...)` whose programs go through the executable cache: a new process that calls
     it with argument shapes (and static values) seen before loads the executable and traces nothing (a small
-    program: about a quarter of a trace, lower and JAX-cache load). Each signature compiles once per process.
+    program: about a quarter of a trace, lower and JAX-cache load). Each signature compiles once per process. After
+    an edit that leaves its lowering as it was, JAX's cache serves it as it would a plain jit (`compile_programs`'
+    `reuse_jax`): a first run after an edit costs what it would without this cache.
 
     `fn` may depend only on its arguments, on `closure` (a hashable whose repr shows its whole value: the configs a
     closure was built from) and on the package's code that its own module and the modules named in `sources`
@@ -310,7 +331,7 @@ def cached_jit(fn: Callable, static_argnums: tuple[int, ...] = (), closure=(), s
             bound.__module__ = fn.__module__  # the source digest is that of fn's module
             extra = fixed_part + repr(statics) if closure or sources or statics else ""
             name = f"{base}.{hashlib.sha256(extra.encode()).hexdigest()[:12]}" if extra else base
-            memo[signature] = compile_programs({name: Program(bound, dynamic)})[0][name]
+            memo[signature] = compile_programs({name: Program(bound, dynamic)}, reuse_jax=True)[0][name]
         return memo[signature](*dynamic)
 
     call.lower = jitted.lower

@@ -85,10 +85,31 @@ def test_the_source_digest_covers_the_files_a_module_reaches_and_no_other(tmp_pa
     (pkg / "other.py").write_text("O = 2\n")
     assert digest() == base and digest("test_module") != whole  # a test's function: the whole package
     for name in ("a.py", "b.py", "d.py", "sub/c.py", "__init__.py"):
-        (pkg / name).write_text(text[name] + "# edited\n")
+        (pkg / name).write_text(text[name] + "E = 0\n")
         assert digest() != base, name
         (pkg / name).write_text(text[name])
     assert digest() == base
+
+
+def test_the_source_digest_is_the_code_not_its_comments_or_docstrings(tmp_path):
+    """A comment, a docstring or a blank line keeps a module's digest (the edit loop's most common edit keeps every
+    executable); a function's first statement, a string that is not a docstring and a changed name do not
+    (catches a digest of the file's bytes, one that drops a body's first statement whatever it is, and one that
+    drops every string)."""
+    pkg = tmp_path / "auvjax"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    body = '"""Module."""\nS = "s"\n\n\ndef f(x):\n    """Doc."""\n    return x + 1\n\n\ndef g(x):\n    return 2 * x\n'
+    digest = lambda: programs.source_digest.__wrapped__("auvjax.m", str(pkg))
+    (pkg / "m.py").write_text(body)
+    base = digest()
+    for same in (body.replace('"""Doc."""', '"""Another doc."""'), body.replace('"""Module."""', '"""Other."""'),
+                 body.replace("return x + 1", "return x + 1  # one more"), "# a header\n" + body + "\n\n"):
+        (pkg / "m.py").write_text(same)
+        assert digest() == base, same
+    for other in (body.replace("2 * x", "3 * x"), body.replace('S = "s"', 'S = "t"'), body.replace("def g", "def h")):
+        (pkg / "m.py").write_text(other)
+        assert digest() != base, other
 
 
 def _double(x):
@@ -156,6 +177,32 @@ def test_a_program_jax_served_is_compiled_again_and_never_stored(cache, monkeypa
     assert compiled == ["double"] and not programs.entry_path("double", program).exists()
     assert "not stored" in capsys.readouterr().err
     np.testing.assert_array_equal(np.asarray(got["double"](jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
+
+
+def test_a_cached_jit_program_jax_served_is_used_as_a_plain_jit(cache, monkeypatch, capsys):
+    """With `reuse_jax` (`cached_jit`'s), a program JAX's cache served is used once, not compiled again and not
+    stored, and its module's name does not follow the source, so that after an edit that leaves its lowering as
+    it was JAX's cache can serve it; without it the name follows the source (catches a served executable stored,
+    a second compile in the edit loop, a name salted by the source, which JAX's cache could never serve after an
+    edit, and a cached_jit on the trainer's policy)."""
+    calls = []
+
+    def served(lowered):
+        calls.append(lowered.as_text())
+        return lowered.compile(), True
+
+    monkeypatch.setattr(programs, "_compile", served)
+    program = programs.Program(_double, (jnp.arange(4.0),))
+    for reuse, digest in ((True, "a"), (True, "b"), (False, "a"), (False, "b")):
+        monkeypatch.setattr(programs, "source_digest", lambda *where, d=digest: d * 64)
+        got, compiled = programs.compile_programs({"double": program}, reuse_jax=reuse)
+        assert compiled == ["double"] and not programs.entry_path("double", program).exists()
+        np.testing.assert_array_equal(np.asarray(got["double"](jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
+        programs.forget()
+    assert len(calls) == 2 + 4 and calls[0] == calls[1] and calls[2] != calls[4]
+    np.testing.assert_array_equal(np.asarray(programs.cached_jit(_double)(jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
+    assert len(calls) == 7 and not list(cache.glob("*.pkl"))  # cached_jit's policy
+    assert capsys.readouterr().err.count("not stored") == 2  # only where the trainer's policy would have kept it
 
 
 def test_a_process_keeps_its_last_programs_in_memory(cache, monkeypatch):
