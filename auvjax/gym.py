@@ -26,6 +26,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from auvjax import env as envlib
+from auvjax import programs
 from auvjax.config import apply_updates, check_fields, field_paths
 from auvjax.rollout import validate
 from auvjax.streams import stream_key
@@ -113,7 +114,7 @@ _v_reset = jax.vmap(envlib.reset, in_axes=(0, None))
 _v_step = jax.vmap(envlib.step, in_axes=(0, 0, 0, None))
 
 
-@functools.partial(jax.jit, static_argnames="num_envs")
+@functools.partial(programs.cached_jit, static_argnums=(2,))
 def vector_reset(env_cfg: envlib.EnvConfig, key, num_envs: int):
     """(key, obs, state) of `num_envs` fresh environments drawn from `key` (split once, then per environment)."""
     key, k = jax.random.split(key)
@@ -121,7 +122,7 @@ def vector_reset(env_cfg: envlib.EnvConfig, key, num_envs: int):
     return key, obs, state
 
 
-@jax.jit
+@programs.cached_jit
 def vector_step(env_cfg: envlib.EnvConfig, key, state, action, clock_end):
     """One vector step with same-step autoreset, one program: (key, obs, state, final_obs, reward, terminated,
     truncated, sanitized, sq_err). `final_obs` is every environment's observation after the step; `obs` the same
@@ -143,7 +144,7 @@ def vector_step(env_cfg: envlib.EnvConfig, key, state, action, clock_end):
     return key, obs, state, final_obs, reward, terminated, truncated, bad, info["sq_err"]
 
 
-@jax.jit
+@programs.cached_jit
 def _host_step(env_cfg: envlib.EnvConfig, key, state, action, clock_end):
     """`vector_step` with what goes to the host packed into one array (one transfer): (key, state, columns of obs,
     final_obs, reward, terminated, truncated, sanitized, sq_err)."""
@@ -287,8 +288,8 @@ class AuvVectorEnv(_Seeded, gymnasium.vector.VectorEnv):
                      for i in range(self.num_envs))
 
 
-_reset = jax.jit(envlib.reset)
-_step = jax.jit(envlib.step)
+_reset = programs.cached_jit(envlib.reset)  # executables kept between processes (`auvjax.programs`)
+_step = programs.cached_jit(envlib.step)
 
 
 class AuvEnv(_Seeded, gymnasium.Env):

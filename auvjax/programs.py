@@ -133,6 +133,12 @@ def _abstract(leaf) -> str:
     return str(jax.typeof(leaf))
 
 
+def _aval_key(leaf) -> tuple:
+    """What of an argument shapes its program, read without building its abstract value (a call's memo key: a
+    twentieth of `_abstract`'s time)."""
+    return type(leaf), getattr(leaf, "shape", None), getattr(leaf, "dtype", None), getattr(leaf, "weak_type", None)
+
+
 def program_key(name: str, program: Program) -> str:
     """The cache key of `program` under `name` (hex SHA-256; see the module docstring for what goes in)."""
     leaves, tree = jax.tree.flatten(program.args)
@@ -320,7 +326,7 @@ def cached_jit(fn: Callable, static_argnums: tuple[int, ...] = (), closure=(), s
         leaves, tree = jax.tree.flatten(dynamic)
         if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
             return jitted(*args)
-        signature = (statics, tree, tuple(map(_abstract, leaves)))
+        signature = (statics, tree, jax.config.jax_enable_x64, tuple(map(_aval_key, leaves)))
         if signature not in memo:
             fixed, count = dict(zip(static_argnums, statics)), len(args)
 
@@ -334,5 +340,6 @@ def cached_jit(fn: Callable, static_argnums: tuple[int, ...] = (), closure=(), s
             memo[signature] = compile_programs({name: Program(bound, dynamic)}, reuse_jax=True)[0][name]
         return memo[signature](*dynamic)
 
+    functools.update_wrapper(call, fn)
     call.lower = jitted.lower
     return call

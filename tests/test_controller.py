@@ -119,7 +119,7 @@ def test_oracle_beats_nominal_by_100x_and_none_drifts():
     base = base.replace(plant=base.plant.replace(eps_mass=0.01))
     runs = [rollout.make_rollout(base.replace(controller=base.controller.replace(controller=c)), 4)
             for c in ("nominal", "oracle", "none")]
-    results = jax.device_get(jax.jit(lambda k: [r(k)[:2] for r in runs])(jax.random.key(7)))  # one compile
+    results = jax.device_get([r(jax.random.key(7))[:2] for r in runs])
     nominal, oracle, none = (summarize(per, div) for per, div in results)
     assert nominal["outcomes"]["tracked"] == oracle["outcomes"]["tracked"] == 4
     for a in ("x", "y", "psi"):
@@ -150,6 +150,6 @@ def test_the_oracle_feeds_the_disturbance_forward_at_mid_sample_and_cancels_a_cu
     current = base.replace(disturbance=base.disturbance.replace(disturbance="current", current_sigma=0.0,
                                                                 current_speed=0.5))
     runs = [rollout.make_rollout(c, 4) for c in (base, current)]
-    (paper, _), (steady, _) = jax.device_get(jax.jit(lambda k: [r(k)[:2] for r in runs])(jax.random.key(7)))
+    (paper, _), (steady, _) = jax.device_get([r(jax.random.key(7))[:2] for r in runs])
     assert np.max(paper["mse_steady"][:2]) < 2e-6, paper["mse_steady"]
     assert np.max(steady["mse_steady"][:2]) < 1e-3, steady["mse_steady"]

@@ -254,7 +254,8 @@ def _scaled(gain: float, counts: dict):
 def test_cached_jit_loads_in_a_new_process_and_keys_on_its_closure_and_statics(cache):
     """A second `cached_jit` of one function (nothing kept in memory: a new process) loads the executable, traces
     nothing and gives the same values; another closure value or static value is its own program (catches a key
-    without the closure, which would serve gain 2's program for gain 3, and one without the static arguments)."""
+    without the closure, which would serve gain 2's program for gain 3, one without the static arguments, and a
+    call's memo without the arguments' shapes or dtypes)."""
     x = jnp.arange(4.0)
     counts = {}
     first = programs.cached_jit(_scaled(2.0, counts), static_argnums=(1,), closure=2.0)
@@ -270,6 +271,9 @@ def test_cached_jit_loads_in_a_new_process_and_keys_on_its_closure_and_statics(c
     np.testing.assert_array_equal(np.asarray(other(x, 1)), 3.0 * np.arange(4) + 1)
     np.testing.assert_array_equal(np.asarray(again(x, 5)), 2.0 * np.arange(4) + 5)
     assert counts == {"traces": 2} and len(list(cache.glob("*.pkl"))) == 3
+    np.testing.assert_array_equal(np.asarray(again(jnp.arange(5.0), 1)), 2.0 * np.arange(5) + 1)
+    assert np.asarray(again(jnp.arange(4), 1)).dtype == np.float32  # an int argument: its own program
+    assert counts == {"traces": 4}
 
 
 def test_cached_jit_inside_a_trace_and_its_sources(cache, monkeypatch):

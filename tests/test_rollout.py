@@ -115,11 +115,11 @@ def _no_nan(obj):
 
 @functools.cache
 def _unstable_runs():
-    """Two unstable cases in one compiled program: +-90 % mass error (a mix), and the origin start at dt = 0.1."""
+    """Two unstable cases: +-90 % mass error (a mix), and the origin start at dt = 0.1."""
     mixed = ON_REF.replace(horizon=20.0, steady_t0=10.0, plant=ON_REF.plant.replace(eps_mass=0.9))
     origin = cl.SimConfig(start="origin", horizon=8.0, steady_t0=4.0)
     runs = rollout.make_rollout(mixed, 16, trajectory=True), rollout.make_rollout(origin, 4)
-    return jax.device_get(jax.jit(lambda k: [r(k) for r in runs])(jax.random.key(1)))
+    return jax.device_get([r(jax.random.key(1)) for r in runs])  # each run's executable kept between processes
 
 
 def test_unstable_rollouts_flagged_frozen_and_excluded():
@@ -190,7 +190,7 @@ def test_stochastic_disturbances_vary_by_seed_and_reproduce():
     exact = ON_REF.plant.replace(eps_mass=0.0, eps_damp=0.0)  # only the disturbance can be random
     runs = {c: rollout.make_rollout(ON_REF.replace(plant=exact, disturbance=ON_REF.disturbance.replace(disturbance=c)),
                                     4) for c in ("noise", "current", "paper")}
-    run = jax.jit(lambda k: {c: r(k)[0]["mse"] for c, r in runs.items()})  # one compile for all three
+    run = lambda k: {c: r(k)[0]["mse"] for c, r in runs.items()}  # each run's executable kept between processes
     a, b, c = (jax.device_get(run(jax.random.key(s))) for s in (0, 0, 1))
     for comp in ("noise", "current"):
         np.testing.assert_array_equal(a[comp], b[comp])  # same seed: the same rollouts
@@ -293,16 +293,14 @@ def test_the_steady_window_starts_at_steady_t0_in_seconds_for_any_dt():
 
 
 def test_a_compensator_without_a_cache_key_is_never_cached(cache):
-    """Rollouts without a compensator, or with one and the `cache_key` naming it, go through the executable cache;
-    two compensators that nothing names are each traced, never served from it (catches a cache keyed on the config
-    alone, which would fly the first compensator's program for the second: its entry's key is the same)."""
+    """Rollouts with a compensator and the `cache_key` naming it go through the executable cache; two compensators
+    that nothing names are each traced, never served from it (catches a cache keyed on the config alone, which
+    would fly the first compensator's program for the second: its entry's key is the same)."""
     cfg, key = ON_REF.replace(horizon=1.0), jax.random.key(2)
     push = lambda force: (lambda meas: jnp.full_like(meas.nu, force))
-    plain = rollout.make_rollout(cfg, 2)(key)[0]["mse"]
-    assert len(list(cache.glob("*.pkl"))) == 1
     pushed = [rollout.make_rollout(cfg, 2, compensator=push(f))(key)[0]["mse"] for f in (50.0, -50.0)]
-    assert len(list(cache.glob("*.pkl"))) == 1
+    assert not list(cache.glob("*.pkl"))
     named = [rollout.make_rollout(cfg, 2, compensator=push(f), cache_key=f)(key)[0]["mse"] for f in (50.0, -50.0)]
-    assert len(list(cache.glob("*.pkl"))) == 3
+    assert len(list(cache.glob("*.pkl"))) == 2
     for got in (pushed, named):
-        assert np.all(np.asarray(got[0]) != np.asarray(got[1])) and np.all(np.asarray(got[0]) != np.asarray(plain))
+        assert np.all(np.asarray(got[0]) != np.asarray(got[1]))

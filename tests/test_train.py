@@ -175,7 +175,7 @@ def test_cli_bad_flags_exit_2_with_one_line(args, flag, tmp_path, capsys, monkey
 def test_make_train_is_the_scanned_train(tiny_cfg, jitted):
     from auvjax.trainer import make_train
 
-    a, _ = jax.jit(make_train(tiny_cfg))(jax.random.key(7))
+    a, _ = cached_jit(make_train(tiny_cfg), closure=tiny_cfg)(jax.random.key(7))
     b, _ = jitted[2](jax.random.key(7), tiny_cfg)
     c, _ = jitted[2](jax.random.key(8), tiny_cfg)
     # make_train closes over the config, so XLA folds its values as constants: the same computation up to float
