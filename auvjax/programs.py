@@ -65,8 +65,8 @@ def cache_folder() -> Path | None:
     return Path(folder) / FOLDER
 
 
-def _imports(root: Path, tree: ast.Module) -> set[Path]:
-    """The files of the package's modules that the `auvjax` imports anywhere in `tree` name (in a function too)."""
+def _imported(tree: ast.Module) -> set[str]:
+    """The package's modules that the `auvjax` imports anywhere in `tree` name (in a function too)."""
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -74,7 +74,7 @@ def _imports(root: Path, tree: ast.Module) -> set[Path]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "auvjax":
             names.add(node.module)
             names.update(f"{node.module}.{a.name}" for a in node.names)  # a submodule, where one is so named
-    return {f for f in (_module_file(root, n) for n in names) if f is not None}
+    return names
 
 
 def _module_file(root: Path, module: str) -> Path | None:
@@ -98,6 +98,15 @@ def _code(tree: ast.Module) -> bytes:
 
 
 @functools.lru_cache(maxsize=None)
+def _parsed(source: bytes) -> tuple[bytes, frozenset[str]]:
+    """(SHA-256 of `_code`, the `auvjax` modules imported) of one file's source, parsed once per process (every
+    module's digest shares its files')."""
+    tree = ast.parse(source)
+    names = frozenset(_imported(tree))
+    return hashlib.sha256(_code(tree)).digest(), names
+
+
+@functools.lru_cache(maxsize=None)
 def source_digest(module: str = "auvjax", root: str | None = None) -> str:
     """SHA-256 (path and code, `_code`) of the package's Python files that `module` can reach (its own and, through
     the package's imports written anywhere in them, theirs) and of the package's __init__ (not of what it imports).
@@ -106,19 +115,20 @@ def source_digest(module: str = "auvjax", root: str | None = None) -> str:
     it (a test's function): every file of the package. `root`: the package's folder (default: this one's)."""
     base = Path(__file__).resolve().parent if root is None else Path(root)
     start = _module_file(base, module) if module.startswith("auvjax.") else None
-    trees = {}
+    code = {}
     if start is None:
-        trees = {path: ast.parse(path.read_bytes()) for path in base.rglob("*.py")}
+        code = {path: _parsed(path.read_bytes())[0] for path in base.rglob("*.py")}
     else:
         todo = [start, base / "__init__.py"]  # __init__ runs on every import of the package (its lazy imports
         while todo:  # serve no program)
             path = todo.pop()
-            if path not in trees:
-                trees[path] = ast.parse(path.read_bytes())
-                todo += _imports(base, trees[path]) if path != base / "__init__.py" else []
+            if path not in code:
+                code[path], names = _parsed(path.read_bytes())
+                if path != base / "__init__.py":
+                    todo += [f for f in (_module_file(base, n) for n in names) if f is not None]
     h = hashlib.sha256()
-    for path in sorted(trees):
-        h.update(str(path.relative_to(base)).encode() + b"\0" + _code(trees[path]) + b"\0")
+    for path in sorted(code):
+        h.update(str(path.relative_to(base)).encode() + b"\0" + code[path] + b"\0")
     return h.hexdigest()
 
 

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import closed_loop as cl
+from auvjax import programs
 from auvjax.controller import virtual_control
 from auvjax.dynamics import column, columns
 from auvjax.metrics import AXES
@@ -66,7 +67,7 @@ def error_force_run(sim: cl.SimConfig, num_rollouts: int):
         state, (force, sq, tau) = jax.lax.scan(body, state, jnp.arange(sim.num_steps))
         return force, sq, tau, state.diverged
 
-    return jax.jit(run)
+    return programs.cached_jit(run, closure=(sim, num_rollouts))
 
 
 def base_levels(sim: cl.SimConfig, key, num_rollouts: int) -> dict:
