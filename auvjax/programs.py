@@ -267,21 +267,16 @@ def _named(fn: Callable, name: str) -> Callable:
     return program
 
 
-def compile_programs(programs: dict[str, Program], reuse_jax: bool = False) -> tuple[dict, list[str]]:
+def compile_programs(programs: dict[str, Program]) -> tuple[dict, list[str]]:
     """Each program as a `jax.stages.Compiled`, loaded from the executable cache or compiled (and stored there);
     also the names that were compiled. The misses are traced and lowered in turn, then compiled in threads side
     by side (XLA releases the interpreter while it compiles). With the cache off every program is compiled.
 
     An executable that JAX's persistent cache loaded does not serialize whole on XLA:CPU (a later process would
-    fail with "Function ... not found"), so only executables XLA compiled here are stored. After an edit that
-    leaves a program's lowering as it was, JAX's cache holds it, and `reuse_jax` says what to do:
-    - False (the trainer's programs: a one-off compile buys every later run a load): each program's module is
-      named after its entry's path (`<name>_<hash of the path>`, and the path holds the key), so JAX holds one only
-      after this cache stored it; where JAX still serves it (the entry was removed or broken since), it is compiled
-      once more under a name of its own and stored;
-    - True (`cached_jit`'s small programs, the edit loop's): the module is named after the cache's folder, not the
-      source, so JAX's cache serves the program as it serves a plain jit, and it is used and not stored (until an
-      edit changes its lowering and XLA compiles it)."""
+    fail with "Function ... not found"), so only executables XLA compiled here are stored. To keep JAX's cache
+    from serving them, each program's module is named after its entry's path (`<name>_<hash of the path>`, and
+    the path holds the key), so JAX holds one only after this cache stored it. Where JAX still serves it (the
+    entry was removed or broken since), it is compiled once more under a name of its own and stored."""
     paths = {n: entry_path(n, p) for n, p in programs.items()}
     out = {n: _load(paths[n]) for n in programs}
     missed = [n for n in programs if out[n] is None]
@@ -290,33 +285,28 @@ def compile_programs(programs: dict[str, Program], reuse_jax: bool = False) -> t
         fn = _named(programs[n].fn, f"{n.replace('-', '_')}_{salt}")
         return jax.jit(fn, donate_argnums=programs[n].donate_argnums).lower(*programs[n].args)
 
-    def salt(n: str) -> str:
-        return hashlib.sha256(str(paths[n].parent if reuse_jax else paths[n]).encode()).hexdigest()[:16]
-
-    lowered = {n: lower(n, salt(n) if paths[n] is not None else "") for n in missed}
+    lowered = {n: lower(n, hashlib.sha256(str(paths[n]).encode()).hexdigest()[:16]) for n in missed}
     with ThreadPoolExecutor(max(1, min(len(missed), os.cpu_count() or 1))) as pool:
         results = dict(zip(missed, pool.map(lambda n: _compile(lowered[n]), missed)))
     for n in missed:
         compiled, served = results[n]
-        if paths[n] is not None and served and not reuse_jax:
+        if paths[n] is not None and served:
             compiled, served = _compile(lower(n, secrets.token_hex(8)))
         out[n] = compiled
         _keep(paths[n], compiled)
         if paths[n] is not None:
-            if not served:
-                _store(paths[n], compiled)
-            elif not reuse_jax:
+            if served:
                 print(f"auvjax: note: {n} came from JAX's compilation cache, which cannot be kept whole: not "
                       "stored", file=sys.stderr)
+            else:
+                _store(paths[n], compiled)
     return out, missed
 
 
 def cached_jit(fn: Callable, static_argnums: tuple[int, ...] = (), closure=(), sources: tuple[str, ...] = ()):
     """`jax.jit(fn, static_argnums=...)` whose programs go through the executable cache: a new process that calls
     it with argument shapes (and static values) seen before loads the executable and traces nothing (a small
-    program: about a quarter of a trace, lower and JAX-cache load). Each signature compiles once per process. After
-    an edit that leaves its lowering as it was, JAX's cache serves it as it would a plain jit (`compile_programs`'
-    `reuse_jax`): a first run after an edit costs what it would without this cache.
+    program: about a quarter of a trace, lower and JAX-cache load). Each signature compiles once per process.
 
     `fn` may depend only on its arguments, on `closure` (a hashable whose repr shows its whole value: the configs a
     closure was built from) and on the package's code that its own module and the modules named in `sources`
@@ -347,7 +337,7 @@ def cached_jit(fn: Callable, static_argnums: tuple[int, ...] = (), closure=(), s
             bound.__module__ = fn.__module__  # the source digest is that of fn's module
             extra = fixed_part + repr(statics) if closure or sources or statics else ""
             name = f"{base}.{hashlib.sha256(extra.encode()).hexdigest()[:12]}" if extra else base
-            memo[signature] = compile_programs({name: Program(bound, dynamic)}, reuse_jax=True)[0][name]
+            memo[signature] = compile_programs({name: Program(bound, dynamic)})[0][name]
         return memo[signature](*dynamic)
 
     functools.update_wrapper(call, fn)

@@ -179,32 +179,6 @@ def test_a_program_jax_served_is_compiled_again_and_never_stored(cache, monkeypa
     np.testing.assert_array_equal(np.asarray(got["double"](jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
 
 
-def test_a_cached_jit_program_jax_served_is_used_as_a_plain_jit(cache, monkeypatch, capsys):
-    """With `reuse_jax` (`cached_jit`'s), a program JAX's cache served is used once, not compiled again and not
-    stored, and its module's name does not follow the source, so that after an edit that leaves its lowering as
-    it was JAX's cache can serve it; without it the name follows the source (catches a served executable stored,
-    a second compile in the edit loop, a name salted by the source, which JAX's cache could never serve after an
-    edit, and a cached_jit on the trainer's policy)."""
-    calls = []
-
-    def served(lowered):
-        calls.append(lowered.as_text())
-        return lowered.compile(), True
-
-    monkeypatch.setattr(programs, "_compile", served)
-    program = programs.Program(_double, (jnp.arange(4.0),))
-    for reuse, digest in ((True, "a"), (True, "b"), (False, "a"), (False, "b")):
-        monkeypatch.setattr(programs, "source_digest", lambda *where, d=digest: d * 64)
-        got, compiled = programs.compile_programs({"double": program}, reuse_jax=reuse)
-        assert compiled == ["double"] and not programs.entry_path("double", program).exists()
-        np.testing.assert_array_equal(np.asarray(got["double"](jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
-        programs.forget()
-    assert len(calls) == 2 + 4 and calls[0] == calls[1] and calls[2] != calls[4]
-    np.testing.assert_array_equal(np.asarray(programs.cached_jit(_double)(jnp.arange(4.0))), [0.0, 2.0, 4.0, 6.0])
-    assert len(calls) == 7 and not list(cache.glob("*.pkl"))  # cached_jit's policy
-    assert capsys.readouterr().err.count("not stored") == 2  # only where the trainer's policy would have kept it
-
-
 def test_a_process_keeps_its_last_programs_in_memory(cache, monkeypatch):
     """Within a process a compiled or loaded program is served from memory (its entry deleted, the same program comes
     back), another shape is still its own program, and only the last KEPT stay (catches a memory layer keyed on the
