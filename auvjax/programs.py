@@ -24,6 +24,7 @@ from __future__ import annotations
 import ast
 import functools
 import hashlib
+import inspect
 import os
 import pickle
 import secrets
@@ -320,7 +321,9 @@ def cached_jit(fn: Callable, static_argnums: tuple[int, ...] = (), closure=(), s
     fixed_part = repr(closure) + "".join(source_digest(m) for m in sources)
     memo: dict = {}
 
-    def call(*args):
+    def call(*args, **kwargs):
+        if kwargs:  # keywords as positions (`fn` may have no keyword-only parameters)
+            args = inspect.signature(fn).bind(*args, **kwargs).args
         statics = tuple(args[i] for i in static_argnums)
         dynamic = tuple(a for i, a in enumerate(args) if i not in static_argnums)
         leaves, tree = jax.tree.flatten(dynamic)

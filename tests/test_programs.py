@@ -245,6 +245,8 @@ def test_cached_jit_loads_in_a_new_process_and_keys_on_its_closure_and_statics(c
     np.testing.assert_array_equal(np.asarray(other(x, 1)), 3.0 * np.arange(4) + 1)
     np.testing.assert_array_equal(np.asarray(again(x, 5)), 2.0 * np.arange(4) + 5)
     assert counts == {"traces": 2} and len(list(cache.glob("*.pkl"))) == 3
+    np.testing.assert_array_equal(np.asarray(again(x, n=5)), 2.0 * np.arange(4) + 5)  # by keyword: the same program
+    assert counts == {"traces": 2}
     np.testing.assert_array_equal(np.asarray(again(jnp.arange(5.0), 1)), 2.0 * np.arange(5) + 1)
     assert np.asarray(again(jnp.arange(4), 1)).dtype == np.float32  # an int argument: its own program
     assert counts == {"traces": 4}
