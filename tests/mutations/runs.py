@@ -527,4 +527,9 @@ MUT = [
      '    return type(leaf), getattr(leaf, "shape", None), getattr(leaf, "weak_type", None)',
      "a cached_jit's call memo without the arguments' dtypes (a float program called with ints)",
      'tests/test_programs.py::test_cached_jit_loads_in_a_new_process_and_keys_on_its_closure_and_statics'),
+    ('auvjax/programs.py',
+     '        if kwargs:  # keywords as positions',
+     '        if False:  # keywords as positions',
+     "a cached_jit that drops keyword arguments (vector_reset(cfg, key, num_envs=4) fails)",
+     'tests/test_programs.py::test_cached_jit_loads_in_a_new_process_and_keys_on_its_closure_and_statics'),
 ]
