@@ -6,10 +6,10 @@ The table lives in tests/mutations/, one module per area of the code (sim, learn
 position in their concatenation, in that order, and a PART (say `auvjax/programs.py` or `test_resume`) picks every
 mutation whose file or test contains it; with neither, all run. Copies the repository (without .venv, runs, .git) to
 a temporary folder, applies one mutation at a time, runs the test that exists to catch it (with the copy first on
-PYTHONPATH) and prints CAUGHT or MISSED. Each named test is of the quick tier (-m "not slow"), so the quick tests
-catch every mutation here, except those in SLOW_CATCHERS (end-to-end CLI runs the quick tier cannot afford; run in
-the whole suite). Not collected by pytest (it runs one test per mutation); run it after changing a test or the code
-a mutation names.
+PYTHONPATH, in the mutants' own compilation cache, `CACHE`) and prints CAUGHT or MISSED. Each named test is of the
+quick tier (-m "not slow"), so the quick tests catch every mutation here, except those in SLOW_CATCHERS (end-to-end
+CLI runs the quick tier cannot afford; run in the whole suite). Not collected by pytest (it runs one test per
+mutation); run it after changing a test or the code a mutation names.
 """
 import os
 import shutil
@@ -23,6 +23,9 @@ from mutations import learning, runs, sim, studies
 SRC = Path(__file__).resolve().parents[1]
 # (file, original text, mutated text, the mistake, the test that must fail), area by area
 MUT = sim.MUT + learning.MUT + runs.MUT + studies.MUT
+# the mutants' own compilation cache: storing a mutant's program removes the entries of that program's other code,
+# which in the suite's cache (tests/conftest.py) would be the tree's own, compiled again by its next run
+CACHE = Path(tempfile.gettempdir()) / "auvjax-xla-cache-mutants"
 # named tests allowed outside the quick tier: each trains a tiny run end to end (about 4-5 s)
 SLOW_CATCHERS = {'tests/test_tensorboard.py::test_train_writes_metrics_jsonl_scalars_to_tensorboard',
                  'tests/test_tensorboard.py::test_sweep_writes_one_run_per_member'}
@@ -42,7 +45,8 @@ def main(only: list[str]) -> int:
             raise SystemExit(f"mutation {i} ({name}): {old!r} is no longer in {path}; "
                              "update its entry in tests/mutations/")
         (dst / path).write_text(text.replace(old, new))
-        env = {**os.environ, "PYTHONPATH": str(dst)}
+        env = {**os.environ, "PYTHONPATH": str(dst), "JAX_COMPILATION_CACHE_DIR": str(CACHE),
+               "AUVJAX_COMPILE_CACHE": str(CACHE)}
         tier = [] if test in SLOW_CATCHERS else ["-m", "not slow"]
         r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tier, test],
                            cwd=dst, env=env, capture_output=True, text=True)
