@@ -112,8 +112,9 @@ def source_digest(module: str = "auvjax", root: str | None = None) -> str:
     """SHA-256 (path and code, `_code`) of the package's Python files that `module` can reach (its own and, through
     the package's imports written anywhere in them, theirs) and of the package's __init__ (not of what it imports).
     So an edit to a file a program cannot reach (the CLIs, the reports, the checkpoints), or to a comment or a
-    docstring anywhere, keeps its entries; any other edit misses them. For the package itself, or a module outside
-    it (a test's function): every file of the package. `root`: the package's folder (default: this one's)."""
+    docstring anywhere, keeps its entries; any other edit misses them. For the package itself: every file of the
+    package; for a module outside it (a test's function), that module's file as well. `root`: the package's folder
+    (default: this one's)."""
     base = Path(__file__).resolve().parent if root is None else Path(root)
     start = _module_file(base, module) if module.startswith("auvjax.") else None
     code = {}
@@ -130,6 +131,9 @@ def source_digest(module: str = "auvjax", root: str | None = None) -> str:
     h = hashlib.sha256()
     for path in sorted(code):
         h.update(str(path.relative_to(base)).encode() + b"\0" + code[path] + b"\0")
+    outside = getattr(sys.modules.get(module), "__file__", None) if module.split(".")[0] != "auvjax" else None
+    if outside is not None and outside.endswith(".py"):  # a test's module: its own code too
+        h.update(module.encode() + b"\0" + _parsed(Path(outside).read_bytes())[0] + b"\0")
     return h.hexdigest()
 
 

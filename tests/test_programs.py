@@ -1,5 +1,8 @@
 """The executable cache (auvjax/programs.py): a hit loads the program whole, traces nothing and computes what the
 compiled program computes; the key tells apart what changes a program and only that; a bad entry is a miss."""
+import sys
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -67,7 +70,7 @@ def test_key_follows_what_shapes_the_program(tiny_cfg, monkeypatch):
     assert programs.program_key("p", programs.Program(trainer.init, (key, tiny_cfg))) != base
 
 
-def test_the_source_digest_covers_the_files_a_module_reaches_and_no_other(tmp_path):
+def test_the_source_digest_covers_the_files_a_module_reaches_and_no_other(tmp_path, monkeypatch):
     """A program's source digest covers its module, the package modules it imports at any depth (from inside a
     function too) and the package's __init__, and nothing else: an edit to a module it cannot reach keeps its
     executables (the edit loop's), an edit to one it can misses them. Catches a closure that stops at the first
@@ -84,6 +87,14 @@ def test_the_source_digest_covers_the_files_a_module_reaches_and_no_other(tmp_pa
     base, whole = digest(), digest("test_module")
     (pkg / "other.py").write_text("O = 2\n")
     assert digest() == base and digest("test_module") != whole  # a test's function: the whole package
+    outside = tmp_path / "test_outside.py"  # and a test's own module (catches a test's edited function served)
+    outside.write_text("def f(x):\n    return x\n")
+    monkeypatch.setitem(sys.modules, "test_outside", types.SimpleNamespace(__file__=str(outside)))
+    first = digest("test_outside")
+    outside.write_text("def f(x):\n    return x  # a comment\n")
+    assert digest("test_outside") == first
+    outside.write_text("def f(x):\n    return -x\n")
+    assert digest("test_outside") != first
     for name in ("a.py", "b.py", "d.py", "sub/c.py", "__init__.py"):
         (pkg / name).write_text(text[name] + "E = 0\n")
         assert digest() != base, name

@@ -532,4 +532,9 @@ MUT = [
      '        if False:  # keywords as positions',
      "a cached_jit that drops keyword arguments (vector_reset(cfg, key, num_envs=4) fails)",
      'tests/test_programs.py::test_cached_jit_loads_in_a_new_process_and_keys_on_its_closure_and_statics'),
+    ('auvjax/programs.py',
+     '    if outside is not None and outside.endswith(".py"):',
+     '    if False:',
+     "a test's own function digested without its module (an edited test function served its old executable)",
+     'tests/test_programs.py::test_the_source_digest_covers_the_files_a_module_reaches_and_no_other'),
 ]
