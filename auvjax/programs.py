@@ -324,10 +324,14 @@ def cached_jit(fn: Callable, static_argnums: tuple[int, ...] = (), closure=(), s
     base = f"{fn.__module__}.{fn.__qualname__}".replace("<locals>.", "").replace("<", "").replace(">", "")
     fixed_part = repr(closure) + "".join(source_digest(m) for m in sources)
     memo: dict = {}
+    spec = inspect.signature(fn)
+    positional = sum(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) for p in spec.parameters.values())
 
     def call(*args, **kwargs):
-        if kwargs:  # keywords as positions (`fn` may have no keyword-only parameters)
-            args = inspect.signature(fn).bind(*args, **kwargs).args
+        if kwargs or len(args) < positional:  # keywords and defaults as positions (no keyword-only parameters)
+            given = spec.bind(*args, **kwargs)
+            given.apply_defaults()
+            args = given.args
         statics = tuple(args[i] for i in static_argnums)
         dynamic = tuple(a for i, a in enumerate(args) if i not in static_argnums)
         leaves, tree = jax.tree.flatten(dynamic)

@@ -127,12 +127,14 @@ def test_output_checks_accept_the_current_folder(tmp_path, monkeypatch):
 def test_write_failure_at_the_end_is_one_line(code, exit_code, tmp_path, monkeypatch, capsys):
     """A write that fails after the work (a disk that filled up: exit 1; anything else: exit 2) is one line naming
     --out and the file, never a traceback (catches a write outside `cli.writing`, or one exit code for both)."""
+    write = files.write_bytes
+
     def full(path, data):
+        if programs.cache_folder() in Path(path).parents:  # an executable cache entry lands (no note on stderr)
+            return write(path, data)
         raise OSError(code, os.strerror(code), str(path))
 
     monkeypatch.setattr(files, "write_bytes", full)
-    # the executable cache off: its entry would fail the same way, with a note of its own on stderr
-    monkeypatch.setattr(programs, "cache_folder", lambda: None)
     with pytest.raises(SystemExit) as exc:
         rollout.main(["--horizon", "1", "--num-rollouts", "2", "--devices", "1", "--out", str(tmp_path / "r")])
     assert exc.value.code == exit_code

@@ -135,7 +135,8 @@ def test_velocity_jacobians_are_exact_and_the_rebuild_matches_the_flight():
         extra = 0.3 * meas.tau_extra_prev + 5.0 * meas.z + 2.0 * jnp.sin(meas.t) + meas.trk.e
         return jnp.asarray(gain) @ meas.nu + extra
 
-    _, _, trace = make_rollout(sim, n, trajectory=True, compensator=linear)(key)
+    # the key names the compensator (its gains are this file's code): the program loads in a later run
+    _, _, trace = make_rollout(sim, n, trajectory=True, compensator=linear, cache_key="linear")(key)
     trace = jax.device_get(trace)
     assert not np.asarray(trace.diverged).any()  # a frozen rollout's recorded state is not the one it flew from
     rebuilt, comp, law = control_rate_split.velocity_jacobians(sim, key, n, trace, linear)
@@ -160,7 +161,7 @@ def test_the_linearised_loop_is_the_flown_one_and_finds_a_known_mode():
     key, n = stream_key(6, "validation"), 2
     scale = np.asarray(cfg.env.action_scale, np.float32)
     memory = lambda meas: -0.9 * meas.tau_extra_prev + 5.0 * jnp.tanh(meas.trk.e)
-    _, _, trace = make_rollout(sim, n, trajectory=True, compensator=memory)(key)
+    _, _, trace = make_rollout(sim, n, trajectory=True, compensator=memory, cache_key="memory")(key)
     trace = jax.device_get(trace)
     assert not np.asarray(trace.diverged).any()
     scen, state0, z, prev = control_rate_split.recorded_states(sim, key, n, trace)

@@ -8,6 +8,7 @@ from auvjax import closed_loop as cl
 from auvjax import rollout
 from auvjax.controller import ControllerConfig, tracking_error, virtual_control
 from auvjax.dynamics import J, ssa
+from auvjax.programs import cached_jit
 from auvjax.stats import summarize
 from auvjax.references import FAMILIES, ReferenceConfig, reference
 
@@ -29,27 +30,31 @@ def _motion(ref_cfg, t0):
     return eta, nu
 
 
+def _nu_c_and_rate(ref_cfg, t0):
+    """At t0 along `_motion`: the law's nu_c and nu_c_dot, nu_c and its forward-mode derivative in t (the
+    integral state moving at z_dot = e), nu and e."""
+    eta, nu = _motion(ref_cfg, t0)
+    z0 = jnp.asarray([0.3, -1.2, 0.5], t0.dtype)
+    e0 = tracking_error(eta(t0), reference(t0, ref_cfg)[0])
+
+    def nu_c(t):
+        z = z0 + (t - t0) * e0  # z_dot = e at t0
+        return virtual_control(eta(t), nu(t), z, reference(t, ref_cfg), GAINS).nu_c
+
+    value, along = jax.jvp(nu_c, (t0,), (jnp.ones_like(t0),))
+    trk = virtual_control(eta(t0), nu(t0), z0, reference(t0, ref_cfg), GAINS)
+    return trk, value, along, nu(t0), e0
+
+
+_check = cached_jit(_nu_c_and_rate, static_argnums=(0,))  # one program per family, loaded in a later run
+
+
 @pytest.mark.parametrize("name", FAMILIES)
 def test_nu_c_dot_equals_jvp_along_motion(name):
     with jax.enable_x64(True):
         ref_cfg = ReferenceConfig(reference=name, radius=12.0, omega=0.17, line_speed=1.3, line_heading=0.4)
-        z0 = jnp.asarray([0.3, -1.2, 0.5], jnp.float64)
-
-        @jax.jit
-        def check(t0):
-            eta, nu = _motion(ref_cfg, t0)
-            e0 = tracking_error(eta(t0), reference(t0, ref_cfg)[0])
-
-            def nu_c(t):
-                z = z0 + (t - t0) * e0  # z_dot = e at t0
-                return virtual_control(eta(t), nu(t), z, reference(t, ref_cfg), GAINS).nu_c
-
-            value, along = jax.jvp(nu_c, (t0,), (jnp.ones_like(t0),))
-            trk = virtual_control(eta(t0), nu(t0), z0, reference(t0, ref_cfg), GAINS)
-            return trk, value, along, nu(t0), e0
-
         for t0 in (0.7, 9.3, 23.0):
-            trk, value, along, nu0, e0 = check(jnp.asarray(t0, jnp.float64))
+            trk, value, along, nu0, e0 = _check(ref_cfg, jnp.asarray(t0, jnp.float64))
             assert along.dtype == jnp.float64
             np.testing.assert_allclose(np.asarray(trk.nu_c), np.asarray(value), rtol=1e-12)
             np.testing.assert_allclose(np.asarray(trk.nu_c_dot), np.asarray(along), rtol=1e-9, atol=1e-10)

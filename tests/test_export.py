@@ -39,28 +39,31 @@ def _run(tmp_path_factory, preset, gain=1.0):
     return out, cfg
 
 
-def _observations(cfg, num_envs=100, steps=100):
-    """num_envs x steps observations of rollouts of `cfg`'s environment under the nominal law plus a random
-    compensation, with the measurement of the last step."""
+def _roll(env_cfg, num_envs, steps, key):
+    """num_envs x steps observations of rollouts of the environment under the nominal law plus a random
+    compensation, and the last step's measurements."""
     v_reset = jax.vmap(envlib.reset, in_axes=(0, None))
     v_step = jax.vmap(envlib.step, in_axes=(0, 0, 0, None))
+    k_reset, k_run = jax.random.split(key)
+    obs, state = v_reset(jax.random.split(k_reset, num_envs), env_cfg)
 
-    @jax.jit
-    def roll(key):
-        k_reset, k_run = jax.random.split(key)
-        obs, state = v_reset(jax.random.split(k_reset, num_envs), cfg.env)
+    def one(carry, k):
+        obs, state = carry
+        k_act, k_env = jax.random.split(k)
+        a = jax.random.uniform(k_act, (num_envs, 3), obs.dtype, -0.5, 0.5)
+        obs, state, *_ = v_step(jax.random.split(k_env, num_envs), state, a, env_cfg)
+        return (obs, state), obs
 
-        def one(carry, k):
-            obs, state = carry
-            k_act, k_env = jax.random.split(k)
-            a = jax.random.uniform(k_act, (num_envs, 3), obs.dtype, -0.5, 0.5)
-            obs, state, *_ = v_step(jax.random.split(k_env, num_envs), state, a, cfg.env)
-            return (obs, state), obs
+    (_, state), trace = jax.lax.scan(one, (obs, state), jax.random.split(k_run, steps))
+    return trace.reshape(-1, trace.shape[-1]), state.meas
 
-        (_, state), trace = jax.lax.scan(one, (obs, state), jax.random.split(k_run, steps))
-        return trace.reshape(-1, trace.shape[-1]), state.meas
 
-    obs, meas = roll(jax.random.key(0))
+_rolled = cached_jit(_roll, static_argnums=(0, 1, 2))  # one program per preset, loaded in a later run
+
+
+def _observations(cfg, num_envs=100, steps=100):
+    """`_roll`'s observations of `cfg`'s environment, with the measurement of the last step's first rollout."""
+    obs, meas = _rolled(cfg.env, num_envs, steps, jax.random.key(0))
     return np.asarray(obs), jax.tree.map(lambda x: np.asarray(x)[0], meas)
 
 

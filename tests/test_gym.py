@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from auvjax import env as envlib  # noqa: E402
 from auvjax import gym as ag  # noqa: E402
+from auvjax.programs import cached_jit  # noqa: E402
 from auvjax.streams import stream_key  # noqa: E402
 from auvjax.train import PRESETS, preset_config  # noqa: E402
 
@@ -23,16 +24,26 @@ def _tiny_env(**sim):
     return env.replace(sim=env.sim.replace(**sim))
 
 
+@cached_jit
+def _v_reset(keys, env_cfg):
+    """auvjax.env's reset of each environment."""
+    return jax.vmap(envlib.reset, in_axes=(0, None))(keys, env_cfg)
+
+
+@cached_jit
+def _v_step(keys, state, action, env_cfg):
+    """auvjax.env's step of each environment."""
+    return jax.vmap(envlib.step, in_axes=(0, 0, 0, None))(keys, state, action, env_cfg)
+
+
 def _raw(env_cfg, seed, actions):
     """auvjax.env's own batched reset and steps, keys split as the vector env splits them (no autoreset)."""
-    v_reset = jax.jit(jax.vmap(envlib.reset, in_axes=(0, None)))
-    v_step = jax.jit(jax.vmap(envlib.step, in_axes=(0, 0, 0, None)))
     key, k = jax.random.split(stream_key(seed, "train"))
-    obs, state = v_reset(jax.random.split(k, N), env_cfg)
+    obs, state = _v_reset(jax.random.split(k, N), env_cfg)
     out = [np.asarray(obs)]
     for a in actions:
         key, k = jax.random.split(key)
-        obs, state, reward, terminated, truncated, _ = v_step(jax.random.split(k, N), state, a, env_cfg)
+        obs, state, reward, terminated, truncated, _ = _v_step(jax.random.split(k, N), state, a, env_cfg)
         out.append(tuple(np.asarray(x) for x in (obs, reward, terminated, truncated)))
     return out, key
 
@@ -81,8 +92,7 @@ def test_autoreset_keeps_the_final_observation_and_a_truncation_bootstraps():
         obs, reward, terminated, truncated, infos = venv.step(a)
     assert truncated.all() and not terminated.any() and infos["_final_obs"].all()
     assert all(np.array_equal(f, o) for f, o in zip(infos["final_obs"], raw[-1][0]))
-    fresh = jax.jit(jax.vmap(envlib.reset, in_axes=(0, None)))(jax.random.split(jax.random.split(key)[1], N),
-                                                               env_cfg)[0]
+    fresh = _v_reset(jax.random.split(jax.random.split(key)[1], N), env_cfg)[0]
     # the reset runs inside the step's program, which may round apart from a reset of its own (the tests' fast XLA
     # flags do, by 1e-8); the step itself is bit for bit
     np.testing.assert_allclose(obs, np.asarray(fresh), rtol=1e-6, atol=1e-6)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from auvjax import navigation as nav
+from auvjax.programs import cached_jit
 from auvjax.dynamics import cos_sin, rotate_T, ssa
 from auvjax.sensors import SensorConfig
 
@@ -17,7 +18,7 @@ REALISTIC = SensorConfig(sensor_noise=True, eta_white=(0.05, 0.05, 0.01), nu_whi
 NAV = nav.NavigationConfig(navigation="kalman", nav_accel_std=(1.0, 1.0, 0.5))
 
 
-@functools.partial(jax.jit, static_argnames=("wrap",))
+@functools.partial(cached_jit, static_argnums=(5,))  # (wrap) loaded in a later run: traces nothing
 def _filter(eta_m, nu_m, sensors_cfg, nav_cfg, accel=None, wrap=False):
     """The filter over measurement sequences (K, 3, *batch): its states (K, ...), the first from `initial`."""
     if wrap:  # a heading sensor that reports in [-pi, pi)
@@ -32,7 +33,7 @@ def _filter(eta_m, nu_m, sensors_cfg, nav_cfg, accel=None, wrap=False):
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
+@functools.partial(cached_jit, static_argnums=(1, 2))
 def _truth(key, steps, n, q, eta0, w0):
     """A truth that moves exactly as the filter's model: white earth-frame acceleration of std q per axis
     (the discrete model p+ = p + T w + T^2/2 a, w+ = w + T a), (K, 3, n) each for eta and w."""
@@ -49,7 +50,7 @@ def _truth(key, steps, n, q, eta0, w0):
     return jnp.concatenate([start[0][None], p]), jnp.concatenate([start[1][None], w])
 
 
-@jax.jit
+@cached_jit
 def _measure(key, eta, w, sensors_cfg):
     """eta_m = eta + white noise, nu_m = J(psi)^T w + white noise (body-frame DVL / gyro noise)."""
     k_eta, k_nu = jax.random.split(key)

@@ -10,6 +10,7 @@ import pytest
 from auvjax import closed_loop as cl
 from auvjax import outcomes, rollout, stats
 from auvjax.metrics import PER_AXIS
+from auvjax.programs import cached_jit
 from auvjax.streams import STREAMS, stream_key
 
 EXACT = cl.SimConfig(horizon=40.0, steady_t0=20.0)
@@ -21,25 +22,23 @@ def _yaw(meas, torque):
     return jnp.stack([0.0 * torque, 0.0 * torque, torque]).astype(meas.nu.dtype)
 
 
-@pytest.fixture(scope="module")
-def constructed():
-    """Per-rollout metrics of rollouts built to land in each outcome (one compile for all)."""
+def _constructed_runs(key):
+    """Per-rollout metrics of rollouts built to land in each outcome."""
     no_integral = EXACT.replace(controller=EXACT.controller.replace(k2=(0.01, 0.01, 0.0)))
     fast_bound = no_integral.replace(r_max=50.0)
     # a Gerono lemniscate: its psi_d = atan2(...) wraps at +-pi twice in 100 s, which the exact loop tracks
     lemniscate = EXACT.replace(horizon=100.0, reference=EXACT.reference.replace(reference="lemniscate", omega=0.05),
                                disturbance=EXACT.disturbance.replace(disturbance="none"))
-    runs = {"push": rollout.make_rollout(no_integral, 1, compensator=_yaw),
-            "spin": rollout.make_rollout(fast_bound, 1, compensator=_yaw),
-            "lemniscate": rollout.make_rollout(lemniscate, 1, trajectory=True)}
+    push = rollout.make_rollout(no_integral, 1, compensator=_yaw)
+    spin = rollout.make_rollout(fast_bound, 1, compensator=_yaw)
+    return {"tracked": push(key, 0.0)[:2], "offset": push(key, 20.0)[:2], "spin_fast_bound": spin(key, 100.0)[:2],
+            "spin": push(key, 100.0)[:2], "lemniscate": rollout.make_rollout(lemniscate, 1, trajectory=True)(key)}
 
-    @jax.jit
-    def all_runs(key):
-        return {"tracked": runs["push"](key, 0.0)[:2], "offset": runs["push"](key, 20.0)[:2],
-                "spin_fast_bound": runs["spin"](key, 100.0)[:2], "spin": runs["push"](key, 100.0)[:2],
-                "lemniscate": runs["lemniscate"](key)}
 
-    return jax.device_get(all_runs(jax.random.key(0)))
+@pytest.fixture(scope="module")
+def constructed():
+    """`_constructed_runs` in one program (loaded in a later run)."""
+    return jax.device_get(cached_jit(_constructed_runs)(jax.random.key(0)))
 
 
 def test_each_outcome_from_a_constructed_rollout(constructed):

@@ -236,11 +236,16 @@ def _scaled(gain: float, counts: dict):
     return scaled
 
 
+def _shifted(x, scale=2.0, shift=0.0):
+    """scale * x + shift."""
+    return scale * x + shift
+
+
 def test_cached_jit_loads_in_a_new_process_and_keys_on_its_closure_and_statics(cache):
     """A second `cached_jit` of one function (nothing kept in memory: a new process) loads the executable, traces
     nothing and gives the same values; another closure value or static value is its own program (catches a key
     without the closure, which would serve gain 2's program for gain 3, one without the static arguments, and a
-    call's memo without the arguments' shapes or dtypes)."""
+    call's memo without the arguments' shapes or dtypes, and keywords or skipped defaults dropped)."""
     x = jnp.arange(4.0)
     counts = {}
     first = programs.cached_jit(_scaled(2.0, counts), static_argnums=(1,), closure=2.0)
@@ -258,6 +263,8 @@ def test_cached_jit_loads_in_a_new_process_and_keys_on_its_closure_and_statics(c
     assert counts == {"traces": 2} and len(list(cache.glob("*.pkl"))) == 3
     np.testing.assert_array_equal(np.asarray(again(x, n=5)), 2.0 * np.arange(4) + 5)  # by keyword: the same program
     assert counts == {"traces": 2}
+    shifted = programs.cached_jit(_shifted)  # a keyword after a default it skips
+    np.testing.assert_array_equal(np.asarray(shifted(x, shift=1.0)), 2.0 * np.arange(4) + 1)
     np.testing.assert_array_equal(np.asarray(again(jnp.arange(5.0), 1)), 2.0 * np.arange(5) + 1)
     assert np.asarray(again(jnp.arange(4), 1)).dtype == np.float32  # an int argument: its own program
     assert counts == {"traces": 4}

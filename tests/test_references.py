@@ -7,6 +7,7 @@ import pytest
 
 from auvjax import rollout
 from auvjax.dynamics import ssa
+from auvjax.programs import cached_jit
 from auvjax.references import FAMILIES, ReferenceConfig, draw_path, parse_families, reference
 
 TIMES = (0.0, 1.3, 7.9, 15.0, 31.4, 52.0, 88.8)
@@ -15,16 +16,21 @@ SHAPED = dict(radius=7.5, omega=0.23, line_speed=1.7, line_heading=0.6)
 DRAWN = dict(random_path=True, size_range=(7.0, 13.0), speed_range=(0.6, 1.7))
 
 
+def _with_autodiff(cfg, t, path):
+    """eta_d, eta_d_dot, eta_d_ddot at each of the times `t`, and the forward-mode derivatives in t of the first
+    two."""
+    one = lambda s: reference(s, cfg, path)
+    return jax.vmap(lambda s: (one(s), jax.jacfwd(lambda u: one(u)[:2])(s)))(t)
+
+
+_derivatives = cached_jit(_with_autodiff, static_argnums=(0,))  # one program per family, loaded in a later run
+
+
 def _check_derivatives(cfg, path=None):
-    pos = lambda t: reference(t, cfg, path)[0]
-    vel = lambda t: reference(t, cfg, path)[1]
-    d_pos, d_vel = jax.jit(jax.jacfwd(pos)), jax.jit(jax.jacfwd(vel))
-    for t in TIMES:
-        t = jnp.asarray(t, jnp.float64)
-        eta_d, eta_d_dot, eta_d_ddot = reference(t, cfg, path)
-        assert eta_d.dtype == jnp.float64 and eta_d.shape == (3,)
-        np.testing.assert_allclose(np.asarray(eta_d_dot), np.asarray(d_pos(t)), rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(eta_d_ddot), np.asarray(d_vel(t)), rtol=1e-9, atol=1e-9)
+    (eta_d, eta_d_dot, eta_d_ddot), (d_pos, d_vel) = _derivatives(cfg, jnp.asarray(TIMES, jnp.float64), path)
+    assert eta_d.dtype == jnp.float64 and eta_d.shape == (len(TIMES), 3)
+    np.testing.assert_allclose(np.asarray(eta_d_dot), np.asarray(d_pos), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(eta_d_ddot), np.asarray(d_vel), rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("name", FAMILIES)

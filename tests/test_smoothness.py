@@ -70,13 +70,16 @@ def _constant(meas, force):
     return jnp.broadcast_to(force, meas.nu.shape).astype(meas.nu.dtype)
 
 
+def _filtered(key, force):
+    """Traces of the constant compensation `force` without and with a 0.5 s low-pass."""
+    return [rollout.make_rollout(EXACT.replace(comp_lowpass=tc), 1, trajectory=True, compensator=_constant,
+                                 action_scale=(100.0, 100.0, 10.0))(key, force) for tc in (0.0, 0.5)]
+
+
 @pytest.fixture(scope="module")
 def filtered_runs():
-    """Traces of a constant compensation without and with a 0.5 s low-pass (one compile each)."""
-    runs = [rollout.make_rollout(EXACT.replace(comp_lowpass=tc), 1, trajectory=True, compensator=_constant,
-                                 action_scale=(100.0, 100.0, 10.0)) for tc in (0.0, 0.5)]
-    force = jnp.asarray([50.0, -100.0, 10.0])
-    return jax.device_get(jax.jit(lambda k: [r(k, force) for r in runs])(jax.random.key(0)))
+    """`_filtered` in one program (loaded in a later run)."""
+    return jax.device_get(cached_jit(_filtered)(jax.random.key(0), jnp.asarray([50.0, -100.0, 10.0])))
 
 
 def test_lowpass_step_response_is_exact_in_the_rollout(filtered_runs):

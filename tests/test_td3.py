@@ -279,8 +279,9 @@ def test_vmapped_population_shares_step_and_traces_lr():
     axes = TD3State(0, 0, 0, 0, 0, 0, None)
     step_fn = jax.vmap(td3_update, in_axes=(axes, None, 0, 0), out_axes=(axes, 0))
     batch = _batch(1)
-    assert "cond" in str(jax.make_jaxpr(step_fn)(pop, batch, keys[2:], cfgs))  # the predicate stayed unbatched
-    new, m = jax.jit(step_fn)(pop, batch, keys[2:], cfgs)
+    traced = jax.jit(step_fn).trace(pop, batch, keys[2:], cfgs)  # one trace, read and then run
+    assert "cond" in str(traced.jaxpr)  # the predicate stayed unbatched
+    new, m = traced.lower().compile()(pop, batch, keys[2:], cfgs)
     assert new.step.shape == () and int(new.step) == 1 and m["critic_loss"].shape == (2,)
     for i in range(2):  # each member matches its own un-vmapped run with its own learning rate
         ref, _ = update(members[i], batch, keys[2 + i], SMALL.replace(critic_lr=lrs[i], actor_lr=lrs[i]))
@@ -293,31 +294,33 @@ def test_vmapped_population_shares_step_and_traces_lr():
     assert d[1] > 10 * d[0]
 
 
+def _bandit_run(key, x, a, r, grid, cfg):
+    """TD3 trained on the terminal transitions (x, a, r) for 2000 updates: its policy on `grid` before and after,
+    and the critic loss of each update."""
+    n_updates = 2000
+    k_init, k_run = jax.random.split(key)
+    buf = buffer_add(buffer_init(x.shape[0], 1, 1), x, a, r, x, jnp.ones(x.shape[0]))
+    st = td3_init(k_init, cfg, 1, 1)
+    untrained = policy_apply(cfg, st.actor_params, grid)[:, 0]
+
+    def body(st, k):
+        k1, k2 = jax.random.split(k)
+        return td3_update(st, buffer_sample(buf, k1, cfg.batch_size), k2, cfg)
+
+    st, metrics = jax.lax.scan(body, st, jax.random.split(k_run, n_updates))
+    return untrained, policy_apply(cfg, st.actor_params, grid)[:, 0], metrics["critic_loss"]
+
+
 def test_learns_contextual_bandit_optimum():
     """obs x ~ U(-1, 1), reward -(x + 2a + c)^2, terminal: the optimal policy is a*(x) = -(x + c) / 2."""
-    c, n, n_updates = 0.3, 4096, 2000
+    c, n = 0.3, 4096
     cfg = TD3Config(actor_hidden=(64, 64), critic_hidden=(64, 64), batch_size=128, actor_lr=5e-3, critic_lr=5e-3)
     rng = np.random.default_rng(0)
     x = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
     a = rng.uniform(-1, 1, (n, 1)).astype(np.float32)  # off-policy data from a uniform behaviour policy
     r = -((x[:, 0] + 2 * a[:, 0] + c) ** 2)
     grid = np.linspace(-0.9, 0.9, 19, dtype=np.float32)[:, None]
-
-    @jax.jit
-    def train(key):
-        k_init, k_run = jax.random.split(key)
-        buf = buffer_add(buffer_init(n, 1, 1), x, a, r, x, jnp.ones(n))
-        st = td3_init(k_init, cfg, 1, 1)
-        untrained = policy_apply(cfg, st.actor_params, grid)[:, 0]
-
-        def body(st, k):
-            k1, k2 = jax.random.split(k)
-            return td3_update(st, buffer_sample(buf, k1, cfg.batch_size), k2, cfg)
-
-        st, metrics = jax.lax.scan(body, st, jax.random.split(k_run, n_updates))
-        return untrained, policy_apply(cfg, st.actor_params, grid)[:, 0], metrics["critic_loss"]
-
-    untrained, learned, loss = map(np.asarray, train(jax.random.key(0)))
+    untrained, learned, loss = map(np.asarray, cached_jit(_bandit_run)(jax.random.key(0), x, a, r, grid, cfg))
     optimum = -(grid[:, 0] + c) / 2
     err = np.abs(learned - optimum)
     assert np.abs(untrained - optimum).max() > 0.5
