@@ -1,5 +1,7 @@
 """References: the analytic derivatives equal autodiff of eta_d(t) for every family, fixed or drawn; headings point
 where the path goes; drawn paths respect their ranges; a mixed batch is each rollout's own path."""
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -86,6 +88,12 @@ def test_drawn_paths_respect_their_ranges():
     assert np.ptp(np.asarray(paths.rotation)) > 5.0  # placed at any rotation
 
 
+@functools.partial(cached_jit, static_argnums=(0,))
+def _each_alone(cfg, t, paths):
+    """The reference of each path of the batch (batch last) evaluated on its own under the one-family `cfg`."""
+    return jax.vmap(lambda p: reference(t, cfg, p), in_axes=-1, out_axes=-1)(paths)
+
+
 def test_mixed_batch_is_each_rollouts_own_path():
     """A batch mixing every family, evaluated natively on (3, N), equals each path evaluated alone as a one-family
     reference: fails if the mask picks a family by its position in --families instead of its index in FAMILIES, or
@@ -94,13 +102,13 @@ def test_mixed_batch_is_each_rollouts_own_path():
     cfg = ReferenceConfig(reference="mix", families=mix, **DRAWN)
     paths = jax.vmap(lambda k: draw_path(k, cfg), out_axes=-1)(jax.random.split(jax.random.key(5), 64))
     assert len(set(np.asarray(paths.family).tolist())) == len(FAMILIES)
-    batch = reference(jnp.asarray(12.5), cfg, paths)
+    t = jnp.asarray(12.5)
+    batch = reference(t, cfg, paths)
     assert batch[0].shape == (3, 64)
+    alone = {f: _each_alone(cfg.replace(reference=f), t, paths) for f in FAMILIES}  # every path as if of family f
     for i in range(64):
-        path = jax.tree.map(lambda x: x[..., i], paths)
-        alone = reference(jnp.asarray(12.5), cfg.replace(reference=FAMILIES[int(path.family)]), path)
-        for b, a in zip(batch, alone):
-            np.testing.assert_allclose(np.asarray(b[:, i]), np.asarray(a), rtol=1e-5, atol=1e-5)
+        for b, a in zip(batch, alone[FAMILIES[int(paths.family[i])]]):
+            np.testing.assert_allclose(np.asarray(b[:, i]), np.asarray(a[:, i]), rtol=1e-5, atol=1e-5)
 
 
 def test_unknown_reference_and_families_raise():
